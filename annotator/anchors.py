@@ -1,0 +1,85 @@
+"""Anchors and the reference labels they imply.
+
+An anchor is (frame, label): the driver says the scene's meaning changes at ``frame`` and the
+segment starting there has ``label``. The segment of anchor i covers frames [k_i, k_{i+1} - 1];
+the last runs to the end of the video. Frames before the first anchor have no reference label.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+NO_LABEL = -1  # reference label of frames before the first anchor
+
+
+@dataclass(frozen=True, order=True)
+class Anchor:
+    """A driver's mark: the scene from ``frame`` on has category ``label`` (a category code)."""
+
+    frame: int
+    label: str
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Frames ``start``..``end`` inclusive share the reference ``label``."""
+
+    start: int
+    end: int
+    label: str
+
+    @property
+    def length(self) -> int:
+        return self.end - self.start + 1
+
+
+def sorted_anchors(anchors: Iterable[Anchor]) -> list[Anchor]:
+    """Anchors by frame; raises ValueError on two anchors at one frame."""
+    out = sorted(anchors, key=lambda a: a.frame)
+    for a, b in zip(out, out[1:]):
+        if a.frame == b.frame:
+            raise ValueError(f"two anchors at frame {a.frame} ({a.label!r} and {b.label!r})")
+    return out
+
+
+def segments_from_anchors(anchors: Iterable[Anchor], n_frames: int) -> list[Segment]:
+    """Segments [k_i, k_{i+1}-1] of a video of ``n_frames`` frames; anchors past the end are an error."""
+    if n_frames < 0:
+        raise ValueError(f"n_frames must be >= 0, got {n_frames}")
+    ordered = sorted_anchors(anchors)
+    for a in ordered:
+        if not 0 <= a.frame < n_frames:
+            raise ValueError(f"anchor at frame {a.frame} is outside the video (0..{n_frames - 1})")
+    ends = [a.frame - 1 for a in ordered[1:]] + [n_frames - 1]
+    return [Segment(a.frame, end, a.label) for a, end in zip(ordered, ends)]
+
+
+def reference_labels(
+    anchors: Iterable[Anchor], n_frames: int, codes: Sequence[str]
+) -> np.ndarray:
+    """Per-frame reference label as an index into ``codes`` (int64), NO_LABEL before the first anchor."""
+    index = {c: i for i, c in enumerate(codes)}
+    out = np.full(n_frames, NO_LABEL, dtype=np.int64)
+    for seg in segments_from_anchors(anchors, n_frames):
+        if seg.label not in index:
+            raise ValueError(f"anchor at frame {seg.start}: unknown label {seg.label!r}; expected one of {list(codes)}")
+        out[seg.start : seg.end + 1] = index[seg.label]
+    return out
+
+
+def anchors_from_labels(labels: Sequence[int] | np.ndarray, codes: Sequence[str]) -> list[Anchor]:
+    """The anchors that reproduce a per-frame label sequence exactly (one at each change)."""
+    labels = np.asarray(labels)
+    if labels.size == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
+    return [Anchor(int(s), codes[int(labels[s])]) for s in starts if labels[s] != NO_LABEL]
+
+
+def repeated_labels(anchors: Iterable[Anchor]) -> list[int]:
+    """Frames of anchors whose label equals the previous anchor's (allowed, but worth flagging)."""
+    ordered = sorted_anchors(anchors)
+    return [b.frame for a, b in zip(ordered, ordered[1:]) if a.label == b.label]
