@@ -1,0 +1,46 @@
+"""scenemark's SQLite store (sqlite-utils, WAL): plain values in and out, no torch."""
+
+from .database import BUSY_TIMEOUT_S, DEFAULT_DB_PATH, Store, open_store, utc_now
+from .errors import MigrationError, StoreError
+from .records import (
+    RUN_STATUSES,
+    VERDICTS,
+    VIDEO_KINDS,
+    HistoryEntry,
+    Predictions,
+    Run,
+    StoredAnchor,
+    TrainingSnapshot,
+    Trajectory,
+    UndoStep,
+    Verdict,
+    Video,
+)
+from .schema import MIGRATIONS, Migration, migrate, sql_migration, user_version
+
+__all__ = [
+    "BUSY_TIMEOUT_S",
+    "DEFAULT_DB_PATH",
+    "MIGRATIONS",
+    "RUN_STATUSES",
+    "VERDICTS",
+    "VIDEO_KINDS",
+    "HistoryEntry",
+    "Migration",
+    "MigrationError",
+    "Predictions",
+    "Run",
+    "Store",
+    "StoreError",
+    "StoredAnchor",
+    "TrainingSnapshot",
+    "Trajectory",
+    "UndoStep",
+    "Verdict",
+    "Video",
+    "migrate",
+    "open_store",
+    "sql_migration",
+    "user_version",
+    "utc_now",
+]

@@ -1,0 +1,11 @@
+"""Errors the store raises for inputs a user can get wrong."""
+
+from __future__ import annotations
+
+
+class StoreError(ValueError):
+    """An input was invalid or conflicts with what is stored; nothing was changed."""
+
+
+class MigrationError(StoreError):
+    """The database file could not be brought to this code's schema version."""

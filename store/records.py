@@ -1,0 +1,157 @@
+"""Plain values the store returns: one dataclass per kind of row (no torch, no SQL)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from annotator.anchors import Anchor
+
+VIDEO_KINDS = ("file", "images")
+RUN_STATUSES = ("queued", "running", "done", "failed", "cancelled")
+FINISHED_RUN_STATUSES = ("done", "failed", "cancelled")
+VERDICTS = ("FN", "AG")  # paper Sec. IV-C: False Negative (wrong) / Arguable (reasonable) mismatch
+EDIT_ACTIONS = ("add", "relabel", "move", "delete", "import")
+HISTORY_TARGETS = ("anchor", "typical")
+
+
+@dataclass(frozen=True)
+class Video:
+    """A video (or image sequence) known to the store."""
+
+    id: int
+    path: str
+    name: str
+    fingerprint: str
+    fps: float
+    frame_count: int
+    width: int
+    height: int
+    kind: str  # 'file' | 'images'
+    cache_dir: str | None
+    created_at: str
+
+
+@dataclass(frozen=True)
+class StoredAnchor:
+    """An anchor with its bookkeeping; ``author`` is who last added, moved or relabelled it."""
+
+    video_id: int
+    frame: int
+    label: str
+    author: str
+    created_at: str
+    updated_at: str
+
+
+@dataclass(frozen=True)
+class HistoryEntry:
+    """One change to an anchor (``target='anchor'``) or a typical frame (``target='typical'``).
+
+    ``before``/``after`` are (frame, label) or None (None before = added, None after = removed). For a
+    typical frame the label is its category.
+    """
+
+    id: int
+    group_id: int
+    video_id: int
+    action: str
+    target: str
+    frame_before: int | None
+    label_before: str | None
+    frame_after: int | None
+    label_after: str | None
+    author: str
+    at: str
+    undone: bool
+    discarded: bool  # undone, then dropped from the redo stack by a new edit
+    ref_group: int | None  # for 'undo'/'redo': the group reverted or re-applied
+
+    @property
+    def before(self) -> tuple[int, str] | None:
+        return None if self.frame_before is None else (self.frame_before, self.label_before or "")
+
+    @property
+    def after(self) -> tuple[int, str] | None:
+        return None if self.frame_after is None else (self.frame_after, self.label_after or "")
+
+
+@dataclass(frozen=True)
+class UndoStep:
+    """What one undo or redo did: the group it reverted/re-applied and the changes it made."""
+
+    action: str  # 'undo' | 'redo'
+    group_id: int  # the history group this step wrote
+    reverted_group: int
+    reverted_action: str  # action of the reverted group, e.g. 'import'
+    changes: tuple[HistoryEntry, ...]
+
+
+@dataclass(frozen=True)
+class Run:
+    """A training run on one video; its predictions may cover other videos too."""
+
+    id: int
+    video_id: int
+    preset: str
+    config: dict[str, Any]
+    status: str
+    error: str | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    checkpoint_path: str | None
+    embeddings_path: str | None
+    anchor_revision: int  # anchor_history id the run's anchors were read at
+    metrics: dict[str, Any] | None
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Vehicle positions in metres for some frames of a video."""
+
+    video_id: int
+    frames: np.ndarray  # int64, ascending
+    x: np.ndarray  # float64
+    y: np.ndarray  # float64
+    source: str
+
+
+@dataclass(frozen=True, eq=False)
+class Predictions:
+    """A run's labels for the frames of one video; ``divergences[:, j]`` belongs to ``codes[j]``."""
+
+    run_id: int
+    video_id: int
+    codes: tuple[str, ...]
+    frames: np.ndarray  # int64, ascending
+    labels: np.ndarray  # category codes, str
+    label_index: np.ndarray = field(repr=False)  # int64 index into codes
+    divergences: np.ndarray = field(repr=False)  # float64, (n, len(codes))
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A driver's judgement of a mismatch span [start_frame, end_frame] of one run on one video."""
+
+    run_id: int
+    video_id: int
+    start_frame: int
+    end_frame: int
+    verdict: str  # 'FN' | 'AG'
+    note: str
+    author: str
+    created_at: str
+    updated_at: str
+
+
+@dataclass(frozen=True)
+class TrainingSnapshot:
+    """Anchors and typical frames of a video read in one transaction, with the revision they are at."""
+
+    video: Video
+    anchors: list[Anchor]  # sorted by frame
+    typical_frames: dict[str, int]
+    anchor_revision: int

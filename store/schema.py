@@ -1,0 +1,246 @@
+"""Schema versions of the scenemark database and the migrations between them.
+
+The file's version is ``PRAGMA user_version``: the number of migrations applied. Migrations are an
+ordered list; version N is reached by applying migration N to a file at version N-1. A later schema
+change appends a migration (never edits an old one) so that old files upgrade without loss.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass
+from typing import Callable, Iterator, Sequence
+
+from annotator.categories import DEFAULT_CATEGORIES
+
+from .errors import MigrationError
+
+
+@dataclass(frozen=True)
+class Migration:
+    """Step from schema version ``version - 1`` to ``version``; ``apply`` runs inside one transaction."""
+
+    version: int
+    name: str
+    apply: Callable[[sqlite3.Connection], None]
+
+
+def sql_statements(sql: str) -> Iterator[str]:
+    """Split a script into complete statements (``executescript`` would commit the open transaction)."""
+    pending = ""
+    for piece in sql.split(";"):
+        pending += piece + ";"
+        if sqlite3.complete_statement(pending):
+            if pending.strip(" \t\r\n;"):
+                yield pending.strip()
+            pending = ""
+    if pending.strip(" \t\r\n;"):
+        raise MigrationError(f"incomplete SQL statement at the end of a migration script: {pending!r}")
+
+
+def sql_migration(version: int, name: str, sql: str) -> Migration:
+    """A migration that runs a SQL script, statement by statement, in the migration's transaction."""
+
+    def apply(conn: sqlite3.Connection) -> None:
+        for statement in sql_statements(sql):
+            conn.execute(statement)
+
+    return Migration(version, name, apply)
+
+
+_V1_TABLES = """
+CREATE TABLE videos (
+    id INTEGER PRIMARY KEY,
+    path TEXT NOT NULL,
+    name TEXT NOT NULL,
+    fingerprint TEXT NOT NULL UNIQUE,
+    fps REAL NOT NULL CHECK (fps > 0),
+    frame_count INTEGER NOT NULL CHECK (frame_count >= 0),
+    width INTEGER NOT NULL CHECK (width > 0),
+    height INTEGER NOT NULL CHECK (height > 0),
+    kind TEXT NOT NULL CHECK (kind IN ('file', 'images')),
+    cache_dir TEXT,
+    created_at TEXT NOT NULL
+);
+CREATE INDEX videos_path ON videos (path);
+CREATE INDEX videos_name ON videos (name);
+
+CREATE TABLE categories (
+    code TEXT PRIMARY KEY,
+    name TEXT NOT NULL,
+    color TEXT NOT NULL,
+    position INTEGER NOT NULL
+);
+
+CREATE TABLE anchors (
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    frame INTEGER NOT NULL CHECK (frame >= 0),
+    label TEXT NOT NULL REFERENCES categories (code),
+    author TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    updated_at TEXT NOT NULL,
+    UNIQUE (video_id, frame)
+);
+
+CREATE TABLE typical_frames (
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    category TEXT NOT NULL REFERENCES categories (code),
+    frame INTEGER NOT NULL CHECK (frame >= 0),
+    PRIMARY KEY (video_id, category)
+);
+
+CREATE TABLE trajectories (
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    frame INTEGER NOT NULL CHECK (frame >= 0),
+    x REAL NOT NULL,
+    y REAL NOT NULL,
+    source TEXT NOT NULL,
+    PRIMARY KEY (video_id, frame)
+);
+
+CREATE TABLE runs (
+    id INTEGER PRIMARY KEY,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    preset TEXT NOT NULL,
+    config_json TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'done', 'failed', 'cancelled')),
+    error TEXT,
+    created_at TEXT NOT NULL,
+    started_at TEXT,
+    finished_at TEXT,
+    checkpoint_path TEXT,
+    embeddings_path TEXT,
+    anchor_revision INTEGER NOT NULL,
+    metrics_json TEXT
+);
+CREATE INDEX runs_video ON runs (video_id);
+
+-- One row per (run, video) that has predictions: the order of the divergence columns.
+CREATE TABLE prediction_sets (
+    run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    codes_json TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    PRIMARY KEY (run_id, video_id)
+);
+
+CREATE TABLE predictions (
+    run_id INTEGER NOT NULL,
+    video_id INTEGER NOT NULL,
+    frame INTEGER NOT NULL CHECK (frame >= 0),
+    label TEXT NOT NULL,
+    divergences_json TEXT NOT NULL,
+    PRIMARY KEY (run_id, video_id, frame),
+    FOREIGN KEY (run_id, video_id) REFERENCES prediction_sets (run_id, video_id) ON DELETE CASCADE
+);
+
+CREATE TABLE verdicts (
+    run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    start_frame INTEGER NOT NULL CHECK (start_frame >= 0),
+    end_frame INTEGER NOT NULL CHECK (end_frame >= start_frame),
+    verdict TEXT NOT NULL CHECK (verdict IN ('FN', 'AG')),
+    note TEXT NOT NULL DEFAULT '',
+    author TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    updated_at TEXT NOT NULL,
+    PRIMARY KEY (run_id, video_id, start_frame, end_frame)
+);
+
+-- Every change to anchors and typical frames, in order. A group is one user action (an import is
+-- one group); undo/redo write their own groups (action 'undo'/'redo', ref_group = the group they
+-- reverted or re-applied), so replaying all rows in id order reproduces the current state.
+CREATE TABLE anchor_history (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    group_id INTEGER NOT NULL,
+    action TEXT NOT NULL
+        CHECK (action IN ('add', 'relabel', 'move', 'delete', 'import', 'undo', 'redo')),
+    target TEXT NOT NULL CHECK (target IN ('anchor', 'typical')),
+    frame_before INTEGER,
+    label_before TEXT,
+    frame_after INTEGER,
+    label_after TEXT,
+    author TEXT NOT NULL,
+    at TEXT NOT NULL,
+    undone INTEGER NOT NULL DEFAULT 0 CHECK (undone IN (0, 1)),
+    discarded INTEGER NOT NULL DEFAULT 0 CHECK (discarded IN (0, 1)),
+    ref_group INTEGER,
+    CHECK ((frame_before IS NULL) = (label_before IS NULL)),
+    CHECK ((frame_after IS NULL) = (label_after IS NULL)),
+    CHECK (frame_before IS NOT NULL OR frame_after IS NOT NULL)
+);
+CREATE INDEX anchor_history_video_group ON anchor_history (video_id, group_id);
+"""
+
+
+def _v1_initial(conn: sqlite3.Connection) -> None:
+    for statement in sql_statements(_V1_TABLES):
+        conn.execute(statement)
+    # Seeded once, here: a later rename of a default survives reopening.
+    conn.executemany(
+        "INSERT INTO categories (code, name, color, position) VALUES (?, ?, ?, ?)",
+        [(c.code, c.name, c.color, i) for i, c in enumerate(DEFAULT_CATEGORIES)],
+    )
+
+
+MIGRATIONS: tuple[Migration, ...] = (Migration(1, "initial schema", _v1_initial),)
+
+
+def user_version(conn: sqlite3.Connection) -> int:
+    """The schema version recorded in the file (0 for a new, empty file)."""
+    return int(conn.execute("PRAGMA user_version").fetchone()[0])
+
+
+def _check_migration_list(migrations: Sequence[Migration]) -> None:
+    for position, migration in enumerate(migrations, start=1):
+        if migration.version != position:
+            raise MigrationError(
+                f"migration {migration.name!r} has version {migration.version}; "
+                f"expected {position} (versions must be 1, 2, 3, ... in order)"
+            )
+
+
+def migrate(conn: sqlite3.Connection, migrations: Sequence[Migration] = MIGRATIONS) -> int:
+    """Apply the pending migrations, each in its own IMMEDIATE transaction; return the new version.
+
+    ``conn`` must be in driver autocommit mode (``isolation_level=None``) with no open transaction.
+    Foreign keys are switched off while migrating (table rebuilds need that) and checked before
+    each commit instead.
+    """
+    _check_migration_list(migrations)
+    found = user_version(conn)
+    if found > len(migrations):
+        raise MigrationError(
+            f"database schema version {found} is newer than this scenemark "
+            f"(knows versions up to {len(migrations)}); upgrade scenemark to open it"
+        )
+    if found == len(migrations):
+        return found
+    conn.execute("PRAGMA foreign_keys = OFF")  # a no-op inside a transaction, so set it before
+    try:
+        for migration in migrations[found:]:
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                # Another process may have migrated while we waited for the write lock.
+                if user_version(conn) < migration.version:
+                    migration.apply(conn)
+                    violations = conn.execute("PRAGMA foreign_key_check").fetchall()
+                    if violations:
+                        raise MigrationError(
+                            f"migration {migration.version} ({migration.name}) left "
+                            f"{len(violations)} broken foreign keys, e.g. {violations[0]}"
+                        )
+                    conn.execute(f"PRAGMA user_version = {int(migration.version)}")
+                conn.execute("COMMIT")
+            except BaseException as exc:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.Error):
+                    raise MigrationError(
+                        f"migration {migration.version} ({migration.name}) failed: {exc}"
+                    ) from exc
+                raise
+    finally:
+        conn.execute("PRAGMA foreign_keys = ON")
+    return user_version(conn)

@@ -1,0 +1,608 @@
+"""The SQLite store: schema migrations, round trips, validation, undo/redo, two writers."""
+
+from __future__ import annotations
+
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from itertools import count
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from annotator.anchors import Anchor
+from annotator.categories import DEFAULT_CATEGORIES, Category
+from store import (
+    MIGRATIONS,
+    Migration,
+    MigrationError,
+    Store,
+    StoreError,
+    open_store,
+    sql_migration,
+    user_version,
+)
+
+
+class FakeClock:
+    """Timestamps t001, t002, ... so tests can assert them exactly."""
+
+    def __init__(self) -> None:
+        self._ticks = count(1)
+
+    def __call__(self) -> str:
+        return f"t{next(self._ticks):03d}"
+
+
+@pytest.fixture
+def db_path(tmp_path: Path) -> Path:
+    return tmp_path / "data" / "nested" / "scenemark.db"
+
+
+@pytest.fixture
+def store(db_path: Path):
+    with open_store(db_path, clock=FakeClock()) as s:
+        yield s
+
+
+def add_demo_video(s: Store, frames: int = 100, fingerprint: str = "fp-a", name: str = "a.mp4") -> int:
+    return s.add_video(f"/videos/{name}", name, fingerprint, 30.0, frames, 640, 360).id
+
+
+def dump(path: Path) -> list[str]:
+    """Everything in the file, as SQL (read through a separate connection)."""
+    conn = sqlite3.connect(str(path))
+    try:
+        return list(conn.iterdump())
+    finally:
+        conn.close()
+
+
+# ------------------------------------------------------------------------------ opening, migrations
+
+
+def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: Path) -> None:
+    with open_store(db_path) as s:
+        conn = s.db.conn
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
+        assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
+        assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
+        assert user_version(conn) == len(MIGRATIONS) == 1
+        assert set(s.db.table_names()) >= {
+            "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
+            "prediction_sets", "predictions", "verdicts", "anchor_history",
+        }
+        assert s.categories() == list(DEFAULT_CATEGORIES)
+    assert db_path.is_file()
+
+
+def counting(migration: Migration, calls: list[int]) -> Migration:
+    def apply(conn: sqlite3.Connection) -> None:
+        calls.append(migration.version)
+        migration.apply(conn)
+
+    return Migration(migration.version, migration.name, apply)
+
+
+def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
+    calls: list[int] = []
+    migrations = [counting(m, calls) for m in MIGRATIONS]
+    with open_store(db_path, migrations=migrations) as s:
+        s.rename_category("SR", "straight")
+    assert calls == [1]
+    with open_store(db_path, migrations=migrations) as s:
+        assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
+        assert len(s.categories()) == 3  # not seeded twice
+    assert calls == [1]
+
+
+FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
+# v2 rebuilds the table (the pattern for changes ALTER TABLE cannot make) and adds a column.
+FAKE_V2 = sql_migration(
+    2,
+    "notes.length",
+    """
+    CREATE TABLE notes_new (id INTEGER PRIMARY KEY, body TEXT NOT NULL, length INTEGER NOT NULL);
+    INSERT INTO notes_new (id, body, length) SELECT id, body, length(body) FROM notes;
+    DROP TABLE notes;
+    ALTER TABLE notes_new RENAME TO notes;
+    """,
+)
+
+
+def test_file_at_version_1_upgrades_to_2_keeping_rows(tmp_path: Path) -> None:
+    path = tmp_path / "fake.db"
+    with open_store(path, migrations=[FAKE_V1]) as s:
+        s.db.conn.executemany("INSERT INTO notes (body) VALUES (?)", [("one",), ("three",)])
+        assert user_version(s.db.conn) == 1
+    with open_store(path, migrations=[FAKE_V1, FAKE_V2]) as s:
+        assert user_version(s.db.conn) == 2
+        rows = s.db.conn.execute("SELECT id, body, length FROM notes ORDER BY id").fetchall()
+    assert rows == [(1, "one", 3), (2, "three", 5)]
+
+
+def test_failed_migration_rolls_back_and_keeps_version(tmp_path: Path) -> None:
+    path = tmp_path / "fake.db"
+    with open_store(path, migrations=[FAKE_V1]) as s:
+        s.db.conn.execute("INSERT INTO notes (body) VALUES ('kept')")
+    broken = sql_migration(2, "broken", "ALTER TABLE notes ADD COLUMN extra TEXT; INSERT INTO nowhere VALUES (1);")
+    with pytest.raises(MigrationError, match=r"migration 2 \(broken\) failed: no such table: nowhere"):
+        open_store(path, migrations=[FAKE_V1, broken])
+    conn = sqlite3.connect(str(path))
+    assert user_version(conn) == 1
+    assert [c[1] for c in conn.execute("PRAGMA table_info(notes)")] == ["id", "body"]
+    assert conn.execute("SELECT body FROM notes").fetchall() == [("kept",)]
+    conn.close()
+
+
+def test_newer_file_and_misnumbered_migrations_are_refused(tmp_path: Path) -> None:
+    path = tmp_path / "fake.db"
+    open_store(path, migrations=[FAKE_V1, FAKE_V2]).close()
+    with pytest.raises(MigrationError, match="schema version 2 is newer than this scenemark .knows versions up to 1"):
+        open_store(path, migrations=[FAKE_V1])
+    with pytest.raises(MigrationError, match="'notes.length' has version 2; expected 1"):
+        open_store(tmp_path / "other.db", migrations=[FAKE_V2])
+
+
+def test_real_schema_upgrades_with_an_appended_migration_keeping_anchors(db_path: Path) -> None:
+    with open_store(db_path) as s:
+        video = add_demo_video(s)
+        s.set_anchor(video, 5, "TR", "ann")
+    note = sql_migration(len(MIGRATIONS) + 1, "anchors.note", "ALTER TABLE anchors ADD COLUMN note TEXT NOT NULL DEFAULT ''")
+    with open_store(db_path, migrations=[*MIGRATIONS, note]) as s:
+        assert s.anchors(video) == [Anchor(5, "TR")]
+        assert s.db.conn.execute("SELECT frame, note FROM anchors").fetchall() == [(5, "")]
+        s.set_anchor(video, 6, "AT", "ann")  # the store still works on the upgraded file
+        assert s.anchors(video) == [Anchor(5, "TR"), Anchor(6, "AT")]
+
+
+def test_store_imports_no_torch() -> None:
+    code = "import sys, store; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=Path(__file__).parents[1])
+    assert out.stdout.strip() == "False"
+
+
+# ------------------------------------------------------------------------------ round trips
+
+
+def test_video_round_trip_idempotent_on_fingerprint(store: Store) -> None:
+    video = store.add_video("/v/a.mp4", "a.mp4", "fp-a", 29.97, 1200, 1280, 720, kind="file", cache_dir="/c/a")
+    assert (video.id, video.path, video.name, video.fingerprint, video.fps, video.frame_count) == (
+        1, "/v/a.mp4", "a.mp4", "fp-a", 29.97, 1200)
+    assert (video.width, video.height, video.kind, video.cache_dir, video.created_at) == (1280, 720, "file", "/c/a", "t001")
+    moved = store.add_video("/moved/a.mp4", "renamed", "fp-a", 29.97, 1200, 1280, 720)
+    assert moved == video.__class__(**{**video.__dict__, "path": "/moved/a.mp4"})
+    frames = store.add_video("/v/frames", "frames", "fp-b", 10, 50, 64, 48, kind="images")
+    assert [v.id for v in store.list_videos()] == [1, 2]
+    assert store.get_video(1) == moved
+    assert store.get_video("/moved/a.mp4") == moved
+    assert store.get_video("frames") == frames
+    assert store.get_video("2") == frames
+    updated = store.update_video(2, name="frames-2", cache_dir="/c/b")
+    assert (updated.name, updated.cache_dir, updated.path) == ("frames-2", "/c/b", "/v/frames")
+
+
+def test_category_round_trip(store: Store) -> None:
+    added = store.add_category("JN", "junction", "#10B981")
+    assert added == Category("JN", "junction", "#10b981")
+    assert store.rename_category("JN", "  crossing ") == Category("JN", "crossing", "#10b981")
+    assert store.recolour_category("SR", "#000000") == Category("SR", "straight road", "#000000")
+    assert [c.code for c in store.categories()] == ["SR", "TR", "AT", "JN"]
+    assert store.categories()[3] == Category("JN", "crossing", "#10b981")
+
+
+def test_anchor_and_typical_frame_round_trip(store: Store) -> None:
+    video = add_demo_video(store)  # clock t001
+    assert store.set_anchor(video, 0, "SR", "ann") == Anchor(0, "SR")  # t002
+    assert store.set_anchor(video, 40, "TR", "bob") == Anchor(40, "TR")  # t003
+    assert store.set_anchor(video, 40, "AT", "ann") == Anchor(40, "AT")  # relabel, t004
+    assert store.set_anchor(video, 40, "AT", "ann") == Anchor(40, "AT")  # no change, no history
+    assert store.move_anchor(video, 40, 45, "cy") == Anchor(45, "AT")  # t005
+    assert store.set_anchor(video, 70, "SR", "ann") == Anchor(70, "SR")  # t006
+    assert store.delete_anchor(video, 0, "ann") == Anchor(0, "SR")  # t007
+    assert store.anchors(video) == [Anchor(45, "AT"), Anchor(70, "SR")]
+    records = store.anchor_records(video)
+    assert [(r.frame, r.label, r.author, r.created_at, r.updated_at) for r in records] == [
+        (45, "AT", "cy", "t003", "t005"),
+        (70, "SR", "ann", "t006", "t006"),
+    ]
+    assert store.set_typical_frame(video, "AT", 50, "ann") == 50
+    assert store.set_typical_frame(video, "SR", 75, "ann") == 75
+    assert store.set_typical_frame(video, "SR", 80, "ann") == 80
+    assert store.typical_frames(video) == {"SR": 80, "AT": 50}
+    assert store.clear_typical_frame(video, "AT", "ann") is True
+    assert store.clear_typical_frame(video, "AT", "ann") is False
+    assert store.typical_frames(video) == {"SR": 80}
+    actions = [(h.action, h.target, h.before, h.after) for h in store.history(video)]
+    assert actions == [
+        ("add", "anchor", None, (0, "SR")),
+        ("add", "anchor", None, (40, "TR")),
+        ("relabel", "anchor", (40, "TR"), (40, "AT")),
+        ("move", "anchor", (40, "AT"), (45, "AT")),
+        ("add", "anchor", None, (70, "SR")),
+        ("delete", "anchor", (0, "SR"), None),
+        ("add", "typical", None, (50, "AT")),
+        ("add", "typical", None, (75, "SR")),
+        ("move", "typical", (75, "SR"), (80, "SR")),
+        ("delete", "typical", (50, "AT"), None),
+    ]
+
+
+def test_trajectory_round_trip_sorted_and_replaced(store: Store) -> None:
+    video = add_demo_video(store)
+    assert store.trajectory(video) is None
+    assert store.set_trajectory(video, [2, 0, 1], [2.5, 0.0, 1.25], [-1.0, 0.5, 0.25], "synthetic") == 3
+    trajectory = store.trajectory(video)
+    assert trajectory is not None and trajectory.source == "synthetic"
+    assert trajectory.frames.tolist() == [0, 1, 2] and trajectory.frames.dtype == np.int64
+    assert trajectory.x.tolist() == [0.0, 1.25, 2.5]
+    assert trajectory.y.tolist() == [0.5, 0.25, -1.0]
+    store.set_trajectory(video, np.array([10, 20]), np.array([1.0, 2.0]), np.array([3.0, 4.0]), "gps")
+    replaced = store.trajectory(video)
+    assert replaced is not None
+    assert (replaced.frames.tolist(), replaced.x.tolist(), replaced.source) == ([10, 20], [1.0, 2.0], "gps")
+
+
+def test_run_lifecycle_round_trip(store: Store) -> None:
+    video = add_demo_video(store)  # t001
+    store.set_anchor(video, 0, "SR", "ann")  # t002, history id 1
+    run = store.create_run(video, "fast", {"epochs": 2, "size": 112})  # t003
+    assert (run.id, run.video_id, run.preset, run.config, run.status) == (1, video, "fast", {"epochs": 2, "size": 112}, "queued")
+    assert (run.created_at, run.started_at, run.finished_at, run.anchor_revision, run.metrics) == ("t003", None, None, 1, None)
+    running = store.update_run(run.id, status="running", anchor_revision=1)  # t004
+    assert (running.status, running.started_at) == ("running", "t004")
+    with pytest.raises(StoreError, match="run 1 is 'running': cannot become 'running'"):
+        store.update_run(run.id, status="running")  # a second process cannot claim it too
+    done = store.update_run(
+        run.id, status="done", checkpoint_path="/ck/1.pt", embeddings_path="/emb/1.npy", metrics={"acc": 0.75}
+    )  # t005
+    assert (done.status, done.finished_at, done.checkpoint_path, done.embeddings_path, done.metrics) == (
+        "done", "t005", "/ck/1.pt", "/emb/1.npy", {"acc": 0.75})
+    assert store.get_run(run.id) == done
+    failed = store.update_run(store.create_run(video, "full", {}).id, status="failed", error="out of memory")
+    assert (failed.status, failed.error, failed.started_at, failed.finished_at) == ("failed", "out of memory", None, "t007")
+    assert [r.id for r in store.list_runs()] == [2, 1]
+    assert [r.id for r in store.list_runs(video_id=video, status="done")] == [1]
+
+
+def test_predictions_round_trip_exact(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    other = add_demo_video(store, frames=10, fingerprint="fp-b", name="b.mp4")
+    run = store.create_run(video, "fast", {})
+    divergences = np.array([[0.1, 0.2, 0.3], [1 / 3, 0.0, 0.6931471805599453]])
+    assert store.put_predictions(run.id, video, ["TR", "SR"], divergences) == 2
+    got = store.predictions(run.id, video)
+    assert got is not None
+    assert (got.codes, got.frames.tolist(), got.labels.tolist(), got.label_index.tolist()) == (
+        ("SR", "TR", "AT"), [0, 1], ["TR", "SR"], [1, 0])
+    assert np.array_equal(got.divergences, divergences)  # bit-exact
+    # Integer labels index into ``codes``; explicit frames and a subset of codes in another order.
+    store.put_predictions(run.id, other, np.array([1, 1, 0]), [[0.5, 0.25]] * 3, codes=["AT", "SR"], frames=[7, 3, 5])
+    got_other = store.predictions(run.id, other)
+    assert got_other is not None
+    assert (got_other.codes, got_other.frames.tolist(), got_other.labels.tolist()) == (("AT", "SR"), [3, 5, 7], ["SR", "AT", "SR"])
+    # Replacing predictions for one video leaves the other's alone.
+    store.put_predictions(run.id, video, ["AT"], [[0.0, 0.0, 0.0]])
+    replaced = store.predictions(run.id, video)
+    assert replaced is not None and replaced.labels.tolist() == ["AT"]
+    assert store.predicted_videos(run.id) == [video, other]
+    assert store.predictions(store.create_run(video, "fast", {}).id, video) is None
+
+
+def test_bulk_predictions_36924_rows(store: Store) -> None:
+    n = 36_924
+    video = add_demo_video(store, frames=n)
+    run = store.create_run(video, "fast", {})
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 3, n)
+    divergences = rng.random((n, 3))
+    started = time.perf_counter()
+    assert store.put_predictions(run.id, video, labels, divergences) == n
+    seconds = time.perf_counter() - started  # printed for the record, not asserted (shared machine)
+    got = store.predictions(run.id, video)
+    assert got is not None
+    assert np.array_equal(got.label_index, labels) and np.array_equal(got.divergences, divergences)
+    assert np.array_equal(got.frames, np.arange(n))
+    print(f"put_predictions {n} rows: {seconds:.3f} s")
+
+
+def test_verdict_set_change_clear(store: Store) -> None:
+    video = add_demo_video(store)  # t001
+    run = store.create_run(video, "fast", {})  # t002
+    first = store.set_verdict(run.id, video, 10, 19, "FN", "missed the turn", "ann")  # t003
+    assert (first.verdict, first.note, first.author, first.created_at, first.updated_at) == ("FN", "missed the turn", "ann", "t003", "t003")
+    changed = store.set_verdict(run.id, video, 10, 19, "AG", "", "bob")  # t004
+    assert (changed.verdict, changed.note, changed.author, changed.created_at, changed.updated_at) == ("AG", "", "bob", "t003", "t004")
+    store.set_verdict(run.id, video, 0, 4, "FN", "", "ann")
+    assert [(v.start_frame, v.end_frame, v.verdict) for v in store.verdicts(run.id)] == [(0, 4, "FN"), (10, 19, "AG")]
+    assert store.clear_verdict(run.id, video, 10, 19) is True
+    assert store.clear_verdict(run.id, video, 10, 19) is False
+    assert [(v.start_frame, v.verdict) for v in store.verdicts(run.id, video)] == [(0, "FN")]
+
+
+# ------------------------------------------------------------------------------ validation
+
+
+def bad_calls(s: Store, video: int, run: int) -> list[tuple[str, object]]:
+    """(expected message pattern, call) pairs; each call must raise StoreError and change nothing."""
+    return [
+        (r"unknown label 'XX': expected one of \['SR', 'TR', 'AT'\]", lambda: s.set_anchor(video, 3, "XX", "ann")),
+        (r"frame -1 is outside video 'a.mp4': expected 0..99", lambda: s.set_anchor(video, -1, "SR", "ann")),
+        (r"frame 100 is outside video 'a.mp4': expected 0..99", lambda: s.set_anchor(video, 100, "SR", "ann")),
+        (r"frame 2.0: expected an integer", lambda: s.set_anchor(video, 2.0, "SR", "ann")),
+        (r"unknown video id 9: expected one of the stored videos: 1 \('a.mp4'\)", lambda: s.set_anchor(9, 3, "SR", "ann")),
+        (r"unknown video 'nope.mp4'", lambda: s.get_video("nope.mp4")),
+        (r"author '': expected 1-80 characters", lambda: s.set_anchor(video, 3, "SR", "")),
+        (r"to_frame 50 of video 'a.mp4' already has an anchor \(TR\)", lambda: s.move_anchor(video, 10, 50, "ann")),
+        (r"has no anchor at frame 11: expected one of its anchor frames \[10, 50\]", lambda: s.move_anchor(video, 11, 12, "ann")),
+        (r"has no anchor at frame 12", lambda: s.delete_anchor(video, 12, "ann")),
+        (r"anchor 1 \(frame 20\): unknown label 'ZZ'",
+         lambda: s.replace_anchors(video, [Anchor(0, "SR"), Anchor(20, "ZZ")], None, "ann")),
+        (r"anchor 1: frame 0 appears twice",
+         lambda: s.replace_anchors(video, [Anchor(0, "SR"), Anchor(0, "TR")], None, "ann")),
+        (r"anchor 0 frame 100 is outside video", lambda: s.replace_anchors(video, [Anchor(100, "SR")], None, "ann")),
+        (r"typical frame for unknown category 'QQ'", lambda: s.replace_anchors(video, [], {"QQ": 1}, "ann")),
+        (r"typical frame of SR 100 is outside video", lambda: s.set_typical_frame(video, "SR", 100, "ann")),
+        (r"unknown category 'QQ'", lambda: s.clear_typical_frame(video, "QQ", "ann")),
+        (r"category code 'SR' already exists", lambda: s.add_category("SR", "again", "#123456")),
+        (r"colour 'red': expected '#rrggbb'", lambda: s.recolour_category("TR", "red")),
+        (r"category code '9x'", lambda: s.add_category("9x", "bad", "#123456")),
+        (r"unknown category 'QQ'", lambda: s.rename_category("QQ", "x")),
+        (r"video kind 'stream': expected one of \['file', 'images'\]",
+         lambda: s.add_video("/v", "v", "fp-new", 30, 10, 8, 8, kind="stream")),
+        (r"video fps 0: expected a finite number > 0", lambda: s.add_video("/v", "v", "fp-new", 0, 10, 8, 8)),
+        (r"fingerprint 'fp-a' already belongs to video 'a.mp4' \(100 frames, 640x360\)",
+         lambda: s.add_video("/v", "v", "fp-a", 30, 99, 640, 360)),
+        (r"trajectory xs: expected shape \(2,\), got \(3,\)", lambda: s.set_trajectory(video, [0, 1], [0, 1, 2], [0, 1], "gps")),
+        (r"trajectory frames: expected each frame at most once", lambda: s.set_trajectory(video, [1, 1], [0, 1], [0, 1], "gps")),
+        (r"trajectory ys: expected finite numbers", lambda: s.set_trajectory(video, [0, 1], [0, 1], [0, np.nan], "gps")),
+        (r"trajectory source 'GPS!'", lambda: s.set_trajectory(video, [0], [0], [0], "GPS!")),
+        (r"unknown run id 99", lambda: s.put_predictions(99, video, ["SR"], [[0, 0, 0]])),
+        (r"prediction label 'XX': expected one of \['SR', 'TR', 'AT'\]",
+         lambda: s.put_predictions(run, video, ["SR", "XX"], [[0, 0, 0]] * 2)),
+        (r"prediction label index 3: expected 0..2", lambda: s.put_predictions(run, video, [0, 3], [[0, 0, 0]] * 2)),
+        (r"prediction divergences: expected shape \(2, 3\), got \(2, 2\)",
+         lambda: s.put_predictions(run, video, ["SR", "TR"], [[0, 0]] * 2)),
+        (r"prediction codes: unknown category 'QQ'", lambda: s.put_predictions(run, video, [0], [[0]], codes=["QQ"])),
+        (r"prediction frames: frame 100 is outside video", lambda: s.put_predictions(run, video, [0], [[0, 0, 0]], frames=[100])),
+        (r"verdict 'TP': expected one of \['FN', 'AG'\]", lambda: s.set_verdict(run, video, 0, 5, "TP", "", "ann")),
+        (r"verdict span 6..5: expected start_frame <= end_frame", lambda: s.set_verdict(run, video, 6, 5, "FN", "", "ann")),
+        (r"end_frame 100 is outside video", lambda: s.set_verdict(run, video, 0, 100, "FN", "", "ann")),
+        (r"run 1 is 'done': cannot become 'running'; expected one of \[\]", lambda: s.update_run(run, status="running")),
+        (r"run status 'paused'", lambda: s.update_run(run, status="paused")),
+        (r"run config: expected JSON-serialisable values", lambda: s.create_run(video, "fast", {"x": object()})),
+    ]
+
+
+def test_every_validation_error_leaves_data_unchanged(db_path: Path) -> None:
+    with open_store(db_path, clock=FakeClock()) as s:
+        video = add_demo_video(s)
+        s.set_anchor(video, 10, "SR", "ann")
+        s.set_anchor(video, 50, "TR", "ann")
+        s.set_typical_frame(video, "SR", 12, "ann")
+        s.undo(video)  # leave something on the redo stack: a refused edit must not clear it
+        s.set_trajectory(video, [0, 1], [0.0, 1.0], [0.0, 0.0], "gps")
+        run = s.create_run(video, "fast", {}).id
+        s.update_run(run, status="running")
+        s.update_run(run, status="done")
+        s.put_predictions(run, video, ["SR"], [[0.1, 0.2, 0.3]])
+        s.set_verdict(run, video, 0, 5, "FN", "", "ann")
+        before = dump(db_path)
+        for pattern, call in bad_calls(s, video, run):
+            with pytest.raises(StoreError, match=pattern):
+                call()
+            assert dump(db_path) == before, pattern
+        assert s.undo_counts(video) == (2, 1)
+
+
+def test_a_failure_mid_import_rolls_back_the_whole_import(store: Store, db_path: Path) -> None:
+    video = add_demo_video(store)
+    store.replace_anchors(video, [Anchor(0, "SR"), Anchor(30, "TR")], {"SR": 1}, "ann")
+    # Make the database itself fail on the import's third history row (after two changes applied).
+    store.db.conn.execute(
+        "CREATE TRIGGER fail_third AFTER INSERT ON anchor_history WHEN NEW.frame_after = 60 "
+        "BEGIN SELECT RAISE(ABORT, 'disk on fire'); END"
+    )
+    before = dump(db_path)
+    with pytest.raises(StoreError, match="disk on fire"):
+        store.replace_anchors(video, [Anchor(5, "AT"), Anchor(30, "SR"), Anchor(60, "TR")], {"AT": 2}, "ann")
+    assert dump(db_path) == before
+    assert store.anchors(video) == [Anchor(0, "SR"), Anchor(30, "TR")]
+
+
+def test_an_edit_is_committed_when_the_call_returns(store: Store, db_path: Path) -> None:
+    video = add_demo_video(store)
+    store.set_anchor(video, 7, "AT", "ann")
+    other = sqlite3.connect(str(db_path))
+    assert other.execute("SELECT frame, label FROM anchors").fetchall() == [(7, "AT")]
+    other.close()
+
+
+# ------------------------------------------------------------------------------ undo / redo
+
+
+def test_undo_redo_sequence_and_new_edit_clears_redo(store: Store) -> None:
+    video = add_demo_video(store)
+    assert store.undo(video) is None and store.redo(video) is None
+    store.set_anchor(video, 0, "SR", "ann")  # group 1
+    store.set_anchor(video, 20, "TR", "ann")  # group 2
+    store.move_anchor(video, 20, 25, "ann")  # group 3
+    step = store.undo(video)
+    assert step is not None
+    assert (step.action, step.reverted_group, step.reverted_action) == ("undo", 3, "move")
+    assert [(c.before, c.after) for c in step.changes] == [((25, "TR"), (20, "TR"))]
+    assert store.anchors(video) == [Anchor(0, "SR"), Anchor(20, "TR")]
+    store.undo(video)
+    assert store.anchors(video) == [Anchor(0, "SR")]
+    assert store.undo_counts(video) == (1, 2)
+    redone = store.redo(video)  # the most recently undone: the add at 20
+    assert redone is not None and (redone.reverted_group, redone.reverted_action) == (2, "add")
+    assert store.anchors(video) == [Anchor(0, "SR"), Anchor(20, "TR")]
+    store.set_anchor(video, 50, "AT", "ann")  # a new edit drops the undone move from the redo stack
+    assert store.redo(video) is None
+    assert store.undo_counts(video) == (3, 0)
+    store.undo(video)
+    store.undo(video)
+    store.undo(video)
+    assert store.anchors(video) == [] and store.undo(video) is None
+    store.redo(video)
+    assert store.anchors(video) == [Anchor(0, "SR")]
+
+
+def test_undo_redo_survive_reopen(db_path: Path) -> None:
+    with open_store(db_path) as s:
+        video = add_demo_video(s)
+        s.set_anchor(video, 0, "SR", "ann")
+        s.set_anchor(video, 0, "AT", "ann")
+        s.set_anchor(video, 9, "TR", "ann")
+        s.undo(video)
+    with open_store(db_path) as s:
+        assert s.anchors(video) == [Anchor(0, "AT")]
+        s.undo(video)
+        assert s.anchors(video) == [Anchor(0, "SR")]
+    with open_store(db_path) as s:
+        s.redo(video)
+        s.redo(video)
+        assert s.anchors(video) == [Anchor(0, "AT"), Anchor(9, "TR")]
+        assert s.redo(video) is None
+
+
+def test_import_is_one_undo_step_restoring_the_previous_set(store: Store) -> None:
+    video = add_demo_video(store)
+    store.set_anchor(video, 0, "SR", "ann")
+    store.set_anchor(video, 30, "TR", "ann")
+    store.set_anchor(video, 60, "AT", "ann")
+    store.set_typical_frame(video, "SR", 5, "ann")
+    store.set_typical_frame(video, "TR", 35, "ann")
+    old_anchors, old_typical = store.anchors(video), store.typical_frames(video)
+    changes = store.replace_anchors(
+        video, [Anchor(0, "SR"), Anchor(30, "AT"), Anchor(80, "TR")], {"SR": 6, "AT": 31}, "ann"
+    )
+    assert len({c.group_id for c in changes}) == 1 and {c.action for c in changes} == {"import"}
+    assert [(c.target, c.before, c.after) for c in changes] == [
+        ("anchor", (60, "AT"), None),
+        ("anchor", (30, "TR"), (30, "AT")),
+        ("anchor", None, (80, "TR")),
+        ("typical", (5, "SR"), (6, "SR")),
+        ("typical", (35, "TR"), None),
+        ("typical", None, (31, "AT")),
+    ]
+    new_anchors, new_typical = store.anchors(video), store.typical_frames(video)
+    assert new_anchors == [Anchor(0, "SR"), Anchor(30, "AT"), Anchor(80, "TR")]
+    assert new_typical == {"SR": 6, "AT": 31}
+    step = store.undo(video)
+    assert step is not None and step.reverted_action == "import" and len(step.changes) == 6
+    assert (store.anchors(video), store.typical_frames(video)) == (old_anchors, old_typical)
+    store.redo(video)
+    assert (store.anchors(video), store.typical_frames(video)) == (new_anchors, new_typical)
+    # Importing the same set again changes nothing and adds no undo step.
+    assert store.replace_anchors(video, new_anchors, new_typical, "ann") == ()
+    assert store.undo_counts(video) == (6, 0)
+
+
+def test_replaying_the_history_reproduces_the_anchors(store: Store) -> None:
+    video = add_demo_video(store)
+    store.set_anchor(video, 1, "SR", "ann")
+    store.replace_anchors(video, [Anchor(2, "TR"), Anchor(4, "AT")], None, "ann")
+    store.move_anchor(video, 4, 6, "ann")
+    store.undo(video)
+    store.undo(video)
+    store.redo(video)
+    store.delete_anchor(video, 2, "ann")
+    replayed: dict[int, str] = {}
+    for entry in store.history(video):
+        if entry.target == "anchor":
+            if entry.before:
+                del replayed[entry.before[0]]
+            if entry.after:
+                replayed[entry.after[0]] = entry.after[1]
+    assert sorted(Anchor(f, l) for f, l in replayed.items()) == store.anchors(video) == [Anchor(4, "AT")]
+
+
+def test_anchor_revision_and_edits_since(store: Store) -> None:
+    video = add_demo_video(store)
+    other = add_demo_video(store, fingerprint="fp-b", name="b.mp4")
+    assert store.anchor_revision(video) == 0
+    store.set_anchor(video, 0, "SR", "ann")  # history id 1
+    run = store.create_run(video, "fast", {})
+    assert run.anchor_revision == 1
+    store.set_anchor(other, 0, "SR", "ann")  # id 2, another video: not counted
+    store.replace_anchors(video, [Anchor(3, "TR"), Anchor(5, "AT")], None, "ann")  # ids 3-5, one action
+    store.undo(video)  # ids 6-8
+    assert store.anchor_revision(video) == 8
+    assert store.edits_since(video, run.anchor_revision) == 2
+    snapshot = store.training_snapshot(video)
+    assert (snapshot.anchors, snapshot.typical_frames, snapshot.anchor_revision) == ([Anchor(0, "SR")], {}, 8)
+
+
+# ------------------------------------------------------------------------------ two writers
+
+
+def test_two_stores_on_one_file_write_alternately(db_path: Path) -> None:
+    first = open_store(db_path)
+    second = open_store(db_path)
+    try:
+        video = add_demo_video(first)
+        for frame in range(20):
+            writer = first if frame % 2 == 0 else second
+            writer.set_anchor(video, frame, "SR" if frame % 3 else "TR", f"process-{frame % 2}")
+        second.undo(video)  # undo sees the other process's edit (frame 18 by the first store)
+        first.undo(video)
+        assert [a.frame for a in second.anchors(video)] == list(range(18))
+        run = first.create_run(video, "fast", {})
+        second.update_run(run.id, status="running")
+        first.put_predictions(run.id, video, np.zeros(100, dtype=np.int64), np.zeros((100, 3)))
+        assert second.predictions(run.id, video).frames.size == 100
+    finally:
+        first.close()
+        second.close()
+
+
+def test_a_writer_waits_for_the_other_process_transaction(db_path: Path) -> None:
+    with open_store(db_path) as s:
+        video = add_demo_video(s)
+        s.set_anchor(video, 0, "SR", "ann")
+    holding = threading.Event()
+
+    def hold_write_lock() -> None:
+        # Another process in the middle of a long write transaction.
+        with open_store(db_path) as other:
+            conn = other.db.conn
+            conn.execute("BEGIN IMMEDIATE")
+            conn.execute("UPDATE anchors SET author = 'other'")
+            holding.set()
+            time.sleep(0.4)
+            conn.execute("COMMIT")
+
+    holder = threading.Thread(target=hold_write_lock)
+    holder.start()
+    assert holding.wait(5)
+    with open_store(db_path) as s:
+        s.set_anchor(video, 10, "TR", "ann")  # blocks on the busy timeout, then succeeds
+        assert [(r.frame, r.author) for r in s.anchor_records(video)] == [(0, "other"), (10, "ann")]
+    holder.join()
+
+
+def test_one_store_shared_by_threads(store: Store) -> None:
+    video = add_demo_video(store)
+    errors: list[BaseException] = []
+
+    def edit(offset: int) -> None:
+        try:
+            for frame in range(offset, 100, 4):
+                store.set_anchor(video, frame, "SR", f"thread-{offset}")
+        except BaseException as exc:  # surfaced below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=edit, args=(i,)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
+    assert [a.frame for a in store.anchors(video)] == list(range(100))
+    assert store.undo_counts(video) == (100, 0)
