@@ -341,14 +341,17 @@ class Store:
         """Add a category after the existing ones; its code must be new."""
         category = self._validated_category(code, name, color)
         with self._write() as conn:
-            if category.code in self._codes(conn):
-                raise StoreError(f"category code {category.code!r} already exists: expected a new code")
-            position = conn.execute("SELECT COALESCE(MAX(position), -1) + 1 FROM categories").fetchone()[0]
-            conn.execute(
-                "INSERT INTO categories (code, name, color, position) VALUES (?, ?, ?, ?)",
-                (category.code, category.name, category.color, position),
-            )
-            return category
+            return self._insert_category(conn, category)
+
+    def _insert_category(self, conn: sqlite3.Connection, category: Category) -> Category:
+        if category.code in self._codes(conn):
+            raise StoreError(f"category code {category.code!r} already exists: expected a new code")
+        position = conn.execute("SELECT COALESCE(MAX(position), -1) + 1 FROM categories").fetchone()[0]
+        conn.execute(
+            "INSERT INTO categories (code, name, color, position) VALUES (?, ?, ?, ?)",
+            (category.code, category.name, category.color, position),
+        )
+        return category
 
     def rename_category(self, code: str, name: str) -> Category:
         """Give a category a new display name (its code, used by anchors, stays)."""
@@ -460,16 +463,22 @@ class Store:
         anchors: Iterable[Anchor],
         typical_frames: Mapping[str, int] | None,
         author: str,
+        new_categories: Iterable[Category] = (),
     ) -> tuple[HistoryEntry, ...]:
         """Make the video's anchors exactly ``anchors`` (an import): all or nothing, one undo step.
 
         ``typical_frames`` replaces the video's typical frames too (``{}`` clears them); None leaves
-        them as they are. Returns the changes made (empty when nothing differed: no undo step).
+        them as they are. ``new_categories`` (declared by the imported file) are created in the same
+        transaction, so a rejected import leaves no stray category behind. Returns the changes made
+        (empty when nothing differed: no undo step).
         """
         who = check.author(author)
         wanted_anchors = list(anchors)
+        to_create = [self._validated_category(c.code, c.name, c.color) for c in new_categories]
         with self._write() as conn:
             video = self._video_by_id(conn, video_id)
+            for category in to_create:
+                self._insert_category(conn, category)
             codes = self._codes(conn)
             wanted: dict[int, str] = {}
             for position, anchor in enumerate(wanted_anchors):

@@ -606,3 +606,19 @@ def test_one_store_shared_by_threads(store: Store) -> None:
     assert errors == []
     assert [a.frame for a in store.anchors(video)] == list(range(100))
     assert store.undo_counts(video) == (100, 0)
+
+
+def test_import_creates_declared_categories_in_the_same_transaction(store: Store, db_path: Path) -> None:
+    video = add_demo_video(store)
+    store.replace_anchors(
+        video, [Anchor(0, "SR"), Anchor(10, "PK")], None, "ann", new_categories=[Category("PK", "parking", "#00ff00")]
+    )
+    assert [c.code for c in store.categories()][-1] == "PK"
+    assert store.anchors(video) == [Anchor(0, "SR"), Anchor(10, "PK")]
+    before = dump(db_path)
+    # A rejected import (frame out of range) must not leave its new category behind.
+    with pytest.raises(StoreError, match="frame"):
+        store.replace_anchors(
+            video, [Anchor(500, "XX")], None, "ann", new_categories=[Category("XX", "other", "#000000")]
+        )
+    assert dump(db_path) == before
