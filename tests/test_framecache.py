@@ -1,0 +1,379 @@
+"""The frame cache: frame-exact, never seeks, complete-or-absent, rebuilt on change; real clips."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from annotator import framecache
+from annotator.framecache import (
+    CACHE_FORMAT_VERSION,
+    FrameIndexError,
+    TqdmProgress,
+    build_cache,
+    open_cache,
+)
+from annotator.video import FrameSource, VideoError, fingerprint, open_source
+from tests.test_video import (
+    H,
+    W,
+    forbid_seeking,
+    opencv_seek_reads,
+    read_barcode,
+    write_barcode_video,
+    write_image,
+    write_vfr_barcode_video,
+)
+
+N = 300
+
+
+@pytest.fixture(scope="module")
+def long_gop_video(tmp_path_factory) -> Path:
+    return write_barcode_video(tmp_path_factory.mktemp("video") / "long_gop.mp4", N)
+
+
+@pytest.fixture(scope="module")
+def built(long_gop_video, tmp_path_factory) -> framecache.FrameCache:
+    return build_cache(open_source(long_gop_video), tmp_path_factory.mktemp("cache"), model_size=64)
+
+
+def test_every_cached_frame_shows_its_own_index(built):
+    assert (built.n_frames, built.fps, built.display_size, built.model_size) == (N, 30.0, (W, H), 64)
+    model = built.model_frames
+    assert (model.shape, model.dtype.name) == ((N, 64, 64, 3), "uint8")
+    assert [read_barcode(built.display_frame(k)) for k in range(N)] == list(range(N))
+    assert [read_barcode(model[k]) for k in range(N)] == list(range(N))
+    assert built.display_frame(7).shape == (H, W, 3)
+    assert built.display_jpeg(0)[:2] == b"\xff\xd8" and built.display_jpeg(N - 1)[-2:] == b"\xff\xd9"
+
+
+def test_meta_json_records_the_build(built, long_gop_video):
+    meta = json.loads((built.path / "meta.json").read_text())
+    assert built.path.name == fingerprint(long_gop_video) == meta["fingerprint"]
+    assert {k: meta[k] for k in ("version", "n_frames", "fps", "fps_origin", "source_kind", "source_name")} == {
+        "version": CACHE_FORMAT_VERSION,
+        "n_frames": N,
+        "fps": 30.0,
+        "fps_origin": "container",
+        "source_kind": "video",
+        "source_name": "long_gop.mp4",
+    }
+    assert (meta["display_width"], meta["display_height"], meta["model_size"]) == (W, H, 64)
+    assert sorted(p.name for p in built.path.iterdir()) == [
+        "display.bin",
+        "display_index.npy",
+        "meta.json",
+        "model.npy",
+    ]
+    offsets = np.load(built.path / "display_index.npy")
+    assert offsets.shape == (N + 1,) and offsets[0] == 0
+    assert offsets[-1] == (built.path / "display.bin").stat().st_size == meta["display_bytes"]
+
+
+def test_model_npy_is_a_plain_npy_file(built):
+    loaded = np.load(built.path / "model.npy")
+    assert loaded.shape == (N, 64, 64, 3)
+    np.testing.assert_array_equal(loaded[123], built.model_frames[123])
+    assert len(framecache._npy_header(10**12, 224)) == 128
+
+
+def test_build_and_scrubbing_never_seek_and_scrubbing_never_touches_the_codec(tmp_path, monkeypatch):
+    video = write_barcode_video(tmp_path / "drive.mp4", 260)  # past the first 250-frame GOP
+    opened = forbid_seeking(monkeypatch)
+    cache = build_cache(open_source(video), tmp_path / "cache", model_size=32)
+    assert opened, "the build should have decoded through the guarded av.open"
+    video.unlink()  # the video is gone while we scrub
+
+    def no_codec(*args, **kwargs):
+        raise AssertionError("scrubbing opened a video")
+
+    monkeypatch.setattr("av.open", no_codec)
+    reopened = open_cache(tmp_path / "cache", cache.fingerprint)
+    order = np.random.default_rng(1).permutation(260)
+    assert [read_barcode(reopened.display_frame(int(k))) for k in order] == order.tolist()
+
+
+def test_cache_is_exact_where_opencv_seeking_is_wrong(tmp_path):
+    path = write_vfr_barcode_video(tmp_path / "vfr.mp4", N)
+    probe = [30, 150, 283, 290]
+    opencv = opencv_seek_reads(path, probe)
+    assert any(opencv[k] != k for k in probe), opencv
+    cache = build_cache(open_source(path), tmp_path / "cache", model_size=32)
+    assert {k: read_barcode(cache.display_frame(k)) for k in probe} == {k: k for k in probe}
+    assert cache.n_frames == N
+
+
+def test_build_memory_does_not_grow_with_the_video(long_gop_video, tmp_path):
+    # 300 frames at 224 are 45 MB of model frames (plus 55 MB of display frames): none of it
+    # may be held; only the few frames in flight to the JPEG worker are.
+    tracemalloc.start()
+    try:
+        cache = build_cache(open_source(long_gop_video), tmp_path, model_size=224)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert cache.model_frames.shape == (N, 224, 224, 3)
+    assert peak < 12e6, f"peak traced memory {peak / 1e6:.1f} MB"
+
+
+def test_progress_reports_every_frame_then_the_true_total(long_gop_video, tmp_path):
+    calls = []
+    build_cache(open_source(long_gop_video), tmp_path, model_size=16, progress=lambda d, t: calls.append((d, t)))
+    assert calls == [(k, N) for k in range(1, N + 1)] + [(N, N)]
+
+
+def test_progress_with_a_wrong_estimate_ends_on_the_true_count(long_gop_video, tmp_path):
+    src = open_source(long_gop_video)
+    src = FrameSource(**{**src.__dict__, "frame_count_hint": 100})  # a container that undercounts
+    calls = []
+    build_cache(src, tmp_path, model_size=16, progress=lambda d, t: calls.append((d, t)))
+    assert calls[:2] == [(1, 100), (2, 100)]
+    assert calls[150] == (151, 151)
+    assert calls[-1] == (N, N) and len(calls) == N + 1
+
+
+def test_tqdm_progress_bar(long_gop_video, tmp_path):
+    out = io.StringIO()
+    with TqdmProgress("caching", file=out, mininterval=0) as bar:
+        build_cache(open_source(long_gop_video), tmp_path, model_size=16, progress=bar)
+        assert (bar._bar.n, bar._bar.total) == (N, N)
+    assert "caching" in out.getvalue() and f"{N}/{N}" in out.getvalue()
+
+
+def test_complete_cache_is_reused_without_decoding(built, long_gop_video, monkeypatch):
+    def no_decode(self, *args, **kwargs):
+        raise AssertionError("decoded again")
+
+    monkeypatch.setattr(FrameSource, "iter_resized", no_decode)
+    again = build_cache(open_source(long_gop_video), built.path.parent, model_size=64)
+    assert (again.path, again.n_frames) == (built.path, N)
+
+
+def test_new_fps_updates_the_cache_without_decoding(tmp_path, monkeypatch):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(3):
+        write_image(frames / f"{k}.png", k)
+    first = build_cache(open_source(frames), tmp_path / "cache", model_size=16)
+    assert (first.fps, first.meta.fps_origin) == (10.0, "default")
+
+    def no_decode(self, *args, **kwargs):
+        raise AssertionError("decoded again")
+
+    monkeypatch.setattr(FrameSource, "iter_resized", no_decode)
+    again = build_cache(open_source(frames, fps=2), tmp_path / "cache", model_size=16)
+    assert (again.path, again.fps, again.meta.fps_origin, again.n_frames) == (first.path, 2.0, "given", 3)
+    assert open_cache(tmp_path / "cache", first.fingerprint).fps == 2.0
+
+
+def test_other_sizes_rebuild_in_place(long_gop_video, tmp_path):
+    src = open_source(long_gop_video)
+    first = build_cache(src, tmp_path, display_size=(160, 160), model_size=16)
+    assert first.display_size == (160, 96)
+    second = build_cache(src, tmp_path, model_size=24)
+    assert second.path == first.path
+    assert (second.display_size, second.model_frames.shape) == ((W, H), (N, 24, 24, 3))
+    assert [p.name for p in tmp_path.iterdir()] == [first.path.name]  # no partial or old folders left
+
+
+def test_changed_video_gets_a_new_cache(tmp_path):
+    path = write_barcode_video(tmp_path / "drive.mp4", 40)
+    old = build_cache(open_source(path), tmp_path / "cache", model_size=16)
+    write_barcode_video(path, 50, first=500)  # same name, new content
+    new = build_cache(open_source(path), tmp_path / "cache", model_size=16)
+    assert new.fingerprint != old.fingerprint
+    assert new.n_frames == 50
+    assert [read_barcode(new.display_frame(k)) for k in (0, 49)] == [500, 549]
+    assert open_cache(tmp_path / "cache", fingerprint(path)).n_frames == 50
+
+
+def test_video_changed_after_opening_is_refused(tmp_path):
+    path = write_barcode_video(tmp_path / "drive.mp4", 20)
+    src = open_source(path)
+    write_barcode_video(path, 20, first=100)
+    with pytest.raises(VideoError, match=r"drive\.mp4: changed since it was opened; open it again"):
+        build_cache(src, tmp_path / "cache", model_size=16)
+    assert list((tmp_path / "cache").iterdir()) == []
+
+
+def test_missing_cache_is_none(tmp_path):
+    assert open_cache(tmp_path, "0" * 32) is None
+    assert open_cache(tmp_path / "not-created-yet", "0" * 32) is None
+
+
+@pytest.mark.parametrize("bad", ["../escape", "ABCDEF" * 6, "", "0" * 31, "0" * 32 + "\n"])
+def test_malformed_fingerprint(tmp_path, bad):
+    with pytest.raises(ValueError, match="fingerprint must be 32 lowercase hex digits"):
+        open_cache(tmp_path, bad)
+
+
+def _damage(directory: Path, how: str) -> None:
+    if how == "no meta":
+        (directory / "meta.json").unlink()
+    elif how == "garbled meta":
+        (directory / "meta.json").write_text("{not json")
+    elif how == "other version":
+        meta = json.loads((directory / "meta.json").read_text())
+        (directory / "meta.json").write_text(json.dumps({**meta, "version": CACHE_FORMAT_VERSION + 1}))
+    elif how == "truncated model":
+        with open(directory / "model.npy", "r+b") as f:
+            f.truncate(os.path.getsize(directory / "model.npy") - 100)
+    elif how == "truncated display":
+        with open(directory / "display.bin", "r+b") as f:
+            f.truncate(1000)
+    elif how == "no index":
+        (directory / "display_index.npy").unlink()
+
+
+@pytest.mark.parametrize(
+    "how", ["no meta", "garbled meta", "other version", "truncated model", "truncated display", "no index"]
+)
+def test_incomplete_cache_is_ignored_and_rebuilt(tmp_path, how):
+    path = write_barcode_video(tmp_path / "v.mp4", 30)
+    cache = build_cache(open_source(path), tmp_path / "cache", model_size=16)
+    cache.close()
+    _damage(cache.path, how)
+    assert open_cache(tmp_path / "cache", cache.fingerprint) is None
+    rebuilt = build_cache(open_source(path), tmp_path / "cache", model_size=16)
+    assert rebuilt.n_frames == 30 and read_barcode(rebuilt.display_frame(29)) == 29
+
+
+def test_interrupted_build_leaves_nothing_that_opens(long_gop_video, tmp_path):
+    def interrupt(done, total):
+        if done == 120:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_cache(open_source(long_gop_video), tmp_path, model_size=16, progress=interrupt)
+    assert list(tmp_path.iterdir()) == []
+    assert open_cache(tmp_path, fingerprint(long_gop_video)) is None
+
+
+def test_partial_folders_of_dead_builds_are_removed(long_gop_video, tmp_path):
+    fp = fingerprint(long_gop_video)
+    dead = tmp_path / f".{fp}.partial-999999999-abcd"  # no such pid
+    dead_old = tmp_path / f".{fp}.old-999999999-abcd"  # a replaced cache whose removal was cut short
+    alive = tmp_path / f".{fp}.partial-{os.getpid()}-beef"  # a build running in this process
+    for d in (dead, dead_old, alive):
+        d.mkdir()
+        (d / "display.bin").write_bytes(b"half")
+    build_cache(open_source(long_gop_video), tmp_path, model_size=16)
+    assert (dead.exists(), dead_old.exists(), alive.exists()) == (False, False, True)
+
+
+def test_frame_index_errors(built):
+    for bad, message in [
+        (-1, r"frame -1 is outside the video \(0..299\)"),
+        (N, r"frame 300 is outside the video \(0..299\)"),
+        ("3", r"frame index must be an integer, got '3'"),
+        (2.0, r"frame index must be an integer, got 2.0"),
+        (True, r"frame index must be an integer, got True"),
+    ]:
+        for read in (built.display_jpeg, built.display_frame):
+            with pytest.raises(FrameIndexError, match=message):
+                read(bad)
+    assert issubclass(FrameIndexError, IndexError) and issubclass(FrameIndexError, ValueError)
+    assert read_barcode(built.display_frame(np.int64(5))) == 5
+
+
+def test_bad_sizes(long_gop_video, tmp_path):
+    src = open_source(long_gop_video)
+    with pytest.raises(ValueError, match="model_size must be an integer >= 2, got 0"):
+        build_cache(src, tmp_path, model_size=0)
+    with pytest.raises(ValueError, match="jpeg_quality must be 1..100, got 0"):
+        build_cache(src, tmp_path, jpeg_quality=0)
+    with pytest.raises(ValueError, match="size box must be at least 2x2"):
+        build_cache(src, tmp_path, display_size=(0, 0))
+
+
+def test_image_folder_cache_follows_name_order(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in (3, 1, 20, 2, 10):
+        write_image(frames / f"img{k}.png", k, size=(400, 300))
+    cache = build_cache(open_source(frames, fps=2), tmp_path / "cache", model_size=32)
+    assert (cache.n_frames, cache.fps) == (5, 2.0)
+    assert cache.display_size == (400, 300)  # 400x300 fits the 640x360 box: never upscaled
+    assert [read_barcode(cache.display_frame(k)) for k in range(5)] == [1, 2, 3, 10, 20]
+    assert [read_barcode(cache.model_frames[k]) for k in range(5)] == [1, 2, 3, 10, 20]
+    assert cache.meta.source_kind == "images" and cache.meta.fps_origin == "given"
+
+
+def test_failing_source_leaves_no_cache(tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    write_image(frames / "a.png", 0)
+    (frames / "b.png").write_bytes(b"\x89PNG broken")
+    with pytest.raises(VideoError, match=r"b\.png: not a readable image"):
+        build_cache(open_source(frames), tmp_path / "cache")
+    assert list((tmp_path / "cache").iterdir()) == []
+
+
+def test_display_frame_is_close_to_the_source(tmp_path):
+    rng = np.random.default_rng(0)
+    smooth = cv2.GaussianBlur(rng.integers(0, 256, (H, W, 3), dtype=np.uint8), (0, 0), 3)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "0.png"), cv2.cvtColor(smooth, cv2.COLOR_RGB2BGR))
+    cache = build_cache(open_source(frames), tmp_path / "cache", model_size=16)
+    assert np.abs(cache.display_frame(0).astype(int) - smooth).mean() < 2.0
+
+
+# --- real clips -----------------------------------------------------------------------------
+
+
+def shared_data_dir() -> Path:
+    """The shared real footage: $SCENEMARK_SHARED_DATA, else ../shared/data beside the repository."""
+    override = os.environ.get("SCENEMARK_SHARED_DATA")
+    return Path(override) if override else Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+def readme_frame_counts(data: Path) -> dict[Path, int]:
+    """Every video file and image folder the data README's tables list, with its frame count."""
+    counts = {}
+    for line in (data / "README.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 4 or not cells[0].startswith("`"):
+            continue
+        name, frames = cells[0].strip("`"), re.match(r"(\d+)", cells[3])
+        if frames is None or not (name.endswith(".mp4") or name.endswith("/")):
+            continue
+        for path in sorted(data.glob(name.rstrip("/").replace("NNNNNN", "[0-9]" * 6))):
+            counts[path] = int(frames.group(1))
+    return counts
+
+
+@pytest.mark.realdata
+def test_real_clips_ingest_with_the_readme_frame_counts(tmp_path):
+    data = shared_data_dir()
+    if not (data / "README.md").is_file():
+        pytest.skip(f"shared real footage not found at {data} (set SCENEMARK_SHARED_DATA to its folder)")
+    expected = readme_frame_counts(data)
+    on_disk = set(data.glob("*/*.mp4")) | {p for p in data.glob("nuscenes/*") if p.is_dir()}
+    assert set(expected) == on_disk, "every clip on disk should have a README row"
+    by_folder = {}
+    for path, frames in expected.items():
+        by_folder.setdefault(path.parent.name, []).append(frames)
+    assert {k: sorted(set(v)) for k, v in by_folder.items()} == {
+        "dad": [100],
+        "udacity": [38, 221],
+        "nuscenes": [99, 100],
+        "metadrive": [711],
+    }
+    seen = {}
+    for path in expected:
+        cache = build_cache(open_source(path, fps=2 if path.is_dir() else None), tmp_path, model_size=32)
+        assert cache.model_frames.shape == (cache.n_frames, 32, 32, 3)
+        assert cache.display_frame(cache.n_frames - 1).shape[:2] == (cache.display_size[1], cache.display_size[0])
+        seen[path] = cache.n_frames
+        cache.close()
+    assert seen == expected
