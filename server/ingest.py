@@ -1,0 +1,104 @@
+"""Ingest: a video file or image folder becomes a stored video with a frame cache.
+
+Wires ``annotator`` (decode, cache, file parsing) to ``store``. Every input file is parsed and
+validated before the first database write, so a bad trajectory or anchor file leaves the store
+as it was.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from annotator.framecache import FrameCache, build_cache, open_cache
+from annotator.interchange import AnchorImport, parse_anchor_file
+from annotator.trajectory import Trajectory, parse_trajectory_csv
+from annotator.video import open_source
+from store import Store, Video
+
+from .paths import DataDir
+
+Progress = Callable[[int, int | None], None]
+
+# annotator.trajectory's source kinds -> the store's trajectory source word
+_TRAJECTORY_SOURCE = {"xy": "xy", "latlon": "gps"}
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    """What ``ingest`` did: the stored video, its cache, and what was imported with it."""
+
+    video: Video
+    cache: FrameCache
+    cache_built: bool
+    trajectory_points: int
+    anchors_imported: int
+
+
+def load_or_build_cache(path: Path, data: DataDir, fps: float | None, progress: Progress | None) -> tuple[FrameCache, bool]:
+    """The frame cache of ``path``: reused when its fingerprint matches, else built by one decode."""
+    source = open_source(path, fps=fps)
+    existed = open_cache(data.cache, source.fingerprint) is not None
+    return build_cache(source, data.cache, progress=progress), not existed
+
+
+def read_trajectory(path: Path, n_frames: int) -> Trajectory:
+    """Parse a trajectory CSV for a video of ``n_frames`` frames (raises TrajectoryFileError)."""
+    return parse_trajectory_csv(Path(path).read_bytes(), source=str(path), n_frames=n_frames)
+
+
+def read_anchor_file(path: Path, store: Store, n_frames: int, video_fingerprint: str | None) -> AnchorImport:
+    """Parse and validate an anchor file for a video of ``n_frames`` frames (raises AnchorFileError)."""
+    return parse_anchor_file(
+        Path(path),
+        n_frames=n_frames,
+        known_labels=[c.code for c in store.categories()],
+        fingerprint=video_fingerprint,
+    )
+
+
+def import_anchors(store: Store, video: Video, imported: AnchorImport, author: str) -> int:
+    """Make the video's anchors those of ``imported``: one transaction, one undo step."""
+    store.replace_anchors(
+        video.id, imported.anchors, imported.typical_frames, author, new_categories=imported.new_categories
+    )
+    return len(imported.anchors)
+
+
+def ingest(
+    store: Store,
+    data: DataDir,
+    path: str | Path,
+    *,
+    fps: float | None = None,
+    trajectory: str | Path | None = None,
+    anchors: str | Path | None = None,
+    trajectory_source: str | None = None,
+    author: str = "ingest",
+    progress: Progress | None = None,
+) -> IngestResult:
+    """Decode ``path`` once into its frame cache, store the video, then its trajectory and anchors."""
+    path = Path(path).resolve()
+    cache, built = load_or_build_cache(path, data, fps, progress)
+    traj = read_trajectory(Path(trajectory), cache.n_frames) if trajectory else None
+    imported = read_anchor_file(Path(anchors), store, cache.n_frames, cache.fingerprint) if anchors else None
+
+    video = store.add_video(
+        str(path),
+        path.name,
+        cache.fingerprint,
+        cache.fps,
+        cache.n_frames,
+        cache.width,
+        cache.height,
+        kind="images" if path.is_dir() else "file",
+        cache_dir=str(cache.path),
+    )
+    points = 0
+    if traj is not None:
+        points = store.set_trajectory(
+            video.id, traj.frames, traj.xy[:, 0], traj.xy[:, 1], trajectory_source or _TRAJECTORY_SOURCE[traj.source_kind]
+        )
+    n_anchors = import_anchors(store, video, imported, author) if imported is not None else 0
+    return IngestResult(video, cache, built, points, n_anchors)

@@ -1,0 +1,114 @@
+"""The scenemark CLI end to end on small generated videos (ingest, list, anchors export/import)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from annotator.anchors import Anchor
+from annotator.videowrite import write_h264
+from server.cli import main
+from store import open_store
+
+
+def make_video(path: Path, n: int = 40, fps: float = 10.0) -> Path:
+    frames = (np.full((64, 96, 3), (i * 6) % 256, np.uint8) for i in range(n))
+    write_h264(path, frames, fps, gop=250)
+    return path
+
+
+@pytest.fixture
+def env(tmp_path: Path):
+    video = make_video(tmp_path / "clip.mp4")
+    db = tmp_path / "data" / "scenemark.db"
+    return video, db, tmp_path
+
+
+def run(*argv: str) -> int:
+    return main(list(argv))
+
+
+def test_ingest_lists_and_is_idempotent(env, capsys) -> None:
+    video, db, _ = env
+    assert run("ingest", str(video), "--db", str(db)) == 0
+    out = capsys.readouterr().out
+    assert "40 frames at 10 fps" in out and "cache built" in out
+    assert run("ingest", str(video), "--db", str(db)) == 0
+    assert "cache reused" in capsys.readouterr().out
+    assert run("videos", "--json", "--db", str(db)) == 0
+    listed = json.loads(capsys.readouterr().out)
+    assert [(v["name"], v["frames"], v["fps"]) for v in listed] == [("clip.mp4", 40, 10.0)]
+
+
+def test_anchor_csv_import_then_json_export_round_trip(env, capsys) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    csv_file = tmp / "a.csv"
+    csv_file.write_text("frame,label\n0,SR\n12,TR\n30,AT\n")
+    assert run("anchors", "import", "clip.mp4", str(csv_file), "--db", str(db)) == 0
+    capsys.readouterr()
+    assert run("anchors", "export", "clip.mp4", "--db", str(db)) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["format"] == "scenemark.anchors" and doc["video"]["frames"] == 40
+    assert doc["anchors"] == [{"frame": 0, "label": "SR"}, {"frame": 12, "label": "TR"}, {"frame": 30, "label": "AT"}]
+    out_json = tmp / "out.json"
+    assert run("anchors", "export", "1", "-o", str(out_json), "--db", str(db)) == 0
+    # Re-importing the exported file (fingerprint checked) changes nothing.
+    assert run("anchors", "import", "1", str(out_json), "--db", str(db)) == 0
+    assert run("anchors", "export", "1", "--format", "csv", "--db", str(db)) == 0
+    assert capsys.readouterr().out.endswith("frame,label\n0,SR\n12,TR\n30,AT\n")
+
+
+def test_bad_anchor_file_is_one_line_error_and_writes_nothing(env, capsys) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    good = tmp / "good.csv"
+    good.write_text("frame,label\n0,SR\n20,TR\n")
+    run("anchors", "import", "1", str(good), "--db", str(db))
+    bad = tmp / "bad.csv"
+    bad.write_text("frame,label\n0,SR\n45,TR\n5,XX\n")
+    capsys.readouterr()
+    assert run("anchors", "import", "1", str(bad), "--db", str(db)) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("scenemark: error:") and "bad.csv" in err and "line 3" in err and "line 4" in err
+    with open_store(db) as s:
+        assert s.anchors(1) == [Anchor(0, "SR"), Anchor(20, "TR")]
+
+
+def test_ingest_with_bad_trajectory_stores_nothing(env, capsys) -> None:
+    video, db, tmp = env
+    traj = tmp / "t.csv"
+    traj.write_text("frame,x,y\n0,0,0\n1,nan,2\n")
+    assert run("ingest", str(video), "--trajectory", str(traj), "--db", str(db)) == 1
+    assert "t.csv" in capsys.readouterr().err
+    with open_store(db) as s:
+        assert s.list_videos() == []
+
+
+def test_ingest_with_trajectory_and_anchors(env, capsys) -> None:
+    video, db, tmp = env
+    traj = tmp / "t.csv"
+    traj.write_text("frame,x,y\n" + "".join(f"{i},{i * 0.5},0\n" for i in range(40)))
+    anchors = tmp / "a.csv"
+    anchors.write_text("frame,label\n0,SR\n25,AT\n")
+    assert run("ingest", str(video), "--trajectory", str(traj), "--anchors", str(anchors), "--db", str(db)) == 0
+    out = capsys.readouterr().out
+    assert "trajectory: 40 points" in out and "anchors: 2" in out
+    with open_store(db) as s:
+        t = s.trajectory(1)
+        assert t is not None and len(t.frames) == 40 and float(t.x[-1]) == 19.5
+
+
+def test_missing_and_non_video_inputs_fail_clearly(env, capsys) -> None:
+    _, db, tmp = env
+    assert run("ingest", str(tmp / "nope.mp4"), "--db", str(db)) == 1
+    assert "nope.mp4" in capsys.readouterr().err
+    fake = tmp / "notes.mp4"
+    fake.write_text("this is not a video")
+    assert run("ingest", str(fake), "--db", str(db)) == 1
+    assert "notes.mp4" in capsys.readouterr().err
+    assert run("anchors", "export", "7", "--db", str(db)) == 1
+    assert "ingest it first" in capsys.readouterr().err
