@@ -1,0 +1,622 @@
+"""DS / SCP / JS-D scene labelling (paper Sec. III-D) and the category similarity S~ (Sec. IV-B).
+
+Everything here is a pure function over embeddings ``z`` of shape (N, D), float32 and
+L2-normalised, so ``sim(i, j) = z_i . z_j`` lies in [-1, 1].
+
+* ``ds_histograms``: DS(q), the histogram of sim(q, p) over every frame p of the *training*
+  video, ``bins`` equal bins on [-1, 1], normalised to sum 1. Bin of a similarity ``s``:
+  ``floor((s + 1) * bins / 2)`` evaluated exactly (float64 of the float32 ``s``), clipped to
+  [0, bins - 1]. So a value exactly on an inner edge goes to the bin on its right, 1.0 (and a
+  self-similarity a hair above it) to the last bin, -1.0 and below to the first. This equals
+  ``np.histogram(s, np.linspace(-1, 1, bins + 1))`` except for values within a float ulp of an
+  edge, where np.histogram's rounded edges decide differently.
+* ``js_divergence`` / ``js_divergence_matrix``: Jensen-Shannon divergence, base 2, in [0, 1].
+* ``scene_category_profile``: Algorithm 1 (mean DS of the frames within JS < sigma of a typical
+  frame), ``choose_typical_frame`` (medoid DS) when the operator picked none,
+  ``build_profiles`` for every category and ``label_frames`` = argmin_c JS(ds(q), scp(c)).
+* ``category_similarity_matrix``: S~(c1, c2), the mean pairwise similarity between two
+  reference-label groups, via the exact identity mean(z_p . z_q) = mean(z_p) . mean(z_q).
+* ``knn_window_labels``: a simpler labeller on the same embeddings, for comparison: vote of the
+  k most similar frames in the anchor windows [k_i, k_i + delta].
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+
+DEFAULT_BINS = 50
+# JS-D threshold of Algorithm 1. Provisional: the paper gives no value; 0.05 (base 2) keeps
+# frames whose DS is close to the typical frame's. Re-measure on real drives and change here.
+DEFAULT_SIGMA = 0.05
+# Algorithm 1 averages at least this many DS (the nearest by JS-D when fewer are within sigma),
+# so a profile is never one frame's noise. 10 frames = a third of a second at 30 fps.
+DEFAULT_MIN_MEMBERS = 10
+# Medoid search for an automatic typical frame: pairwise JS over this many evenly spaced
+# reference frames of the category (all of them when fewer). 512^2 x 50 bins ~ 13 M terms.
+DEFAULT_MAX_CANDIDATES = 512
+DEFAULT_JS_EPS = 1e-10
+
+# CPU path (numba): each worker thread computes a small similarity tile with a single-threaded
+# torch.mm and bins it at once, while the tile is still in its core's L2 cache (128 x 2,048 x 4
+# bytes = 1 MiB). Measured at 8,192 x 25,000 against the bare pooled matmul: these fused tiles
+# 1.29-1.58x; big tiles alternating torch's pooled matmul with a numba-parallel binning pass
+# 1.70-1.84x (the similarities make a round trip through DRAM, and at every switch the idle
+# OpenMP pool, torch's or numba's, spins for milliseconds on the cores the other one needs).
+_FUSED_TILE_ROWS = 128
+_FUSED_TILE_COLS = 2048
+# Torch path (no numba, or a GPU): tiles of about this many bytes of float32 similarities. It
+# needs ~5 bytes of temporaries per similarity byte (float64 copy, int64 indices), so peak
+# extra memory stays far under 1 GiB at any video length.
+_TORCH_TILE_BYTES = 32 * 2**20
+_MIN_TILE_ROWS = 64
+_NORM_TOLERANCE = 1e-2
+_JS_CHUNK_ELEMENTS = 2**22  # N x C x bins terms per js_divergence_matrix chunk
+
+MATMUL_DTYPES = ("float32", "bfloat16")
+BACKENDS = ("auto", "numba", "torch")
+
+
+class ProfilingError(ValueError):
+    """Bad input to a profiling function (shape, range, an impossible request)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Input checks
+# --------------------------------------------------------------------------------------------
+
+
+def _as_embeddings(z: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+    """(N, D) float32 CPU tensor sharing memory with ``z`` where possible; checks unit norms."""
+    t = torch.as_tensor(z) if not isinstance(z, torch.Tensor) else z
+    if t.ndim != 2:
+        raise ProfilingError(f"{name}: expected an (N, D) array of embeddings, got shape {tuple(t.shape)}")
+    if t.shape[1] == 0:
+        raise ProfilingError(f"{name}: embeddings have dimension 0")
+    t = t.detach().to(device="cpu", dtype=torch.float32).contiguous()
+    if t.shape[0]:
+        a = t.numpy()  # numpy's checks here are ~10x faster than torch.isfinite(...).all()
+        if not np.isfinite(a).all():
+            raise ProfilingError(f"{name}: embeddings contain NaN or infinity")
+        worst = float(np.abs(np.sqrt(np.einsum("ij,ij->i", a, a)) - 1.0).max())
+        if worst > _NORM_TOLERANCE:
+            raise ProfilingError(
+                f"{name}: embeddings must be L2-normalised (cosine similarity); "
+                f"a row norm is off from 1 by {worst:.3g}"
+            )
+    return t
+
+
+def _as_histograms(h: np.ndarray, name: str) -> np.ndarray:
+    """Float64 copy of ``h`` (histograms along the last axis) with each normalised to sum 1."""
+    a = np.asarray(h, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] == 0:
+        raise ProfilingError(f"{name}: expected histograms along the last axis, e.g. (N, bins); got shape {a.shape}")
+    if not np.isfinite(a).all() or (a < 0).any():
+        raise ProfilingError(f"{name}: histograms must be finite and non-negative")
+    sums = a.sum(axis=-1, keepdims=True)
+    if (sums <= 0).any():
+        raise ProfilingError(f"{name}: a histogram has total mass 0")
+    return a / sums
+
+
+def _check_bins(bins: int) -> None:
+    if not isinstance(bins, (int, np.integer)) or not 1 <= bins <= 255:
+        raise ProfilingError(f"bins: expected an integer in 1..255, got {bins!r}")
+
+
+def _check_sigma(sigma: float) -> None:
+    if not (isinstance(sigma, (int, float)) and 0.0 < sigma <= 1.0):
+        raise ProfilingError(f"sigma: expected a JS-D threshold in (0, 1], got {sigma!r}")
+
+
+# --------------------------------------------------------------------------------------------
+# DS histograms
+# --------------------------------------------------------------------------------------------
+
+
+def _bin_counts_kernel(sims, bins, sub_counts):  # pragma: no cover - compiled by numba
+    """Add the histogram of each row of ``sims`` (float32, rows x m) to ``sub_counts`` (int32,
+    rows x 4 x bins: four interleaved sub-histograms, summed by the caller at the end).
+
+    Per row, a vectorised pass first computes the uint8 bin of every value (in float64, so
+    exactly floor((s + 1) * bins / 2), clipped). Counting is then scalar, a load and an
+    increment a value, and is what costs; value j goes to sub-histogram j % 4, which breaks
+    the store-to-load dependency when neighbours share a bin (0.63 vs 1.12 ns a value when
+    half the values share one). Measured 0.55 ns a value on an L2-resident tile, single thread.
+    """
+    n, m = sims.shape
+    half = bins * 0.5
+    top = bins - 1.0
+    m4 = m - m % 4
+    idx = np.empty(m, np.uint8)
+    for i in range(n):
+        row = sims[i]
+        for j in range(m):
+            idx[j] = np.uint8(min(max((np.float64(row[j]) + 1.0) * half, 0.0), top))
+        h = sub_counts[i]
+        for j in range(0, m4, 4):
+            h[0, idx[j]] += 1
+            h[1, idx[j + 1]] += 1
+            h[2, idx[j + 2]] += 1
+            h[3, idx[j + 3]] += 1
+        for j in range(m4, m):
+            h[0, idx[j]] += 1
+
+
+@functools.cache
+def _numba_bin_counts():
+    """The compiled binning kernel (serial, releases the GIL), or None without numba."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba.njit(nogil=True, cache=True)(_bin_counts_kernel)
+
+
+def numba_available() -> bool:
+    """Whether the fast compiled binning pass (numba) can be used."""
+    return _numba_bin_counts() is not None
+
+
+def _torch_bin_counts(sims: torch.Tensor, bins: int, out: torch.Tensor) -> None:
+    """Portable (CPU or GPU) version of ``_bin_counts_kernel`` with the same bins, via bincount."""
+    rows = sims.shape[0]
+    idx = (sims.to(torch.float64) + 1.0).mul_(bins * 0.5).clamp_(0.0, bins - 1.0).to(torch.int64)
+    idx += (torch.arange(rows, device=sims.device) * bins)[:, None]
+    out += torch.bincount(idx.view(-1), minlength=rows * bins).view(rows, bins)
+
+
+def _tile_shape(n_query: int, n_train: int, chunk: int | None, tile_bytes: int) -> tuple[int, int]:
+    """(query rows, training columns) of one float32 similarity tile within ``tile_bytes``."""
+    elements = tile_bytes // 4
+    cols = n_train if n_train * _MIN_TILE_ROWS <= elements else max(1, elements // _MIN_TILE_ROWS)
+    rows = chunk if chunk is not None else max(1, elements // max(cols, 1))
+    return max(1, min(rows, max(n_query, 1))), max(1, cols)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Run the block with torch's intra-op threads set to ``n`` (process-wide), then restore."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _ds_counts_fused(q: torch.Tensor, p: torch.Tensor, bins: int, rows: int, cols: int, mm_dtype) -> np.ndarray:
+    """(Nq, bins) int64 counts on the CPU: one worker thread per torch thread, each taking
+    every n-th block of ``rows`` queries and, per ``cols`` training frames, a single-threaded
+    torch.mm into its own small tile followed by the numba kernel on that tile (both release
+    the GIL). torch's own pool stays idle meanwhile (its thread count is 1 for the duration,
+    process-wide), so no pool spins against the workers.
+    """
+    kernel = _numba_bin_counts()
+    n_query, n_train = q.shape[0], p.shape[0]
+    workers = max(1, torch.get_num_threads())
+    sub_counts = np.zeros((n_query, 4, bins), dtype=np.int32)
+    blocks = list(range(0, n_query, rows))
+    p_mm = p.to(mm_dtype)
+
+    def work(first: int) -> None:
+        tile = torch.empty((rows, cols), dtype=torch.float32)
+        staged = torch.empty((rows, cols), dtype=mm_dtype) if mm_dtype != torch.float32 else tile
+        for r0 in blocks[first::workers]:
+            r1 = min(r0 + rows, n_query)
+            q_blk = q[r0:r1].to(mm_dtype)
+            for c0 in range(0, n_train, cols):
+                c1 = min(c0 + cols, n_train)
+                s_out = staged[: r1 - r0, : c1 - c0]
+                torch.mm(q_blk, p_mm[c0:c1].T, out=s_out)
+                s = tile[: r1 - r0, : c1 - c0]
+                if s_out is not s:
+                    s.copy_(s_out)
+                kernel(np.ascontiguousarray(s.numpy()), bins, sub_counts[r0:r1])
+
+    with _torch_threads(1):
+        if workers == 1 or len(blocks) == 1:
+            for w in range(workers):
+                work(w)
+        else:
+            with ThreadPoolExecutor(workers, thread_name_prefix="ds") as pool:
+                list(pool.map(work, range(workers)))  # list(): re-raise a worker's exception
+    return sub_counts.sum(axis=1, dtype=np.int64)
+
+
+def _ds_counts_torch(q: torch.Tensor, p: torch.Tensor, bins: int, chunk: int | None, dev, mm_dtype) -> np.ndarray:
+    """(Nq, bins) int64 counts with torch only (CPU without numba, or a GPU)."""
+    n_query, n_train = q.shape[0], p.shape[0]
+    rows, cols = _tile_shape(n_query, n_train, chunk, _TORCH_TILE_BYTES)
+    p_dev = p.to(dev, mm_dtype)
+    counts = torch.zeros((n_query, bins), dtype=torch.int64, device=dev)
+    for r0 in range(0, n_query, rows):
+        r1 = min(r0 + rows, n_query)
+        q_tile = q[r0:r1].to(dev, mm_dtype)
+        for c0 in range(0, n_train, cols):
+            c1 = min(c0 + cols, n_train)
+            sims = torch.mm(q_tile, p_dev[c0:c1].T).to(torch.float32)
+            _torch_bin_counts(sims, bins, counts[r0:r1])
+    return counts.cpu().numpy()
+
+
+def ds_histograms(
+    query_z: np.ndarray | torch.Tensor,
+    train_z: np.ndarray | torch.Tensor,
+    bins: int = DEFAULT_BINS,
+    chunk: int | None = None,
+    device: str | torch.device | None = None,
+    *,
+    matmul_dtype: str = "float32",
+    backend: str = "auto",
+) -> np.ndarray:
+    """DS(q) for every query: (Nq, bins) float32, each row the normalised histogram of sim(q, p).
+
+    ``train_z`` are the training video's frames (for the training video itself pass the same
+    array twice). Similarities are computed in tiles, never a Python loop per frame, so memory
+    stays bounded for any video length: on the CPU with numba, ``chunk`` query rows (default
+    128) x 2,048 training frames per worker thread, binned while in cache; on the torch path,
+    ``chunk`` rows (default: as many as fit 32 MiB) x all (or as many as fit) training frames.
+    ``device``: None/"cpu" computes on the CPU; a CUDA device computes there (torch binning).
+    ``matmul_dtype``: "float32" (default, exact) or "bfloat16" (faster on AMX CPUs, but rounds
+    the similarities to bf16 and so moves some histogram mass to neighbouring bins; see the
+    bench). ``backend``: "auto" (numba on the CPU when installed, else torch), "numba", "torch".
+    """
+    _check_bins(bins)
+    if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):
+        raise ProfilingError(f"chunk: expected a positive number of query rows, got {chunk!r}")
+    if matmul_dtype not in MATMUL_DTYPES:
+        raise ProfilingError(f"matmul_dtype: expected one of {MATMUL_DTYPES}, got {matmul_dtype!r}")
+    if backend not in BACKENDS:
+        raise ProfilingError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    q = _as_embeddings(query_z, "query_z")
+    p = _as_embeddings(train_z, "train_z")
+    if q.shape[1] != p.shape[1]:
+        raise ProfilingError(
+            f"query_z has dimension {q.shape[1]} but train_z has {p.shape[1]}; expected the same encoder"
+        )
+    n_query, n_train = q.shape[0], p.shape[0]
+    if n_train == 0:
+        raise ProfilingError("train_z: the training video has no frames; DS needs at least one")
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    kernel = _numba_bin_counts() if dev.type == "cpu" and backend != "torch" else None
+    if backend == "numba" and kernel is None:
+        raise ProfilingError("backend 'numba' needs numba installed and a CPU device")
+    mm_dtype = torch.float32 if matmul_dtype == "float32" else torch.bfloat16
+
+    if kernel is not None:
+        rows = chunk if chunk is not None else _FUSED_TILE_ROWS
+        counts = _ds_counts_fused(q, p, bins, min(rows, max(n_query, 1)), min(_FUSED_TILE_COLS, n_train), mm_dtype)
+    else:
+        counts = _ds_counts_torch(q, p, bins, chunk, dev, mm_dtype)
+    return (counts / float(n_train)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Jensen-Shannon divergence
+# --------------------------------------------------------------------------------------------
+
+
+def _smooth(h: np.ndarray, eps: float) -> np.ndarray:
+    """Add ``eps`` to every bin and renormalise, so empty bins have a finite log."""
+    s = h + eps
+    return s / s.sum(axis=-1, keepdims=True)
+
+
+def _entropy_bits(h: np.ndarray) -> np.ndarray:
+    """Shannon entropy (base 2) along the last axis of strictly positive distributions."""
+    return -(h * np.log2(h)).sum(axis=-1)
+
+
+def js_divergence(p: np.ndarray, q: np.ndarray, eps: float = DEFAULT_JS_EPS) -> np.ndarray | float:
+    """JS-D(p || q), base 2, in [0, 1]: symmetric, 0 for equal distributions.
+
+    ``p`` and ``q`` are histograms along the last axis (normalised here after adding ``eps`` to
+    every bin, so empty bins are safe) and broadcast against each other, e.g. (N, bins) vs
+    (bins,). Returns a float for two 1-D inputs, else an array of the broadcast shape.
+    """
+    if eps <= 0:
+        raise ProfilingError(f"eps: expected a positive smoothing constant, got {eps!r}")
+    a = _smooth(_as_histograms(p, "p"), eps)
+    b = _smooth(_as_histograms(q, "q"), eps)
+    if a.shape[-1] != b.shape[-1]:
+        raise ProfilingError(f"p has {a.shape[-1]} bins but q has {b.shape[-1]}")
+    m = 0.5 * (a + b)
+    kl_am = (a * np.log2(a / m)).sum(axis=-1)
+    kl_bm = (b * np.log2(b / m)).sum(axis=-1)
+    out = np.clip(0.5 * (kl_am + kl_bm), 0.0, 1.0)
+    return float(out) if out.ndim == 0 else out
+
+
+def js_divergence_matrix(P: np.ndarray, Q: np.ndarray, eps: float = DEFAULT_JS_EPS) -> np.ndarray:
+    """Pairwise JS-D (base 2): (N, bins) x (C, bins) -> (N, C) float64.
+
+    Uses JS = H(m) - (H(p) + H(q)) / 2 with the row entropies computed once; chunked over N so
+    the N x C x bins mixture never exceeds ~4 M terms at a time.
+    """
+    if eps <= 0:
+        raise ProfilingError(f"eps: expected a positive smoothing constant, got {eps!r}")
+    a = _smooth(np.atleast_2d(_as_histograms(P, "P")), eps)
+    b = _smooth(np.atleast_2d(_as_histograms(Q, "Q")), eps)
+    if a.ndim != 2 or b.ndim != 2:
+        raise ProfilingError(f"P and Q must be 2-D (N, bins) and (C, bins); got {a.shape} and {b.shape}")
+    if a.shape[1] != b.shape[1]:
+        raise ProfilingError(f"P has {a.shape[1]} bins but Q has {b.shape[1]}")
+    h_a = _entropy_bits(a)
+    h_b = _entropy_bits(b)
+    out = np.empty((a.shape[0], b.shape[0]), dtype=np.float64)
+    step = max(1, _JS_CHUNK_ELEMENTS // max(1, b.shape[0] * b.shape[1]))
+    for s in range(0, a.shape[0], step):
+        m = 0.5 * (a[s : s + step, None, :] + b[None, :, :])
+        out[s : s + step] = _entropy_bits(m) - 0.5 * (h_a[s : s + step, None] + h_b[None, :])
+    return np.clip(out, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Scene category profiles (Algorithm 1) and labelling
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class ScpResult:
+    """scp(c) from Algorithm 1: the profile, which training frames it averages, and why."""
+
+    profile: np.ndarray  # (bins,) float64, sums to 1
+    members: np.ndarray  # (k,) int64 training-frame indices averaged, ascending
+    typical_frame: int
+    fallback_used: bool  # fewer than min_members were within sigma: the nearest were used
+    note: str
+
+
+def scene_category_profile(
+    ds_all: np.ndarray,
+    typical_frame: int,
+    sigma: float = DEFAULT_SIGMA,
+    min_members: int = DEFAULT_MIN_MEMBERS,
+    eps: float = DEFAULT_JS_EPS,
+) -> ScpResult:
+    """Algorithm 1: scp(c) = mean of ds(p) over training frames p with JS(ds(q_c), ds(p)) < sigma.
+
+    ``ds_all`` is DS of every training frame (N, bins); ``typical_frame`` is q_c. q_c itself
+    always qualifies (JS = 0). When fewer than ``min_members`` frames qualify, the
+    ``min_members`` frames of smallest JS-D (ties: lower frame first) are averaged instead and
+    ``fallback_used`` / ``note`` say so.
+    """
+    _check_sigma(sigma)
+    ds = np.asarray(ds_all)
+    if ds.ndim != 2 or ds.shape[0] == 0:
+        raise ProfilingError(f"ds_all: expected (N, bins) DS of the training frames, got shape {ds.shape}")
+    n = ds.shape[0]
+    if not isinstance(typical_frame, (int, np.integer)) or not 0 <= typical_frame < n:
+        raise ProfilingError(f"typical_frame {typical_frame!r} is outside the training video (0..{n - 1})")
+    if not isinstance(min_members, (int, np.integer)) or min_members < 1:
+        raise ProfilingError(f"min_members: expected a positive integer, got {min_members!r}")
+    div = js_divergence_matrix(ds, ds[typical_frame : typical_frame + 1], eps)[:, 0]
+    div[typical_frame] = 0.0  # exact, whatever the rounding of H(m) - H(p)
+    members = np.flatnonzero(div < sigma)
+    want = min(int(min_members), n)
+    if members.size >= want:
+        fallback = False
+        note = f"{members.size} training frames within JS-D < {sigma:g} of frame {typical_frame}"
+    else:
+        fallback = True
+        nearest = np.lexsort((np.arange(n), div))[:want]
+        members = np.sort(nearest)
+        note = (
+            f"only {int((div < sigma).sum())} training frames within JS-D < {sigma:g} of frame "
+            f"{typical_frame}; averaged the nearest {want} instead (largest JS-D {div[nearest].max():.3g})"
+        )
+    profile = np.asarray(ds[members], dtype=np.float64).mean(axis=0)
+    profile /= profile.sum()
+    return ScpResult(profile, members.astype(np.int64), int(typical_frame), fallback, note)
+
+
+def choose_typical_frame(
+    ds_all: np.ndarray,
+    reference_labels: np.ndarray,
+    category_index: int,
+    max_candidates: int = DEFAULT_MAX_CANDIDATES,
+    eps: float = DEFAULT_JS_EPS,
+) -> tuple[int, str]:
+    """A typical frame for a category the operator picked none for: (frame, note).
+
+    The medoid DS (smallest mean JS-D to the others) among the category's reference frames;
+    when there are more than ``max_candidates`` of them, among that many evenly spaced ones
+    (deterministic; the pairwise JS is candidates^2 x bins). The note says it was automatic.
+    """
+    ds = np.asarray(ds_all)
+    ref = np.asarray(reference_labels)
+    if ds.ndim != 2 or ref.shape != (ds.shape[0],):
+        raise ProfilingError(
+            f"reference_labels: expected one label per DS row ({ds.shape[0] if ds.ndim == 2 else '?'}), got shape {ref.shape}"
+        )
+    if not isinstance(max_candidates, (int, np.integer)) or max_candidates < 1:
+        raise ProfilingError(f"max_candidates: expected a positive integer, got {max_candidates!r}")
+    frames = np.flatnonzero(ref == category_index)
+    if frames.size == 0:
+        raise ProfilingError(
+            f"category {category_index} has no reference frames, so no typical frame can be chosen; pick one by hand"
+        )
+    if frames.size > max_candidates:
+        frames = frames[np.unique(np.linspace(0, frames.size - 1, max_candidates).round().astype(np.int64))]
+    pair = js_divergence_matrix(ds[frames], ds[frames], eps)
+    np.fill_diagonal(pair, 0.0)
+    mean_div = pair.sum(axis=1) / max(1, frames.size - 1)
+    best = int(frames[int(np.argmin(mean_div))])  # argmin: first (lowest frame) on ties
+    total = int((ref == category_index).sum())
+    sampled = f" (evenly spaced subsample of {frames.size})" if frames.size < total else ""
+    note = (
+        f"chosen automatically: medoid DS of {total} reference frames of category "
+        f"{category_index}{sampled}, mean JS-D {mean_div.min():.3g} to the others"
+    )
+    return best, note
+
+
+@dataclass(frozen=True, eq=False)
+class Profiles:
+    """scp(c) of every category, row c of ``profiles`` (C, bins), with how each was built."""
+
+    profiles: np.ndarray
+    results: list[ScpResult]
+    typical_frames: list[int]
+    auto_chosen: list[bool]
+    notes: list[str] = field(default_factory=list)
+
+
+def build_profiles(
+    ds_train: np.ndarray,
+    typical_frames: Mapping[int, int | None],
+    reference_labels: np.ndarray | None = None,
+    sigma: float = DEFAULT_SIGMA,
+    min_members: int = DEFAULT_MIN_MEMBERS,
+    max_candidates: int = DEFAULT_MAX_CANDIDATES,
+) -> Profiles:
+    """scp(c) for categories 0..C-1 (the keys of ``typical_frames``, which must be exactly those).
+
+    A category mapped to None gets its typical frame from ``choose_typical_frame`` over
+    ``reference_labels`` (needed then). Notes combine the choice and Algorithm 1's note.
+    """
+    keys = sorted(typical_frames)
+    if keys != list(range(len(keys))) or not keys:
+        raise ProfilingError(f"typical_frames: expected keys 0..C-1 (category indices), got {keys}")
+    profiles, results, chosen, auto, notes = [], [], [], [], []
+    for c in keys:
+        frame = typical_frames[c]
+        pick_note = ""
+        if frame is None:
+            if reference_labels is None:
+                raise ProfilingError(f"category {c} has no typical frame and no reference_labels to choose one from")
+            frame, pick_note = choose_typical_frame(ds_train, reference_labels, c, max_candidates)
+        res = scene_category_profile(ds_train, int(frame), sigma, min_members)
+        profiles.append(res.profile)
+        results.append(res)
+        chosen.append(int(frame))
+        auto.append(bool(pick_note))
+        notes.append(f"{pick_note}; {res.note}" if pick_note else res.note)
+    return Profiles(np.stack(profiles), results, chosen, auto, notes)
+
+
+def label_frames(
+    ds_query: np.ndarray, profiles: Profiles | np.ndarray, eps: float = DEFAULT_JS_EPS
+) -> tuple[np.ndarray, np.ndarray]:
+    """c_q = argmin_c JS(ds(q), scp(c)): (labels (N,) int64, divergences (N, C) float64).
+
+    The divergences are kept as confidence (small = close match). Ties go to the lower index.
+    """
+    scp = profiles.profiles if isinstance(profiles, Profiles) else np.asarray(profiles)
+    ds = np.asarray(ds_query)
+    if ds.ndim != 2:
+        raise ProfilingError(f"ds_query: expected (N, bins) DS, got shape {ds.shape}")
+    if ds.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, np.atleast_2d(scp).shape[0]))
+    div = js_divergence_matrix(ds, scp, eps)
+    return np.argmin(div, axis=1).astype(np.int64), div
+
+
+# --------------------------------------------------------------------------------------------
+# Category similarity S~ and the k-NN anchor-window labeller
+# --------------------------------------------------------------------------------------------
+
+
+def category_similarity_matrix(z: np.ndarray | torch.Tensor, labels: np.ndarray, n_categories: int) -> np.ndarray:
+    """S~(c1, c2) = mean over p in c1, q in c2 of z_p . z_q (paper fig. 5c): (C, C) float64.
+
+    Exact and O(N D): by bilinearity the mean of all pairwise dot products equals the dot
+    product of the two group means (pairs p == q are included, as in the paper's sum).
+    Labels < 0 (no reference) are ignored; a category with no frames gives NaN row and column.
+    """
+    e = _as_embeddings(z, "z").numpy().astype(np.float64)
+    lab = np.asarray(labels)
+    if lab.shape != (e.shape[0],):
+        raise ProfilingError(f"labels: expected one label per embedding ({e.shape[0]}), got shape {lab.shape}")
+    if not isinstance(n_categories, (int, np.integer)) or n_categories < 1:
+        raise ProfilingError(f"n_categories: expected a positive integer, got {n_categories!r}")
+    if (lab >= n_categories).any():
+        raise ProfilingError(f"labels: a label is >= n_categories ({n_categories})")
+    keep = lab >= 0
+    sums = np.zeros((n_categories, e.shape[1]))
+    np.add.at(sums, lab[keep], e[keep])
+    counts = np.bincount(lab[keep], minlength=n_categories).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = sums / counts[:, None]  # empty group: 0/0 = NaN, propagates to its row/column
+    return means @ means.T
+
+
+def anchor_window_frames(
+    anchor_frames: Sequence[int], anchor_labels: Sequence[int], delta: int, n_frames: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames [k_i, k_i + delta] of every anchor (cut at the next anchor and the video end).
+
+    Returns (frames (M,) int64, labels (M,) int64): the training set of ``knn_window_labels``.
+    """
+    if len(anchor_frames) != len(anchor_labels):
+        raise ProfilingError(f"{len(anchor_frames)} anchor frames but {len(anchor_labels)} labels")
+    if delta < 0:
+        raise ProfilingError(f"delta: expected >= 0 frames, got {delta}")
+    order = np.argsort(np.asarray(anchor_frames, dtype=np.int64), kind="stable")
+    ks = np.asarray(anchor_frames, dtype=np.int64)[order]
+    ls = np.asarray(anchor_labels, dtype=np.int64)[order]
+    if ks.size and (ks[0] < 0 or ks[-1] >= n_frames):
+        raise ProfilingError(f"anchor frames must lie in 0..{n_frames - 1}")
+    frames, labels = [], []
+    for i, (k, lab) in enumerate(zip(ks, ls)):
+        stop = min(k + delta, n_frames - 1, (ks[i + 1] - 1) if i + 1 < ks.size else n_frames - 1)
+        frames.append(np.arange(k, stop + 1))
+        labels.append(np.full(stop - k + 1, lab))
+    if not frames:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(frames).astype(np.int64), np.concatenate(labels).astype(np.int64)
+
+
+def knn_window_labels(
+    query_z: np.ndarray | torch.Tensor,
+    train_z: np.ndarray | torch.Tensor,
+    window_frames: np.ndarray,
+    window_labels: np.ndarray,
+    k: int = 5,
+    chunk: int = 4096,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Label each query by a vote of its ``k`` most similar anchor-window frames.
+
+    ``window_frames`` index ``train_z`` (e.g. from ``anchor_window_frames``), ``window_labels``
+    are their labels. Ties in the vote go to the label with the larger summed similarity, then
+    the lower label. Returns (labels (N,) int64, vote share of the winner (N,) float32).
+    """
+    q = _as_embeddings(query_z, "query_z")
+    p = _as_embeddings(train_z, "train_z")
+    wf = np.asarray(window_frames, dtype=np.int64)
+    wl = np.asarray(window_labels, dtype=np.int64)
+    if wf.ndim != 1 or wf.shape != wl.shape or wf.size == 0:
+        raise ProfilingError(f"window_frames/window_labels: expected two equal non-empty 1-D arrays, got {wf.shape} and {wl.shape}")
+    if wf.min() < 0 or wf.max() >= p.shape[0]:
+        raise ProfilingError(f"window_frames must index train_z (0..{p.shape[0] - 1})")
+    if wl.min() < 0:
+        raise ProfilingError("window_labels must be category indices >= 0")
+    if not isinstance(k, (int, np.integer)) or not 1 <= k <= wf.size:
+        raise ProfilingError(f"k: expected 1..{wf.size} (the number of window frames), got {k!r}")
+    if q.shape[1] != p.shape[1]:
+        raise ProfilingError(f"query_z has dimension {q.shape[1]} but train_z has {p.shape[1]}")
+    n_cat = int(wl.max()) + 1
+    w = p[torch.from_numpy(wf)]
+    w_lab = torch.from_numpy(wl)
+    labels = np.empty(q.shape[0], dtype=np.int64)
+    share = np.empty(q.shape[0], dtype=np.float32)
+    for s in range(0, q.shape[0], chunk):
+        sims = q[s : s + chunk] @ w.T
+        top_sim, top_idx = torch.topk(sims, k, dim=1)
+        top_lab = w_lab[top_idx]
+        votes = torch.zeros((sims.shape[0], n_cat), dtype=torch.float64)
+        votes.scatter_add_(1, top_lab, torch.ones_like(top_sim, dtype=torch.float64))
+        sim_sum = torch.zeros_like(votes).scatter_add_(1, top_lab, top_sim.to(torch.float64))
+        # votes differ by >= 1; summed similarity spans < 2k: weighting votes by 2k+1 ranks them first
+        best = torch.argmax(votes * (2 * k + 1) + sim_sum, dim=1)
+        labels[s : s + chunk] = best.numpy()
+        share[s : s + chunk] = (votes.gather(1, best[:, None])[:, 0] / k).numpy()
+    return labels, share
