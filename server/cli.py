@@ -37,8 +37,7 @@ def progress_bar(desc: str) -> Iterator:
     def update(done: int, total: int | None) -> None:
         if total is not None and total != bar.total and total >= done:
             bar.total = total
-        bar.n = done
-        bar.refresh()
+        bar.update(done - bar.n)  # update() honours tqdm's mininterval; refresh() would redraw every frame
 
     try:
         yield update
@@ -77,12 +76,11 @@ def anchor_set_of(store: Store, video: Video) -> AnchorSet:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from annotator.synth import generate_demo
+    from .demo import render_drives
 
-    with progress_bar("rendering") as update:
-        paths = generate_demo(Path(args.outdir), seed=args.seed, minutes=args.minutes, progress=update)
-    for name, path in paths.items():
-        print(f"{name}: {path}")
+    paths = render_drives(Path(args.outdir), seed=args.seed, minutes=args.minutes)
+    for part, files in paths.items():
+        print(f"{part}: " + ", ".join(str(p) for p in files.values()))
     return 0
 
 
@@ -158,13 +156,101 @@ def cmd_anchors_import(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import prepare_demo
+    from .demo import describe, prepare_demo
 
     store, data = open_data(args)
     with store:
-        summary = prepare_demo(store, data, minutes=args.minutes, seed=args.seed)
-    print(summary)
+        results = prepare_demo(store, data, minutes=args.minutes, seed=args.seed)
+    print(describe(results))
     return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from . import pipeline
+
+    store, data = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        config = pipeline.train_config_for(args.preset, video.fps, steps=args.steps, seed=args.seed)
+        run = pipeline.create_training_run(store, video, args.preset, config, pipeline.ProfileConfig())
+        print(f"run {run.id}: training {args.preset} preset on video {video.id} ({video.name}), {config.steps} steps", file=sys.stderr)
+        bar = tqdm(total=config.steps, desc=f"run {run.id} training", unit="step", dynamic_ncols=True, file=sys.stderr)
+
+        def on_step(step: int, total: int, loss: float, eta_s: float) -> None:
+            bar.set_postfix(loss=f"{loss:.3f}", eta=f"{eta_s:.0f}s", refresh=False)
+            bar.update(step - bar.n)
+
+        def on_frames(done: int, total: int) -> None:
+            if bar.desc != f"run {run.id} embedding":
+                bar.reset(total=total)
+                bar.set_description(f"run {run.id} embedding")
+                bar.unit = "frame"
+            bar.update(done - bar.n)
+
+        try:
+            outcome = pipeline.execute_run(store, data, run.id, pipeline.RunHooks(on_step, on_frames))
+        finally:
+            bar.close()
+    if outcome.run.status == "cancelled":
+        print(f"run {run.id}: cancelled")
+        return 1
+    m = outcome.run.metrics or {}
+    acc = m.get("training_video", {}).get("strict_accuracy")
+    print(f"run {run.id}: done in {m.get('train_seconds', 0):.0f} s training; accuracy vs anchors' reference labels "
+          f"{acc:.1%}" if acc is not None else f"run {run.id}: done")
+    print(run.id)
+    return 0
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from . import pipeline
+
+    store, data = open_data(args)
+    with store, progress_bar("embedding") as update:
+        video = video_ref(store, args.video)
+        labels = pipeline.predict_video(store, data, args.run, video.id, progress=update)
+    counts = {code: int((labels == i).sum()) for i, code in enumerate(pipeline.load_profiles(data.run_dir(args.run) / "profiles.npz").codes)}
+    print(f"run {args.run} on video {video.id} ({video.name}): {len(labels)} frames labelled " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from . import pipeline
+
+    store, data = open_data(args)
+    with store:
+        video_id = video_ref(store, args.video).id if args.video else None
+        result = pipeline.report(store, data, args.run, video_id)
+    if args.json:
+        print(pipeline.dumps(result))
+    else:
+        print(format_report(result))
+    return 0
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f} %"
+
+
+def format_report(r: dict) -> str:
+    """Table I, accuracy, confusion and S̃ as plain text."""
+    codes = r["categories"]
+    t = r["table_one"]
+    lines = [
+        f"run {r['run']} on video {r['video']['id']} ({r['video']['name']}, {r['video']['frames']} frames"
+        f"{', training video' if r['training_video'] else ''})",
+        "  " + "   ".join(f"{k} {_pct(t[f'{k.lower()}_pct'])}" for k in ("TP", "AG", "FN", "Unreviewed")),
+        f"  strict accuracy vs reference labels: {r['strict_accuracy']:.2%}" if r["strict_accuracy"] is not None else "  no reference labels",
+        "  confusion (rows = reference, columns = predicted):",
+        "        " + "".join(f"{c:>8}" for c in codes),
+    ]
+    for code, row in zip(codes, r["confusion"]["matrix"]):
+        lines.append(f"  {code:>6}" + "".join(f"{v:>8}" for v in row))
+    lines.append("  S~ (mean pairwise similarity between reference groups):")
+    lines.append("        " + "".join(f"{c:>8}" for c in codes))
+    for code, row in zip(codes, r["s_tilde"]):
+        lines.append(f"  {code:>6}" + "".join(f"{'-' if v is None else f'{v:.3f}':>8}" for v in row))
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- parser
@@ -211,6 +297,24 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("file", help="scenemark JSON or CSV frame,label")
     i.add_argument("--author", default="cli")
     i.set_defaults(func=cmd_anchors_import)
+
+    p = sub.add_parser("train", parents=[db], help="train an encoder from a video's anchors and label it")
+    p.add_argument("video", help="video id, path or name")
+    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--steps", type=int, help="training steps (default: the preset's)")
+    p.add_argument("--seed", type=int)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("predict", parents=[db], help="label every frame of a video with a finished run")
+    p.add_argument("run", type=int)
+    p.add_argument("video", help="video id, path or name")
+    p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("report", parents=[db], help="TP/AG/FN, accuracy, confusion and S~ of a run on a video")
+    p.add_argument("run", type=int)
+    p.add_argument("video", nargs="?", help="video id, path or name (default: the training video)")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(func=cmd_report)
     return parser
 
 
