@@ -1,0 +1,207 @@
+"""Encoder shapes, preprocessing, pretrained loading, InfoNCE (eq. 1) and embedding."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from annotator.embed import embed_frames, save_embeddings
+from annotator.model import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    EncoderConfig,
+    build_encoder,
+    info_nce_loss,
+    load_pretrained,
+    resize_frames,
+)
+
+
+def test_info_nce_matches_hand_computation():
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    pos = torch.tensor([[0.6, 0.8], [0.0, 1.0]])
+    neg = torch.tensor([[[0.0, 1.0], [-1.0, 0.0]], [[0.8, 0.6], [0.0, -1.0]]])
+    # tau = 0.5: logits (1.2 | 0, -2) and (2 | 1.2, -2)
+    by_hand_1 = -math.log(math.exp(1.2) / (math.exp(1.2) + math.exp(0.0) + math.exp(-2.0)))
+    by_hand_2 = -math.log(math.exp(2.0) / (math.exp(2.0) + math.exp(1.2) + math.exp(-2.0)))
+    loss = info_nce_loss(q, pos, neg, tau=0.5)
+    assert abs(loss.item() - (by_hand_1 + by_hand_2) / 2) < 1e-6
+    assert abs(loss.item() - 0.33889368293888256) < 1e-6
+
+
+def test_info_nce_is_stable_at_small_tau_and_zero_for_a_perfect_split():
+    q = torch.tensor([[1.0, 0.0]])
+    loss = info_nce_loss(q, q.clone(), torch.tensor([[[-1.0, 0.0]] * 16]), tau=0.001)
+    assert loss.item() == 0.0  # e^{-2000} vanishes in fp32; no overflow from e^{1000}
+
+
+def test_info_nce_rejects_bad_shapes_and_tau():
+    q = torch.zeros(2, 4)
+    with pytest.raises(ValueError, match=r"negatives \(B, n, D\)"):
+        info_nce_loss(q, q, torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="tau must be > 0"):
+        info_nce_loss(q, q, torch.zeros(2, 3, 4), tau=0.0)
+
+
+@pytest.mark.parametrize("size, head_hidden", [(224, 4096), (112, 512), (96, 512), (64, 0)])
+def test_embeddings_are_unit_vectors_of_size_d_at_every_input_size(size, head_hidden):
+    torch.manual_seed(0)
+    model = build_encoder(EncoderConfig(input_size=size, head_hidden=head_hidden)).eval()
+    frames = torch.randint(0, 256, (3, size, size, 3), dtype=torch.uint8)
+    with torch.inference_mode():
+        z = model.embed(frames)
+    assert z.shape == (3, 128) and z.dtype == torch.float32
+    assert torch.allclose(z.norm(dim=1), torch.ones(3), atol=1e-5)
+
+
+def test_width_multiplier_scales_channels():
+    model = build_encoder(EncoderConfig(input_size=64, width=0.5, head_hidden=0, embed_dim=16))
+    assert [m.out_channels for m in model.features if isinstance(m, torch.nn.Conv2d)] == [32, 96, 192, 128, 128]
+    assert model.head[0].in_features == 128 * 36
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"input_size": 48}, "input_size must be an integer >= 64"), ({"embed_dim": 0}, "embed_dim"),
+     ({"width": 0}, "width must be in"), ({"head_hidden": -1}, "head_hidden")],
+)
+def test_encoder_config_errors(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        EncoderConfig(**kwargs)
+
+
+def test_preprocess_applies_imagenet_normalisation_exactly():
+    model = build_encoder(EncoderConfig(input_size=64, head_hidden=0))
+    frames = torch.zeros(1, 64, 64, 3, dtype=torch.uint8)
+    frames[..., 0], frames[..., 1], frames[..., 2] = 0, 128, 255
+    x = model.preprocess(frames)
+    assert x.shape == (1, 3, 64, 64) and x.is_contiguous(memory_format=torch.channels_last)
+    expected = [(v / 255 - m) / s for v, m, s in zip((0, 128, 255), IMAGENET_MEAN, IMAGENET_STD)]
+    for c in range(3):
+        assert torch.allclose(x[0, c], torch.full((64, 64), expected[c]), atol=1e-6)
+
+
+def test_preprocess_resizes_other_sizes_to_the_input_size():
+    model = build_encoder(EncoderConfig(input_size=64, head_hidden=0))
+    x = model.preprocess(torch.full((2, 100, 80, 3), 200, dtype=torch.uint8))
+    assert x.shape == (2, 3, 64, 64)
+    assert torch.allclose(x[:, 0], torch.tensor((200 / 255 - IMAGENET_MEAN[0]) / IMAGENET_STD[0]), atol=1e-6)
+
+
+def test_resize_frames_is_an_area_mean_and_identity_at_size():
+    frames = np.arange(2 * 4 * 4 * 3, dtype=np.uint8).reshape(2, 4, 4, 3) * 2
+    out = resize_frames(frames, 2)
+    assert out.shape == (2, 2, 2, 3)
+    assert out[0, 0, 0].tolist() == [frames[0, :2, :2, c].mean() for c in range(3)]  # exact 2x2 mean
+    assert out[1, 1, 1, 2] == frames[1, 2:, 2:, 2].mean()
+    assert resize_frames(frames, 4) is frames
+
+
+def _torchvision_alexnet_state(seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    shapes = {
+        "features.0.weight": (64, 3, 11, 11), "features.0.bias": (64,),
+        "features.3.weight": (192, 64, 5, 5), "features.3.bias": (192,),
+        "features.6.weight": (384, 192, 3, 3), "features.6.bias": (384,),
+        "features.8.weight": (256, 384, 3, 3), "features.8.bias": (256,),
+        "features.10.weight": (256, 256, 3, 3), "features.10.bias": (256,),
+        "classifier.1.weight": (4096, 9216), "classifier.1.bias": (4096,),
+        "classifier.6.bias": (1000,),  # a layer we have no place for: ignored
+    }
+    return {k: torch.randn(s, generator=g) for k, s in shapes.items()}
+
+
+def test_pretrained_torchvision_weights_load_from_a_local_file(tmp_path):
+    state = _torchvision_alexnet_state()
+    path = tmp_path / "alexnet.pth"
+    torch.save(state, path)
+    model = build_encoder(EncoderConfig(input_size=64, head_hidden=4096))
+    loaded = load_pretrained(model, path)
+    assert loaded == sorted([f"features.{i}.{p}" for i in (0, 3, 6, 8, 10) for p in ("weight", "bias")]
+                            + ["head.0.bias", "head.0.weight"])
+    ours = model.state_dict()
+    for i in (0, 3, 6, 8, 10):
+        assert torch.equal(ours[f"features.{i}.weight"], state[f"features.{i}.weight"])
+    assert torch.equal(ours["head.0.weight"], state["classifier.1.weight"])
+
+
+def test_pretrained_skips_fc6_for_a_lighter_head_and_rejects_other_widths():
+    state = _torchvision_alexnet_state()
+    model = build_encoder(EncoderConfig(input_size=64, head_hidden=512))
+    head_before = model.head[0].weight.clone()
+    assert "head.0.weight" not in load_pretrained(model, state)
+    assert torch.equal(model.head[0].weight, head_before)
+    with pytest.raises(ValueError, match="need width=1.0"):
+        load_pretrained(build_encoder(EncoderConfig(input_size=64, width=0.5)), state)
+    del state["features.3.bias"]
+    with pytest.raises(ValueError, match="lacks 'features.3.bias'"):
+        load_pretrained(model, state)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_pretrained(model, "/nonexistent/alexnet.pth")
+
+
+def _tiny_model():
+    torch.manual_seed(0)
+    return build_encoder(EncoderConfig(input_size=64, width=0.25, head_hidden=32, embed_dim=16)).eval()
+
+
+def test_embed_frames_matches_the_model_in_any_batch_size():
+    model = _tiny_model()
+    frames = np.random.default_rng(0).integers(0, 256, (7, 64, 64, 3), dtype=np.uint8)
+    calls = []
+    z = embed_frames(model, frames, batch_size=3, device="cpu", progress=lambda d, t: calls.append((d, t)),
+                     precision="fp32")
+    assert z.shape == (7, 16) and z.dtype == np.float32
+    assert calls == [(3, 7), (6, 7), (7, 7)]
+    with torch.inference_mode():
+        direct = model.embed(torch.from_numpy(frames)).numpy()
+    assert np.abs(z - direct).max() < 1e-6
+    assert np.abs(embed_frames(model, frames, batch_size=100, device="cpu", precision="fp32") - z).max() < 1e-6
+
+
+def test_embed_frames_from_a_read_only_memmap_at_another_size(tmp_path):
+    model = _tiny_model()
+    frames = np.random.default_rng(1).integers(0, 256, (5, 128, 128, 3), dtype=np.uint8)
+    np.save(tmp_path / "f.npy", frames)
+    mm = np.load(tmp_path / "f.npy", mmap_mode="r")
+    z = embed_frames(model, mm, batch_size=2, device="cpu", precision="fp32")
+    expected = embed_frames(model, resize_frames(frames, 64), batch_size=5, device="cpu", precision="fp32")
+    assert np.abs(z - expected).max() < 1e-6
+
+
+def test_bf16_embeddings_stay_close_to_fp32():
+    model = _tiny_model()
+    frames = np.random.default_rng(2).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)
+    fp32 = embed_frames(model, frames, device="cpu", precision="fp32")
+    bf16 = embed_frames(model, frames, device="cpu", precision="bf16")
+    assert (fp32 * bf16).sum(axis=1).min() > 0.99
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")  # torch's own jit deprecation, inside compile
+def test_compiled_embedding_matches_eager_with_a_padded_last_batch():
+    model = _tiny_model()
+    frames = np.random.default_rng(3).integers(0, 256, (5, 64, 64, 3), dtype=np.uint8)
+    eager = embed_frames(model, frames, batch_size=4, device="cpu", precision="fp32", compile=False)
+    compiled = embed_frames(model, frames, batch_size=4, device="cpu", precision="fp32", compile=True)
+    assert compiled.shape == (5, 16)
+    assert np.abs(compiled - eager).max() < 1e-4
+
+
+def test_embed_frames_rejects_non_uint8_frames():
+    with pytest.raises(ValueError, match=r"\(N, H, W, 3\) uint8"):
+        embed_frames(_tiny_model(), np.zeros((2, 64, 64, 3), np.float32))
+
+
+def test_save_embeddings_is_atomic_and_float32(tmp_path):
+    z = np.arange(6, dtype=np.float64).reshape(3, 2)
+    path = save_embeddings(tmp_path / "out" / "z.npy", z)
+    back = np.load(path)
+    assert back.dtype == np.float32 and back.tolist() == [[0, 1], [2, 3], [4, 5]]
+    assert sorted(p.name for p in path.parent.iterdir()) == ["z.npy"]
+    with pytest.raises(ValueError, match="must end in .npy"):
+        save_embeddings(tmp_path / "z.bin", z)
+    with pytest.raises(ValueError, match="2-D"):
+        save_embeddings(tmp_path / "z.npy", np.zeros(3))

@@ -1,0 +1,158 @@
+"""Training loop: presets, loss goes down, cancel, exact resume, atomic checkpoints, load_model."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from annotator.anchors import Anchor
+from annotator.embed import embed_frames, load_model
+from annotator.train import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    TrainConfig,
+    read_checkpoint,
+    save_checkpoint,
+    train,
+)
+
+ANCHORS = [0, 12, 24, 36]
+
+
+def toy_frames(n: int = 48, size: int = 64, segment: int = 12, seed: int = 0) -> np.ndarray:
+    """Segments alternate horizontal and vertical stripes, with pixel noise."""
+    rng = np.random.default_rng(seed)
+    stripes = np.where((np.arange(size)[:, None] // 4) % 2 == 0, 200.0, 40.0) * np.ones((1, size))
+    out = np.empty((n, size, size, 3), np.uint8)
+    for i in range(n):
+        base = stripes if (i // segment) % 2 == 0 else stripes.T
+        out[i] = np.clip(base[..., None] + rng.normal(0, 20, (size, size, 3)), 0, 255).astype(np.uint8)
+    return out
+
+
+FRAMES = toy_frames()
+# 4 anchors x 4-frame windows / 4 queries a step: an epoch is 4 steps.
+TINY = TrainConfig(input_size=64, width=0.25, head_hidden=32, embed_dim=16, batch_queries=4, n_negatives=8,
+                   delta=3, steps=8, lr=1e-3, precision="fp32")
+
+
+def test_presets():
+    paper, fast = TrainConfig.paper(fps=30), TrainConfig.fast(fps=10)
+    assert (paper.input_size, paper.embed_dim, paper.n_negatives, paper.head_hidden, paper.width, paper.delta) \
+        == (224, 128, 16, 4096, 1.0, 15)
+    assert (fast.input_size, fast.embed_dim, fast.n_negatives, fast.delta) == (112, 128, 16, 5)
+    assert fast.steps < paper.steps
+    assert TrainConfig.fast(steps=7).steps == 7
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [({"steps": 0}, "steps must be an integer >= 1"), ({"tau": 0}, "tau must be > 0"),
+     ({"precision": "fp16"}, "precision must be one of"), ({"crop_scale_min": 0}, "crop_scale_min"),
+     ({"input_size": 32}, "input_size")],
+)
+def test_config_errors(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        replace(TINY, **kwargs)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_training_on_two_looks_lowers_the_loss(tmp_path, precision):
+    result = train(FRAMES, ANCHORS, replace(TINY, steps=10, precision=precision), out_dir=tmp_path, device="cpu")
+    assert result.steps == 10 and len(result.losses) == 10 and not result.cancelled
+    assert abs(result.losses[0] - math.log(1 + 8)) < 0.1  # random init: all 9 logits about equal
+    assert np.mean(result.losses[-3:]) < 0.5 * result.losses[0]
+
+
+def test_progress_reports_every_step_and_an_epoch_checkpoint_is_written(tmp_path):
+    seen = []
+
+    def progress(step, total, loss, eta_s):
+        on_disk = (tmp_path / CHECKPOINT_NAME).exists() and read_checkpoint(tmp_path / CHECKPOINT_NAME)["step"]
+        seen.append((step, total, eta_s >= 0, on_disk))
+
+    train(FRAMES, ANCHORS, replace(TINY, steps=6), out_dir=tmp_path, progress=progress, device="cpu")
+    assert [s[:3] for s in seen] == [(i, 6, True) for i in range(1, 7)]
+    assert [s[3] for s in seen] == [False] * 4 + [4, 4]  # the end of epoch 1 (step 4) is on disk
+
+
+def test_cancel_stops_and_writes_a_checkpoint(tmp_path):
+    asked = []
+
+    def should_stop():
+        asked.append(1)
+        return len(asked) > 3
+
+    result = train(FRAMES, ANCHORS, replace(TINY, steps=50), out_dir=tmp_path, should_stop=should_stop, device="cpu")
+    assert result.cancelled and result.steps == 3 and len(result.losses) == 3
+    ckpt = read_checkpoint(result.checkpoint_path)
+    assert ckpt["step"] == 3 and ckpt["losses"] == result.losses and ckpt["anchors"] == ANCHORS
+    assert sorted(p.name for p in tmp_path.iterdir()) == [CHECKPOINT_NAME]  # no temp file left
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    full = train(FRAMES, ANCHORS, replace(TINY, steps=6), out_dir=tmp_path / "full", device="cpu")
+    stop_after = iter([False, False, False, True])
+    part = train(FRAMES, ANCHORS, replace(TINY, steps=6), out_dir=tmp_path / "part",
+                 should_stop=lambda: next(stop_after), device="cpu")
+    assert part.cancelled and part.steps == 3
+    rest = train(FRAMES, ANCHORS, replace(TINY, steps=6), out_dir=tmp_path / "rest",
+                 resume_from=part.checkpoint_path, device="cpu")
+    assert rest.steps == 6 and rest.losses == full.losses
+    a, b = read_checkpoint(full.checkpoint_path), read_checkpoint(rest.checkpoint_path)
+    assert a["model"].keys() == b["model"].keys()
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+
+
+def test_resume_refuses_another_config_or_other_anchors(tmp_path):
+    done = train(FRAMES, ANCHORS, replace(TINY, steps=1), out_dir=tmp_path, device="cpu")
+    with pytest.raises(CheckpointError, match=r"config differs .* \['lr'\]"):
+        train(FRAMES, ANCHORS, replace(TINY, lr=0.1), out_dir=tmp_path, resume_from=done.checkpoint_path)
+    with pytest.raises(CheckpointError, match="other anchors"):
+        train(FRAMES, [0, 12, 30], TINY, out_dir=tmp_path, resume_from=done.checkpoint_path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        train(FRAMES, ANCHORS, TINY, out_dir=tmp_path, resume_from=tmp_path / "nope.pt")
+
+
+def test_save_checkpoint_failure_keeps_the_old_file_and_leaves_no_temp(tmp_path):
+    path = save_checkpoint(tmp_path / "c.pt", {"format": "x", "step": 1})
+    with pytest.raises(Exception):
+        save_checkpoint(path, {"unpicklable": lambda: None})
+    assert torch.load(path, weights_only=True) == {"format": "x", "step": 1}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.pt"]
+    with pytest.raises(CheckpointError, match="not a scenemark encoder checkpoint"):
+        read_checkpoint(path)
+
+
+def test_labels_are_not_needed_and_anchor_objects_work(tmp_path):
+    result = train(FRAMES, [Anchor(f, "SR") for f in ANCHORS], replace(TINY, steps=1), out_dir=tmp_path, device="cpu")
+    assert read_checkpoint(result.checkpoint_path)["anchors"] == ANCHORS
+
+
+def test_train_reports_clipped_windows_and_rejects_bad_input(tmp_path):
+    result = train(FRAMES, [0, 2, 24, 46], replace(TINY, steps=1), out_dir=tmp_path, device="cpu")
+    assert result.notes == [
+        "anchor 0 (frame 0): window clipped to 0..1 (2 of 4 frames) by the next anchor at frame 2",
+        "anchor 3 (frame 46): window clipped to 46..47 (2 of 4 frames) by the video end (last frame 47)",
+    ]
+    with pytest.raises(ValueError, match="at least 3 anchors"):
+        train(FRAMES, [0, 20], TINY, out_dir=tmp_path)
+    with pytest.raises(ValueError, match=r"\(N, H, W, 3\) uint8"):
+        train(FRAMES.astype(np.float32), ANCHORS, TINY, out_dir=tmp_path)
+
+
+def test_load_model_restores_the_trained_encoder(tmp_path):
+    result = train(FRAMES, ANCHORS, replace(TINY, steps=2), out_dir=tmp_path, device="cpu")
+    model = load_model(result.checkpoint_path, device="cpu")
+    assert not model.training and model.config.embed_dim == 16
+    state = read_checkpoint(result.checkpoint_path)["model"]
+    assert all(torch.equal(model.state_dict()[k], state[k]) for k in state)
+    z = embed_frames(model, FRAMES, batch_size=16, device="cpu", precision="fp32")
+    # The two looks now embed apart: same-look frames are more similar than cross-look ones.
+    look = (np.arange(48) // 12) % 2
+    sim = z @ z.T
+    assert sim[look[:, None] == look[None, :]].mean() > sim[look[:, None] != look[None, :]].mean()
