@@ -71,6 +71,7 @@ class DriveConfig:
 
     @property
     def n_frames(self) -> int:
+        """Frames in the drive: minutes * 60 * fps, rounded."""
         return max(1, int(round(self.minutes * 60.0 * self.fps)))
 
 
@@ -90,14 +91,17 @@ class Drive:
 
     @property
     def n_frames(self) -> int:
+        """Frames in the drive."""
         return self.world.n_frames
 
     @property
     def fps(self) -> float:
+        """Frame rate."""
         return self.config.fps
 
     @property
     def codes(self) -> tuple[str, ...]:
+        """Category codes that ``label_index`` indexes: ("SR", "TR", "AT")."""
         return CODES
 
     @property
@@ -117,6 +121,7 @@ class Drive:
         return -((-deg + 180.0) % 360.0 - 180.0)
 
     def renderer(self) -> Renderer:
+        """The frame renderer (built on first use: it bakes the ground texture, about a second)."""
         if self._renderer is None:
             self._renderer = Renderer(self.world, self.config.width, self.config.height)
         return self._renderer

@@ -58,6 +58,7 @@ class PlannedSegment:
 
     @property
     def length(self) -> int:
+        """Number of frames."""
         return self.end - self.start + 1
 
 

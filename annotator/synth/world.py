@@ -59,6 +59,8 @@ class Building:
 
 @dataclass(frozen=True)
 class Tree:
+    """A roadside tree: trunk to ``trunk_h``, canopy of ``radius`` (or a pine)."""
+
     s: float
     u: float
     trunk_h: float
@@ -71,6 +73,8 @@ class Tree:
 
 @dataclass(frozen=True)
 class Pole:
+    """A street lamp on the sidewalk, its arm reaching over the road."""
+
     s: float
     u: float
     height: float
@@ -79,6 +83,8 @@ class Pole:
 
 @dataclass(frozen=True)
 class ParkedCar:
+    """A car parked in a strip, along the road."""
+
     s: float
     u: float
     length: float
@@ -139,6 +145,7 @@ class RoadLayout:
 
     @property
     def rows(self) -> int:
+        """Rows of the grid."""
         return len(self.half_width)
 
     def row(self, s: np.ndarray | float) -> np.ndarray:
@@ -329,6 +336,7 @@ class _EventBuilder:
         return abs(side * w - e) / HALF_FOV_TAN + 0.6
 
     def t(self, k) -> np.ndarray:
+        """Time in seconds of frame(s) ``k``."""
         return np.asarray(k, dtype=np.float64) / self.fps
 
     # --- AT events -------------------------------------------------------------------------
@@ -380,6 +388,7 @@ class _EventBuilder:
             self.actors.append(_person(rng, "cyclist", int(ks[0]), s, u, yaw, True, stride=2.1))
 
     def ped_cross(self, seg: PlannedSegment, extra_m: float = 0.0) -> None:
+        """One to three pedestrians cross the road ahead (the car stops for them)."""
         rng = self.rng
         z0 = min(ALERT_Z_M - 1.0, self._travel(seg) + max(rng.uniform(7.0, 8.5), self._min_view_z(seg, -1)) + extra_m)
         s_at = float(self.kin.s[seg.start]) + z0
@@ -846,9 +855,10 @@ def build_world(seed: np.random.SeedSequence, zones: tuple[ZoneStyle, ...], n_fr
     drift = 0.25 * drift / max(1e-9, float(np.abs(drift).max()))
     lateral = 0.5 * layout.w(kin.s) + drift
     bright = r_misc.normal(0.0, 1.0, n_frames + 2 * int(12 * fps))
-    kb = int(8 * fps)
+    # Clouds passing the sun: brightness wanders by up to +-20 % over a few seconds, in every category.
+    kb = int(4 * fps)
     bright = np.convolve(bright, np.hanning(kb) / np.hanning(kb).sum(), mode="same")[int(12 * fps): int(12 * fps) + n_frames]
-    brightness = 1.0 + 0.13 * bright / max(1e-9, float(np.abs(bright).max()))
+    brightness = 1.0 + 0.2 * bright / max(1e-9, float(np.abs(bright).max()))
     world = World(
         fps=fps, n_frames=n_frames, zones=zones, layout=layout, kin=kin, lateral=lateral,
         labels=np.zeros(n_frames, dtype=np.int64), segments=segments, buildings=buildings, trees=trees,
