@@ -32,7 +32,7 @@ from annotator.profiling import (
     ds_histograms,
     label_frames,
 )
-from annotator.train import TrainConfig, train
+from annotator.train import TrainConfig, config_from_dict, train
 from store import Run, Store, Video
 
 from .paths import DataDir
@@ -119,17 +119,17 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
     hooks = hooks or RunHooks()
     run = store.get_run(run_id)
     video = store.get_video(run.video_id)
-    config = TrainConfig(**run.config["train"])
+    config = config_from_dict(run.config["train"])
     profile = ProfileConfig(**run.config["profile"])
     snapshot = store.training_snapshot(video.id)
     store.update_run(run.id, status="running", anchor_revision=snapshot.anchor_revision)
     try:
-        cache = video_cache(data, video)
-        codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
         if len(snapshot.anchors) < 3:
             raise PipelineError(
                 f"video {video.id} ({video.name}) has {len(snapshot.anchors)} anchors; training needs at least 3"
             )
+        cache = video_cache(data, video)
+        codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
         out_dir = data.run_dir(run.id)
         hooks.say("training")
         result = train(
