@@ -1,0 +1,162 @@
+"""Quality bar on the synthetic demo drives: generate → ingest → train (fast) → predict parts I and II.
+
+Prints strict accuracy against ground truth, the synthetic Table I (a simulated reviewer tags a
+mismatch AG where the prediction matches the truth, FN otherwise), S̃, seconds taken, the paper's
+DS/SCP rule beside a k-nearest-anchor-window rule on the same embeddings, and a learn-nothing
+baseline (nearest anchor window by downscaled raw pixels and by colour histograms).
+
+    python bench/quality.py [--minutes 3] [--steps N] [--preset fast] [--json] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+# Replace (not prepend to) bench/ on the path: bench/profile.py would shadow the stdlib module.
+sys.path[0] = str(ROOT)
+
+from annotator.anchors import reference_labels  # noqa: E402
+from annotator.baselines import nearest_window_baseline  # noqa: E402
+from annotator.evaluation import evaluate  # noqa: E402
+from annotator.profiling import anchor_window_frames, knn_window_labels  # noqa: E402
+from server import pipeline  # noqa: E402
+from server.demo import prepare_demo  # noqa: E402
+from server.paths import DataDir  # noqa: E402
+from store import open_store  # noqa: E402
+
+TARGETS = {"part1_accuracy": 0.97, "part2_accuracy": 0.85, "s_tilde_margin": 0.2, "baseline_gap": 0.15}
+
+
+def read_truth(path: Path, codes: list[str]) -> np.ndarray:
+    index = {c: i for i, c in enumerate(codes)}
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return np.asarray([index[r["label"]] for r in rows], dtype=np.int64)
+
+
+def s_tilde_margin(s: list[list[float | None]]) -> float:
+    """min over rows of (diagonal − largest off-diagonal entry)."""
+    m = np.asarray([[np.nan if v is None else v for v in row] for row in s], dtype=float)
+    margins = [m[i, i] - np.nanmax(np.delete(m[i], i)) for i in range(len(m))]
+    return float(np.nanmin(margins))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=3.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default="fast", choices=pipeline.PRESETS)
+    ap.add_argument("--steps", type=int, help="override the preset's training steps")
+    ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args()
+
+    tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-quality-")
+    data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
+    out: dict = {"minutes": args.minutes, "preset": args.preset, "seconds": {}}
+    t0 = time.perf_counter()
+    with open_store(data.db) as store:
+        part1, part2 = prepare_demo(store, data, minutes=args.minutes, seed=args.seed)
+        out["seconds"]["generate_and_ingest"] = round(time.perf_counter() - t0, 1)
+
+        t = time.perf_counter()
+        config = pipeline.train_config_for(args.preset, part1.video.fps, steps=args.steps)
+        run = pipeline.create_training_run(store, part1.video, args.preset, config, pipeline.ProfileConfig())
+        outcome = pipeline.execute_run(store, data, run.id)
+        out["seconds"]["train_embed_label_part1"] = round(time.perf_counter() - t, 1)
+        out["train"] = {"steps": config.steps, "input_size": config.input_size, "delta": config.delta,
+                        "tau": config.tau, "final_loss": outcome.run.metrics["losses"][-1],
+                        "first_loss": outcome.run.metrics["losses"][0]}
+        t = time.perf_counter()
+        pipeline.predict_video(store, data, run.id, part2.video.id)
+        out["seconds"]["predict_part2"] = round(time.perf_counter() - t, 1)
+
+        codes = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz").codes
+        demo_dir = data.demo
+        z1 = np.load(pipeline.embeddings_path(data, run.id, part1.video.id))
+        anchors1 = store.anchors(part1.video.id)
+        win_frames, win_labels = anchor_window_frames(
+            [a.frame for a in anchors1], [codes.index(a.label) for a in anchors1], config.delta, part1.video.frame_count
+        )
+        frames1 = pipeline.video_cache(data, part1.video).model_frames
+        for name, ingested in (("part1", part1), ("part2", part2)):
+            video = ingested.video
+            truth = read_truth(demo_dir / f"{name}.truth.csv", codes)
+            anchors = store.anchors(video.id)
+            ref = reference_labels(anchors, video.frame_count, codes)
+            pred = np.asarray(store.predictions(run.id, video.id).label_index)
+            z = np.load(pipeline.embeddings_path(data, run.id, video.id))
+            knn, _ = knn_window_labels(z, z1, win_frames, win_labels, k=5)
+            frames = pipeline.video_cache(data, video).model_frames
+            report = evaluate(pred, ref, len(codes), truth=truth, codes=codes, anchor_frames=[a.frame for a in anchors])
+            report_knn = evaluate(knn, ref, len(codes), truth=truth, codes=codes)
+            part = {
+                "frames": video.frame_count,
+                "truth_accuracy_ds_scp": report["truth_accuracy"],
+                "truth_accuracy_knn_windows": report_knn["truth_accuracy"],
+                "reference_accuracy": report["strict_accuracy"],
+                "reference_vs_truth": report["reference_vs_truth_accuracy"],
+                "table_one": report["table_one"],
+                "table_one_knn": report_knn["table_one"],
+                "s_tilde": pipeline.report(store, data, run.id, video.id)["s_tilde"],
+                "majority_share": float(np.bincount(truth).max() / len(truth)),
+            }
+            for feature in ("pixels", "hist"):
+                base = nearest_window_baseline(frames1, anchors1, codes, frames, config.delta, feature=feature)
+                part[f"baseline_{feature}_accuracy"] = float((base == truth).mean())
+            part["s_tilde_margin"] = s_tilde_margin(part["s_tilde"])
+            out[name] = part
+    out["seconds"]["total"] = round(time.perf_counter() - t0, 1)
+    p1, p2 = out["part1"], out["part2"]
+    best_base = lambda p: max(p["baseline_pixels_accuracy"], p["baseline_hist_accuracy"])  # noqa: E731
+    out["targets"] = TARGETS
+    out["meets"] = {
+        "part1_accuracy": p1["truth_accuracy_ds_scp"] >= TARGETS["part1_accuracy"],
+        "part2_accuracy": p2["truth_accuracy_ds_scp"] >= TARGETS["part2_accuracy"],
+        "s_tilde_margin": p1["s_tilde_margin"] >= TARGETS["s_tilde_margin"],
+        "baseline_gap_part1": p1["truth_accuracy_ds_scp"] - best_base(p1) >= TARGETS["baseline_gap"],
+        "baseline_gap_part2": p2["truth_accuracy_ds_scp"] - best_base(p2) >= TARGETS["baseline_gap"],
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print_table(out)
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+def print_table(out: dict) -> None:
+    print(f"quality on synthetic drives ({out['minutes']} min each, preset {out['preset']}, "
+          f"{out['train']['steps']} steps, loss {out['train']['first_loss']:.3f} -> {out['train']['final_loss']:.3f})")
+    print(f"{'':28}{'part I':>12}{'part II':>12}   target")
+    rows = [
+        ("accuracy vs truth, DS/SCP", "truth_accuracy_ds_scp", ">= 97 % / 85 %"),
+        ("accuracy vs truth, kNN win", "truth_accuracy_knn_windows", ""),
+        ("baseline raw pixels", "baseline_pixels_accuracy", "15 pts below"),
+        ("baseline colour hist", "baseline_hist_accuracy", "15 pts below"),
+        ("reference vs truth", "reference_vs_truth", ""),
+        ("majority class share", "majority_share", ""),
+    ]
+    for label, key, target in rows:
+        a, b = out["part1"][key], out["part2"][key]
+        print(f"{label:28}{a:>12.1%}{b:>12.1%}   {target}")
+    for name in ("part1", "part2"):
+        t = out[name]["table_one"]
+        print(f"Table I {name}: TP {t['tp_pct']:.2f} %  AG {t['ag_pct']:.2f} %  FN {t['fn_pct']:.2f} %  ({t['reviewer']})")
+    print("S~ part I:", json.dumps(out["part1"]["s_tilde"]), f"margin {out['part1']['s_tilde_margin']:.3f} (target >= 0.2)")
+    print("seconds:", json.dumps(out["seconds"]))
+    print("meets:", json.dumps(out["meets"]))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

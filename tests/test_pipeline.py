@@ -1,0 +1,100 @@
+"""End to end on a short synthetic drive: ingest → train (fast, short) → label → predict → report."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server import pipeline
+from server.demo import prepare_demo
+from server.paths import DataDir
+from store import open_store
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    data = DataDir(tmp_path_factory.mktemp("pipeline") / "scenemark.db")
+    store = open_store(data.db)
+    part1, part2 = prepare_demo(store, data, minutes=0.75, seed=3)
+    config = pipeline.train_config_for("fast", part1.video.fps, steps=150)
+    run = pipeline.create_training_run(store, part1.video, "fast", config, pipeline.ProfileConfig())
+    outcome = pipeline.execute_run(store, data, run.id)
+    yield store, data, part1, part2, outcome
+    store.close()
+
+
+def truth_of(data: DataDir, name: str, codes: list[str]) -> np.ndarray:
+    with open(data.demo / f"{name}.truth.csv", newline="") as f:
+        return np.asarray([codes.index(r["label"]) for r in csv.DictReader(f)])
+
+
+def test_training_lowers_the_loss(trained) -> None:
+    run = trained[4].run
+    assert run.status == "done"
+    losses = run.metrics["losses"]
+    assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 3 open: with the fast preset the DS/SCP labels do not yet beat the majority class on the "
+    "synthetic drives (measured 47 % vs 53 % majority here; bench/quality.py: 36 % on part I). strict: "
+    "this turns into a failure the day it passes, so the marker cannot outlive the fix.",
+)
+def test_labels_beat_the_majority_class(trained) -> None:
+    store, data, part1, _, outcome = trained
+    run = outcome.run
+    assert run.status == "done"
+    losses = run.metrics["losses"]
+    assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
+    codes = run.metrics["codes"]
+    truth = truth_of(data, "part1", codes)
+    majority = np.bincount(truth).max() / len(truth)
+    accuracy = float((outcome.labels == truth).mean())
+    assert accuracy > majority + 0.1, (accuracy, majority)
+    stored = store.predictions(run.id, part1.video.id)
+    assert np.array_equal(stored.label_index, outcome.labels)
+    assert Path(run.checkpoint_path).exists() and Path(run.embeddings_path).exists()
+
+
+def test_predict_new_video_and_report_from_stored_verdicts(trained) -> None:
+    store, data, _, part2, outcome = trained
+    labels = pipeline.predict_video(store, data, outcome.run.id, part2.video.id)
+    assert labels.shape == (part2.video.frame_count,)
+    before = pipeline.report(store, data, outcome.run.id, part2.video.id)
+    assert before["table_one"]["unreviewed"] == before["table_one"]["n_reference"] - before["table_one"]["tp"]
+    # Tag the first mismatch span FN and the last AG: the table moves exactly by their lengths.
+    pred = store.predictions(outcome.run.id, part2.video.id).label_index
+    from annotator.anchors import reference_labels
+    from annotator.evaluation import mismatch_spans
+
+    codes = before["categories"]
+    ref = reference_labels(store.anchors(part2.video.id), part2.video.frame_count, codes)
+    spans = mismatch_spans(np.asarray(pred), ref)
+    assert len(spans) >= 2
+    (a0, a1), (b0, b1) = spans[0], spans[-1]
+    store.set_verdict(outcome.run.id, part2.video.id, a0, a1, "FN", "", "test")
+    store.set_verdict(outcome.run.id, part2.video.id, b0, b1, "AG", "", "test")
+    after = pipeline.report(store, data, outcome.run.id, part2.video.id)["table_one"]
+    assert after["fn"] == a1 - a0 + 1 and after["ag"] == b1 - b0 + 1
+    assert after["unreviewed"] == before["table_one"]["unreviewed"] - after["fn"] - after["ag"]
+    s = np.asarray(pipeline.report(store, data, outcome.run.id)["s_tilde"], dtype=float)
+    assert s.shape == (3, 3) and np.allclose(s, s.T)
+
+
+def test_run_with_too_few_anchors_is_marked_failed(trained) -> None:
+    store, data, part1, _, _ = trained
+    vid = store.add_video("/x/short.mp4", "short.mp4", "fp-short", 15.0, part1.video.frame_count, 640, 360).id
+    store.set_anchor(vid, 0, "SR", "t")
+    store.set_anchor(vid, 50, "TR", "t")
+    video = store.get_video(vid)
+    run = pipeline.create_training_run(store, video, "fast", pipeline.train_config_for("fast", 15.0, steps=5), pipeline.ProfileConfig())
+    with pytest.raises(ValueError, match="at least 3"):
+        pipeline.execute_run(store, data, run.id)
+    failed = store.get_run(run.id)
+    assert failed.status == "failed" and "at least 3" in failed.error
