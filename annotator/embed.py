@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from .atomic import write_atomically
 from .model import AlexNetEncoder, build_encoder, resize_frames
 from .train import autocast_for, config_from_dict, read_checkpoint, resolve_device, resolve_precision
 
@@ -107,15 +108,4 @@ def save_embeddings(path: str | os.PathLike, z: np.ndarray) -> Path:
     path = Path(path)
     if path.suffix != ".npy":
         raise ValueError(f"embeddings path must end in .npy, got {str(path)!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            np.save(f, z.astype(np.float32, copy=False))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return write_atomically(path, lambda f: np.save(f, z.astype(np.float32, copy=False)))

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from .anchors import Anchor
+from .atomic import write_atomically
 from .model import (DEFAULT_TAU, AlexNetEncoder, EncoderConfig, build_encoder, info_nce_loss, load_pretrained,
                     resize_frames)
 from .sampling import DEFAULT_NEGATIVES, WindowPlan, anchor_windows, default_delta, sample_from_plan
@@ -231,19 +232,7 @@ def make_optimizer(model: AlexNetEncoder, config: TrainConfig) -> torch.optim.Ad
 
 def save_checkpoint(path: Path, payload: dict) -> Path:
     """torch.save to a temporary file in the same folder, fsync, then os.replace (atomic)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
+    return write_atomically(path, lambda f: torch.save(payload, f))
 
 
 def read_checkpoint(path: str | os.PathLike) -> dict:

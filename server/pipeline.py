@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 
 from annotator.anchors import reference_labels
+from annotator.atomic import write_atomically
 from annotator.embed import embed_frames, load_model, save_embeddings
 from annotator.evaluation import evaluate
 from annotator.framecache import FrameCache, open_cache
@@ -182,9 +183,9 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
 
 def save_profiles(path: Path, profiles: Profiles, codes: list[str], config: ProfileConfig) -> None:
     """profiles.npz, written through a temp file so a reader never sees half of it."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(
+    write_atomically(
+        path,
+        lambda f: np.savez(
             f,
             profiles=profiles.profiles,
             typical_frames=np.asarray(profiles.typical_frames),
@@ -192,8 +193,8 @@ def save_profiles(path: Path, profiles: Profiles, codes: list[str], config: Prof
             codes=np.asarray(codes),
             bins=config.bins,
             sigma=config.sigma,
-        )
-    tmp.replace(path)
+        ),
+    )
 
 
 @dataclass(frozen=True)
