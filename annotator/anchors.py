@@ -83,3 +83,20 @@ def repeated_labels(anchors: Iterable[Anchor]) -> list[int]:
     """Frames of anchors whose label equals the previous anchor's (allowed, but worth flagging)."""
     ordered = sorted_anchors(anchors)
     return [b.frame for a, b in zip(ordered, ordered[1:]) if a.label == b.label]
+
+
+def window_bounds(anchor_frames: Sequence[int], n_frames: int, delta: int) -> list[tuple[int, int]]:
+    """The window [k_i, k_i + delta] of every anchor, cut before the next anchor and at the video end.
+
+    ``anchor_frames`` must be sorted and distinct, inside 0..n_frames-1; returns (start, end)
+    inclusive pairs in the same order. The one definition of an anchor window, shared by training
+    (paper §III-C.1), the k-NN window labeller and the learn-nothing baselines.
+    """
+    if delta < 0:
+        raise ValueError(f"delta {delta}: expected an integer >= 0 (frames after the anchor)")
+    ks = [int(k) for k in anchor_frames]
+    out = []
+    for i, k in enumerate(ks):
+        stop = ks[i + 1] - 1 if i + 1 < len(ks) else n_frames - 1
+        out.append((k, min(k + int(delta), stop, n_frames - 1)))
+    return out

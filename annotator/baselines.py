@@ -18,7 +18,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from .anchors import Anchor, sorted_anchors
+from .anchors import Anchor, sorted_anchors, window_bounds
 
 FEATURES = ("pixels", "hist")
 
@@ -42,13 +42,11 @@ def anchor_windows(anchors: Iterable[Anchor], n_frames: int, delta: int) -> list
     if delta < 0:
         raise BaselineInputError(f"delta {delta}: expected an integer >= 0")
     ordered = sorted_anchors(anchors)
-    out = []
-    for i, a in enumerate(ordered):
+    for a in ordered:
         if not 0 <= a.frame < n_frames:
             raise BaselineInputError(f"anchor at frame {a.frame} is outside the training frames (0..{n_frames - 1})")
-        stop = ordered[i + 1].frame - 1 if i + 1 < len(ordered) else n_frames - 1
-        out.append((a.frame, min(a.frame + delta, stop), a.label))
-    return out
+    bounds = window_bounds([a.frame for a in ordered], n_frames, delta)
+    return [(first, last, a.label) for (first, last), a in zip(bounds, ordered)]
 
 
 def frame_features(frames: np.ndarray, feature: str = "pixels", pixel_size: tuple[int, int] = (16, 9),

@@ -31,6 +31,8 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
+from .anchors import window_bounds
+
 DEFAULT_BINS = 50
 # JS-D threshold of Algorithm 1. Provisional: the paper gives no value; 0.05 (base 2) keeps
 # frames whose DS is close to the typical frame's. Re-measure on real drives and change here.
@@ -566,10 +568,9 @@ def anchor_window_frames(
     if ks.size and (ks[0] < 0 or ks[-1] >= n_frames):
         raise ProfilingError(f"anchor frames must lie in 0..{n_frames - 1}")
     frames, labels = [], []
-    for i, (k, lab) in enumerate(zip(ks, ls)):
-        stop = min(k + delta, n_frames - 1, (ks[i + 1] - 1) if i + 1 < ks.size else n_frames - 1)
-        frames.append(np.arange(k, stop + 1))
-        labels.append(np.full(stop - k + 1, lab))
+    for (start, stop), lab in zip(window_bounds(ks.tolist(), n_frames, delta), ls):
+        frames.append(np.arange(start, stop + 1))
+        labels.append(np.full(stop - start + 1, lab))
     if not frames:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return np.concatenate(frames).astype(np.int64), np.concatenate(labels).astype(np.int64)

@@ -18,6 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .anchors import window_bounds
+
 MIN_ANCHORS = 3  # with fewer there is no anchor with two neighbours and training collapses to one contrast
 DEFAULT_WINDOW_SECONDS = 0.5  # delta = round(0.5 s x fps); see default_delta for why
 DEFAULT_NEGATIVES = 16  # paper Sec. IV-B.1: "one positive and n=16 negative samples"
@@ -103,11 +105,11 @@ def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int) -> W
     frames = _checked_anchor_frames(anchor_frames, int(n_frames))
     windows: list[Window] = []
     notes: list[str] = []
-    for i, k in enumerate(frames.tolist()):
+    bounds = window_bounds(frames.tolist(), int(n_frames), int(delta))
+    for i, (k, end) in enumerate(bounds):
         wanted = k + int(delta)
         next_anchor = int(frames[i + 1]) if i + 1 < len(frames) else None
         limit_by_anchor = next_anchor - 1 if next_anchor is not None else wanted
-        end = min(wanted, limit_by_anchor, int(n_frames) - 1)
         if end < wanted:
             reason = (f"the next anchor at frame {next_anchor}" if end == limit_by_anchor
                       else f"the video end (last frame {int(n_frames) - 1})")

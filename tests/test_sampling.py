@@ -124,3 +124,13 @@ def test_same_seed_same_batch_and_plan_path_matches():
 def test_batch_sizes_must_be_positive(batch_queries, n_negatives, message):
     with pytest.raises(SamplingError, match=message):
         sample_batch([0, 5, 9], 12, 1, batch_queries, n_negatives, np.random.default_rng(0))
+
+
+def test_window_bounds_is_the_one_window_definition() -> None:
+    from annotator.anchors import window_bounds
+
+    # cut before the next anchor (frame 12 -> 11), at delta (0 + 5), and at the video end (19)
+    assert window_bounds([0, 12, 14, 18], 20, 5) == [(0, 5), (12, 13), (14, 17), (18, 19)]
+    assert window_bounds([3], 4, 0) == [(3, 3)]
+    with pytest.raises(ValueError, match="delta"):
+        window_bounds([0, 5], 10, -1)
