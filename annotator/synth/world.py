@@ -532,7 +532,7 @@ class _EventBuilder:
     # --- non-alerting traffic -------------------------------------------------------------
     def sidewalk_people(self, zones_of_s) -> None:
         """Pedestrians walking or waiting on the sidewalks, cyclists riding at the roadside."""
-        rng, lay, kin = self.rng, self.layout, self.kin
+        rng, kin = self.rng, self.kin
         s_lo, s_hi = float(kin.s[0]) - 20.0, float(kin.s[-1]) + VIEW_M
         s_at = s_lo
         while s_at < s_hi:
@@ -573,7 +573,7 @@ class _EventBuilder:
     def distant_traffic(self) -> None:
         """Oncoming cars that turn off into a side road far ahead, and cars that pull out far ahead
         and drive away: on the carriageway, but never closer than DISTANT_TRAFFIC_M."""
-        rng, lay, kin = self.rng, self.layout, self.kin
+        rng = self.rng
         t_total = self.n / self.fps
         t_at = rng.uniform(2.0, 8.0)
         while t_at < t_total:
