@@ -106,11 +106,3 @@ def nearest_window_baseline(train_frames: np.ndarray, anchors: Iterable[Anchor],
     train = frame_features(train_frames[np.asarray(frame_ids)], feature, pixel_size, hist_bins)
     query = frame_features(query_frames, feature, pixel_size, hist_bins)
     return np.asarray(labels, dtype=np.int64)[nearest_rows(query, train)]
-
-
-def strict_accuracy(predicted: np.ndarray, truth: np.ndarray) -> float:
-    """Share of frames whose predicted label index equals the truth."""
-    predicted, truth = np.asarray(predicted), np.asarray(truth)
-    if predicted.shape != truth.shape or predicted.ndim != 1:
-        raise BaselineInputError(f"predicted {predicted.shape} and truth {truth.shape}: expected equal 1-D shapes")
-    return float(np.mean(predicted == truth)) if len(truth) else 0.0

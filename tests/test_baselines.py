@@ -12,7 +12,6 @@ from annotator.baselines import (
     frame_features,
     nearest_rows,
     nearest_window_baseline,
-    strict_accuracy,
 )
 
 CODES = ("A", "B")
@@ -74,12 +73,6 @@ def test_hist_baseline_uses_colour_not_layout():
     labels = nearest_window_baseline(train, [Anchor(0, "A"), Anchor(2, "B")], CODES, queries, delta=1,
                                      feature="hist", hist_bins=2)
     assert labels.tolist() == [0, 1, 0]
-
-
-def test_strict_accuracy():
-    assert strict_accuracy(np.array([0, 1, 2, 2]), np.array([0, 1, 1, 2])) == 0.75
-    with pytest.raises(BaselineInputError, match="equal 1-D shapes"):
-        strict_accuracy(np.array([0, 1]), np.array([0, 1, 2]))
 
 
 @pytest.mark.parametrize(
