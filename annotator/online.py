@@ -1,0 +1,167 @@
+"""Online prediction: label frames as they arrive from a file or a camera (the paper's §III-D.3).
+
+A frame is embedded, its DS is taken against the *training* video's embeddings and it gets
+argmin_c JS(ds(q), scp(c)), one frame at a time, with the latency of each step measured. Frames are
+reduced to the model's cache resolution exactly as the frame cache does it (the same decoder-side
+scaling for files; :func:`annotator.video.downscale` for cameras), so a stored video labelled
+online gets the labels the offline pipeline gives it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from .model import AlexNetEncoder, resize_frames
+from .profiling import ds_histograms, label_frames
+from .train import autocast_for, resolve_device, resolve_precision
+from .video import VideoError, downscale, open_source
+
+MODEL_FRAME_SIZE = 224  # the frame cache's model resolution (annotator.framecache)
+
+
+class OnlineError(ValueError):
+    """A camera or source that cannot be read, or inputs that do not fit together."""
+
+
+@dataclass(frozen=True)
+class OnlineLabel:
+    """One labelled frame: the predicted category index, JS-D to every SCP, and how long it took.
+
+    ``wait_ms`` is the time spent waiting for the frame (decode or camera), ``label_ms`` the time
+    from having the frame to having its label (resize, embed, DS, JS-D, argmin).
+    """
+
+    frame: int
+    label: int
+    divergences: np.ndarray
+    wait_ms: float
+    label_ms: float
+
+
+@dataclass
+class OnlineLabeler:
+    """Labels single frames with a trained encoder, the training video's embeddings and its SCPs."""
+
+    model: AlexNetEncoder
+    train_z: np.ndarray
+    profiles: np.ndarray
+    bins: int
+    device: str | torch.device | None = None
+    precision: str = "auto"
+
+    def __post_init__(self) -> None:
+        self.train_z = np.ascontiguousarray(self.train_z, dtype=np.float32)
+        self.profiles = np.asarray(self.profiles, dtype=np.float64)
+        if self.train_z.ndim != 2 or self.train_z.shape[0] == 0:
+            raise OnlineError(f"train_z: expected (N, D) embeddings of the training video, got {self.train_z.shape}")
+        if self.train_z.shape[1] != self.model.config.embed_dim:
+            raise OnlineError(
+                f"train_z has dimension {self.train_z.shape[1]} but the encoder embeds to {self.model.config.embed_dim}"
+            )
+        if self.profiles.ndim != 2 or self.profiles.shape[1] != self.bins:
+            raise OnlineError(f"profiles: expected (C, {self.bins}) SCPs, got {self.profiles.shape}")
+        self._device = resolve_device(self.device)
+        self._precision = resolve_precision(self._device, self.precision)
+        self.model = self.model.to(self._device).eval()
+        self._train = torch.from_numpy(self.train_z)
+
+    def label(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, H, W, 3) uint8 RGB frames at model resolution (or any size) -> (labels (B,), divergences (B, C))."""
+        chunk = resize_frames(np.ascontiguousarray(frames), self.model.config.input_size)
+        with torch.inference_mode(), autocast_for(self._device, self._precision):
+            x = self.model.preprocess(torch.from_numpy(chunk).to(self._device))
+            z = self.model(x).float().cpu()
+        ds = ds_histograms(z, self._train, bins=self.bins)
+        return label_frames(ds, self.profiles)
+
+
+def file_model_frames(path: str, fps: float | None = None) -> Iterator[np.ndarray]:
+    """Frames of a video file or image folder at model resolution, decoded sequentially.
+
+    The source is opened at once, so a missing or unreadable file fails here, not at the first frame.
+    """
+    source = open_source(path, fps=fps)
+    return (frame for (frame,) in source.iter_resized([(MODEL_FRAME_SIZE, MODEL_FRAME_SIZE)]))
+
+
+def camera_model_frames(index: int, max_frames: int | None = None) -> Iterator[np.ndarray]:
+    """Frames of camera ``index`` (OpenCV), RGB at model resolution, until it stops or ``max_frames``."""
+    capture = cv2.VideoCapture(index)
+    if not capture.isOpened():
+        raise OnlineError(f"camera {index}: cannot be opened; expected a camera index OpenCV can read (0, 1, ...)")
+    try:
+        count = 0
+        while max_frames is None or count < max_frames:
+            ok, bgr = capture.read()
+            if not ok:
+                if count == 0:
+                    raise OnlineError(f"camera {index}: opened but delivered no frame")
+                return
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            yield downscale(rgb, (MODEL_FRAME_SIZE, MODEL_FRAME_SIZE))
+            count += 1
+    finally:
+        capture.release()
+
+
+def model_frames_of(source: str, fps: float | None = None) -> Iterator[np.ndarray]:
+    """A camera when ``source`` is a whole number ("0"), else a video file or image folder."""
+    text = str(source).strip()
+    if text.isdigit():
+        return camera_model_frames(int(text))
+    try:
+        return file_model_frames(text, fps=fps)
+    except VideoError as exc:
+        raise OnlineError(str(exc)) from exc
+
+
+def label_stream(labeler: OnlineLabeler, frames: Iterable[np.ndarray]) -> Iterator[OnlineLabel]:
+    """Label each frame as it arrives, yielding as soon as its label is known (never batching ahead)."""
+    clock = time.perf_counter
+    iterator = iter(frames)
+    index = 0
+    while True:
+        t0 = clock()
+        try:
+            frame = next(iterator)
+        except StopIteration:
+            return
+        t1 = clock()
+        labels, divergences = labeler.label(frame[None])
+        t2 = clock()
+        yield OnlineLabel(index, int(labels[0]), divergences[0], (t1 - t0) * 1e3, (t2 - t1) * 1e3)
+        index += 1
+
+
+@dataclass(frozen=True)
+class StreamSummary:
+    """Sustained throughput and latency percentiles of an online run."""
+
+    frames: int
+    seconds: float
+    fps: float
+    label_ms_p50: float
+    label_ms_p95: float
+    wait_ms_p50: float
+
+
+def summarize(results: list[OnlineLabel], seconds: float) -> StreamSummary:
+    """Frames per second over ``seconds`` of wall time, and per-frame latency percentiles."""
+    if not results:
+        return StreamSummary(0, seconds, 0.0, float("nan"), float("nan"), float("nan"))
+    label_ms = np.array([r.label_ms for r in results])
+    wait_ms = np.array([r.wait_ms for r in results])
+    return StreamSummary(
+        frames=len(results),
+        seconds=seconds,
+        fps=len(results) / seconds if seconds > 0 else float("inf"),
+        label_ms_p50=float(np.percentile(label_ms, 50)),
+        label_ms_p95=float(np.percentile(label_ms, 95)),
+        wait_ms_p50=float(np.percentile(wait_ms, 50)),
+    )
