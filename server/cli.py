@@ -158,11 +158,89 @@ def cmd_anchors_import(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .demo import describe, prepare_demo
 
+    check_serve_host(args.host, args.allow_remote)
     store, data = open_data(args)
     with store:
         results = prepare_demo(store, data, minutes=args.minutes, seed=args.seed)
-    print(describe(results))
+        print(describe(results))
+        if args.no_serve:
+            return 0
+        # Part I: the drive with the simulated driver's anchors already in place.
+        return run_app(store, data, results[0].video, results[0].cache, args)
+
+
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+def check_serve_host(host: str, allow_remote: bool) -> None:
+    """Refuse a non-loopback ``host`` unless ``allow_remote``: viser has no login, so anyone who can
+    reach the port sees and edits the data."""
+    if host not in LOOPBACK_HOSTS and not allow_remote:
+        raise CliError(
+            f"--host {host}: expected a loopback address (127.0.0.1, localhost or ::1); anyone who can reach "
+            "the port sees and edits the data, so pass --allow-remote to serve on another address"
+        )
+
+
+def warn_if_remote(args: argparse.Namespace) -> None:
+    if args.host not in LOOPBACK_HOSTS:
+        print(f"scenemark: warning: serving on {args.host}: anyone who can reach port {args.port} sees and edits "
+              "these anchors (there is no login)", file=sys.stderr)
+
+
+def run_app(store: Store, data: DataDir, video: Video, cache, args: argparse.Namespace, server=None) -> int:
+    """Serve the annotator for ``video`` until Ctrl-C (on ``server`` if one is already running)."""
+    from .app import AnnotatorApp, serve_forever
+
+    if server is None:
+        warn_if_remote(args)
+    app = AnnotatorApp.start(store, data, video, cache, host=args.host, port=args.port, author=args.author, server=server)
+    print(f"video {video.id}: {video.name}, {video.frame_count} frames; annotator at {app.url} (Ctrl-C to stop)", flush=True)
+    serve_forever(app)
+    print("scenemark: stopped", file=sys.stderr)
     return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from annotator.framecache import open_cache
+
+    from .ingest import load_or_build_cache
+
+    from .app import page_progress, start_server
+
+    check_serve_host(args.host, args.allow_remote)
+    store, data = open_data(args)
+    with store:
+        try:
+            video = store.get_video(args.video)
+        except ValueError:
+            if not Path(args.video).exists():
+                raise CliError(f"{args.video}: expected a stored video id, name or path, or a video file or image folder to ingest") from None
+            video = None
+        cache = None if video is None else open_cache(data.cache, video.fingerprint)
+        if cache is not None:
+            return run_app(store, data, video, cache, args)
+        # A new video, or one whose cache was removed: decode it while the page already shows progress.
+        name = Path(args.video).name if video is None else video.name
+        warn_if_remote(args)
+        server = start_server(args.host, args.port)
+        print(f"decoding {name}; progress also at http://{'localhost' if args.host in LOOPBACK_HOSTS else args.host}:"
+              f"{server.get_port()}", file=sys.stderr, flush=True)
+        try:
+            with progress_bar(f"decoding {name}") as terminal, page_progress(server, f"Decoding {name}") as page:
+                def update(done: int, total: int | None) -> None:
+                    terminal(done, total)
+                    page(done, total)
+
+                if video is None:
+                    result = ingest(store, data, args.video, fps=args.fps, progress=update)
+                    video, cache = result.video, result.cache
+                else:
+                    cache, _ = load_or_build_cache(Path(video.path), data, video.fps if video.kind == "images" else None, update)
+        except BaseException:
+            server.stop()
+            raise
+        return run_app(store, data, video, cache, args, server=server)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -256,6 +334,13 @@ def format_report(r: dict) -> str:
 # ----------------------------------------------------------------------------- parser
 
 
+def add_serve_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1, this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port is replaced by the next free one)")
+    p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host (there is no login)")
+    p.add_argument("--author", default="browser", help="author recorded with the edits (default browser)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     db = argparse.ArgumentParser(add_help=False)
     db.add_argument("--db", default=str(DEFAULT_DB), help=f"SQLite database (default {DEFAULT_DB}); caches and runs live beside it")
@@ -266,7 +351,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", parents=[db], help="generate and ingest the synthetic demo drives")
     p.add_argument("--minutes", type=float, default=3.0, help="length of each demo drive (default 3)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-serve", action="store_true", help="prepare the demo only; do not open the annotator")
+    add_serve_options(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("serve", parents=[db], help="annotate a video in the browser (ingests it first if new)")
+    p.add_argument("video", help="stored video id, name or path, or a new video file or image folder")
+    p.add_argument("--fps", type=float, help="frame rate for a new image folder (default 10)")
+    add_serve_options(p)
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("synth", parents=[db], help="render synthetic drives (video, truth, trajectory, anchors)")
     p.add_argument("outdir")

@@ -112,3 +112,51 @@ def test_missing_and_non_video_inputs_fail_clearly(env, capsys) -> None:
     assert "notes.mp4" in capsys.readouterr().err
     assert run("anchors", "export", "7", "--db", str(db)) == 1
     assert "ingest it first" in capsys.readouterr().err
+
+
+@pytest.fixture
+def served(monkeypatch):
+    """Replace the blocking serve loop: record each app the CLI started (and its page state), then close it."""
+    import server.app
+
+    apps: list[dict] = []
+
+    def serve_once(app, stop=None) -> None:
+        session = app.open_session(app.server.gui, None)  # what a browser would get
+        apps.append({"url": app.url, "video": app.video.name, "anchors": [(a.frame, a.label) for a in session.snapshot.anchors],
+                     "frames": app.cache.n_frames, "status": session.status})
+        app.close()
+
+    monkeypatch.setattr(server.app, "serve_forever", serve_once)
+    return apps
+
+
+def test_serve_ingests_a_new_video_then_serves_it_by_id(env, served, capsys) -> None:
+    video, db, _ = env
+    assert run("serve", str(video), "--db", str(db), "--port", "0") == 0
+    out = capsys.readouterr().out
+    assert "video 1: clip.mp4, 40 frames; annotator at http://localhost:" in out
+    assert served[0]["url"].startswith("http://localhost:") and served[0]["frames"] == 40
+    assert served[0]["status"] == "scenemark ready: clip.mp4, 40 frames at 10 fps"
+    assert run("serve", "1", "--db", str(db), "--port", "0") == 0  # stored: no second ingest
+    with open_store(db) as store:
+        assert len(store.list_videos()) == 1
+    assert run("serve", "no-such-video", "--db", str(db)) == 1
+    assert "no-such-video: expected a stored video id, name or path" in capsys.readouterr().err
+
+
+def test_serve_refuses_a_remote_host_without_allow_remote(env, served, capsys) -> None:
+    video, db, _ = env
+    assert run("serve", str(video), "--db", str(db), "--host", "0.0.0.0") == 1
+    err = capsys.readouterr().err
+    assert "--host 0.0.0.0: expected a loopback address" in err and "--allow-remote" in err
+    assert served == [] and not db.exists()  # refused before anything was opened
+
+
+def test_demo_opens_part_one_with_its_anchors(tmp_path, served, capsys) -> None:
+    db = tmp_path / "data" / "scenemark.db"
+    assert run("demo", "--db", str(db), "--minutes", "0.1", "--port", "0") == 0
+    assert "demo ready:" in capsys.readouterr().out
+    assert served[0]["video"] == "part1.mp4" and served[0]["anchors"]
+    assert run("demo", "--db", str(db), "--minutes", "0.1", "--no-serve") == 0
+    assert len(served) == 1
