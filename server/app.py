@@ -729,7 +729,8 @@ class ClientSession:
     def _deliver(self, name: str, content: bytes) -> None:
         self.last_download = (name, content)
         if self.client is not None:
-            self.client.send_file_download(name, content)
+            # Saved at once, as a download button should; viser's default only offers a link.
+            self.client.send_file_download(name, content, save_immediately=True)
 
     def download_json(self) -> None:
         """Send the anchor set as scenemark JSON (the bytes ``scenemark anchors export`` writes)."""

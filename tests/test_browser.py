@@ -1,0 +1,139 @@
+"""The annotator in a real browser: headless Debian chromium driven by Playwright.
+
+Open the page, scrub, drop three anchors (two by keys, one by a button), undo one, reload and see
+the same anchors, download the JSON and check it, upload a bad file and see the CLI's error with
+nothing changed. A screenshot is saved to ``test-artifacts/annotator.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from pathlib import Path
+
+import pytest
+
+from annotator.anchors import Anchor
+from server.app import READY_TEXT, AnnotatorApp
+from server.ingest import ingest
+from server.paths import DataDir
+from store import open_store
+from tests.browser import chromium_page, wait_for_clients
+from tests.test_video import write_barcode_video
+
+pytestmark = pytest.mark.browser
+
+N = 90  # frames, 30 fps
+ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
+VIEWPORT = (1500, 950)
+
+
+@pytest.fixture
+def served(tmp_path):
+    clip = write_barcode_video(tmp_path / "clip.mp4", N)
+    data = DataDir(tmp_path / "data" / "scenemark.db")
+    store = open_store(data.db)
+    result = ingest(store, data, clip)
+    app = AnnotatorApp.start(store, data, result.video, result.cache, port=0)
+    yield app, store, result.video
+    app.close()
+    store.close()
+
+
+def eventually(check, timeout: float = 10.0, what: str = "condition"):
+    """Poll ``check`` until it returns a truthy value (the page and the server are asynchronous)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = check()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def open_page(page, app) -> None:
+    page.goto(app.url)
+    page.get_by_text(READY_TEXT).first.wait_for(timeout=30_000)
+    wait_for_clients(app.server)
+
+
+def focus_canvas(page) -> None:
+    # Hotkeys need the focus outside text fields; the page's own html element takes the click.
+    page.mouse.click(VIEWPORT[0] * 0.6, VIEWPORT[1] * 0.63)
+
+
+def slider_value(page) -> int:
+    return int(page.get_by_role("slider").first.get_attribute("aria-valuenow"))
+
+
+def test_annotate_reload_export_and_reject_a_bad_upload(served, tmp_path):
+    app, store, video = served
+    with chromium_page(VIEWPORT) as page:
+        open_page(page, app)
+        first_image = page.locator("img[src^='blob:']").first.get_attribute("src")
+
+        # Scrub: keyboard on the slider moves it and the picture follows.
+        slider = page.get_by_role("slider").first
+        slider.focus()
+        for _ in range(5):
+            page.keyboard.press("ArrowRight")
+        eventually(lambda: slider_value(page) == 5, what="slider at frame 5")
+        eventually(lambda: page.locator("img[src^='blob:']").first.get_attribute("src") != first_image,
+                   what="a new frame image")
+
+        # Anchor 1 by key at frame 5: digit 1 = SR.
+        focus_canvas(page)
+        page.keyboard.press("1")
+        eventually(lambda: [(a.frame, a.label) for a in store.anchors(video.id)] == [(5, "SR")], what="SR at 5")
+
+        # Step +10 twice with L's big brother (U/O = ±10), then drop TR by key 2 at frame 25.
+        page.keyboard.press("o")
+        page.keyboard.press("o")
+        eventually(lambda: slider_value(page) == 25, what="slider at frame 25")
+        page.keyboard.press("2")
+        eventually(lambda: len(store.anchors(video.id)) == 2, what="second anchor")
+
+        # Anchor 3 by button: seek with the button group to frame 35, then the "AT" button.
+        page.get_by_role("button", name="+10", exact=True).click()
+        eventually(lambda: slider_value(page) == 35, what="slider at frame 35")
+        page.get_by_role("button", name="AT", exact=True).click()
+        expected = [Anchor(5, "SR"), Anchor(25, "TR"), Anchor(35, "AT")]
+        eventually(lambda: store.anchors(video.id) == expected, what="three anchors")
+
+        # Undo the last one by key.
+        focus_canvas(page)
+        page.keyboard.press("z")
+        eventually(lambda: store.anchors(video.id) == expected[:2], what="undo of the AT anchor")
+        eventually(lambda: page.get_by_text("Undo: 2 · Redo: 1").count() > 0, what="undo counts in the page")
+
+        # Reload: the page shows the stored anchors again (the anchor list names them).
+        page.reload()
+        page.get_by_text(READY_TEXT).first.wait_for(timeout=30_000)
+        eventually(lambda: page.get_by_text(re.compile(r"\bTR\b")).count() > 0, what="anchors after reload")
+        table = page.locator("table").filter(has_text="TR").first.inner_text()
+        assert "SR" in table and "TR" in table and "AT" not in table
+
+        # Export JSON: the downloaded file is the stored anchor set.
+        page.get_by_text("Import / export", exact=True).click()
+        with page.expect_download() as download_info:
+            page.get_by_role("button", name="Download JSON").click()
+        downloaded = tmp_path / "export.json"
+        download_info.value.save_as(downloaded)
+        doc = json.loads(downloaded.read_text())
+        assert doc["format"] == "scenemark.anchors" and doc["video"]["frames"] == N
+        assert doc["anchors"] == [{"frame": 5, "label": "SR"}, {"frame": 25, "label": "TR"}]
+
+        # A bad upload shows the reader's error and changes nothing.
+        bad = tmp_path / "bad.csv"
+        bad.write_text("frame,label\n3,SR\n500,XX\n")
+        before = store.anchor_revision(video.id)
+        page.locator("input[type=file]").first.set_input_files(str(bad))
+        error = page.get_by_text(re.compile(r"bad\.csv.*line 3")).first
+        error.wait_for(timeout=10_000)
+        assert store.anchors(video.id) == expected[:2]
+        assert store.anchor_revision(video.id) == before
+
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "annotator.png"))
