@@ -1,0 +1,171 @@
+"""The similarity-coloured trajectory: pure colour/geometry/picking helpers with exact numbers, and
+the view on a real in-process viser server (points, colour modes, marker, click-to-seek, no-track)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+import viser
+
+from annotator.anchors import Anchor
+from server.paths import DataDir
+from server.pipeline import embeddings_path
+from server.trajectory_view import (
+    COLOUR_MODES,
+    TrackGeometry,
+    TrajectoryView,
+    frame_positions,
+    label_colors,
+    pick_frame,
+    ray_ground_point,
+    similarity_colors,
+    trajectory_status,
+)
+from store import open_store
+
+N = 40
+COLORS = {"SR": "#3b82f6", "TR": "#f59e0b", "AT": "#ef4444"}
+
+
+def test_frame_positions_interpolate_between_samples_and_leave_the_rest_unknown() -> None:
+    xy = frame_positions(np.array([1, 3]), np.array([0.0, 2.0]), np.array([10.0, 14.0]), 5)
+    assert np.isnan(xy[0]).all() and np.isnan(xy[4]).all()
+    np.testing.assert_array_equal(xy[1:4], [[0, 10], [1, 12], [2, 14]])
+
+
+def test_similarity_colours_run_blue_to_red() -> None:
+    rgb = similarity_colors(np.array([-1.0, 0.0, 1.0, 0.5, np.nan, 7.0]))
+    assert rgb.dtype == np.uint8 and rgb.shape == (6, 3)
+    assert rgb[0].tolist() == [0, 0, 128]  # -1: blue
+    assert rgb[2].tolist() == [128, 0, 0]  # +1: red
+    assert rgb[3].tolist() == [255, 128, 0]
+    assert rgb[4].tolist() == rgb[0].tolist() and rgb[5].tolist() == rgb[2].tolist()  # NaN -> -1, clipped
+
+
+def test_label_colours_use_category_colours_and_grey_for_no_label() -> None:
+    rgb = label_colors(np.array([0, 2, -1, 9]), ["SR", "TR", "AT"], COLORS)
+    assert rgb.tolist() == [[59, 130, 246], [239, 68, 68], [150, 150, 150], [150, 150, 150]]
+
+
+def test_ray_meets_the_ground_or_not() -> None:
+    np.testing.assert_allclose(ray_ground_point((0, 0, 10), (0.1, 0.2, -1)), [1.0, 2.0])
+    assert ray_ground_point((0, 0, 10), (1, 0, 0)) is None  # parallel
+    assert ray_ground_point((0, 0, 10), (0, 0, 1)) is None  # pointing away
+
+
+def test_pick_frame_takes_the_nearest_point_within_the_radius() -> None:
+    positions = np.array([[0, 0], [10, 0], [np.nan, np.nan], [20, 0]], float)
+    assert pick_frame(positions, np.array([9.0, 1.0]), radius=2.0) == 1
+    assert pick_frame(positions, np.array([15.0, 9.0]), radius=2.0) is None
+    assert pick_frame(positions, None, radius=2.0) is None
+
+
+def test_geometry_recentres_known_points() -> None:
+    g = TrackGeometry.of(np.array([[1000, 2000], [np.nan, np.nan], [1010, 2004]], float))
+    np.testing.assert_array_equal(g.centre, [1005, 2002])
+    assert g.extent == 10.0
+    points, frames = g.scene_points()
+    assert frames.tolist() == [0, 2]
+    np.testing.assert_array_equal(points, [[-5, -2, 0], [5, 2, 0]])
+    assert g.scene_xy(1) is None
+
+
+def test_status_lines() -> None:
+    assert "No trajectory" in trajectory_status(None, 0, 10, False)
+    assert trajectory_status("gps", 10, 10, True) == "Trajectory: gps · metres · 10/10 frames placed"
+    assert "scale unknown" in trajectory_status("odometry", 5, 10, True)
+    assert "need a trained model" in trajectory_status("gps", 10, 10, False)
+
+
+# ----------------------------------------------------------------------------- the view, in-process
+
+
+@dataclass
+class FakeSession:
+    """The parts of server.app.ClientSession the view uses."""
+
+    app: Any
+    gui: Any
+    client: Any = None
+    frame: int = 0
+    review_run: Any = None
+    frame_listeners: list = field(default_factory=list)
+    run_listeners: list = field(default_factory=list)
+    seeks: list = field(default_factory=list)
+
+    def seek(self, frame: int) -> None:
+        self.seeks.append(frame)
+
+
+@pytest.fixture
+def world(tmp_path: Path):
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    data = DataDir(tmp_path / "scenemark.db")
+    store = open_store(data.db)
+    video = store.add_video(str(tmp_path / "v.mp4"), "v.mp4", "f" * 32, 10.0, N, 64, 48)
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(20, "TR")], None, "test")
+    snapshot = SimpleNamespace(categories=tuple(store.categories()), anchors=tuple(store.anchors(video.id)))
+    app = SimpleNamespace(store=store, data=data, video=video, cache=SimpleNamespace(n_frames=N), server=server,
+                          snapshot=snapshot, listeners=[])
+    yield app
+    store.close()
+    server.stop()
+
+
+def test_no_trajectory_state(world) -> None:
+    view = TrajectoryView.attach(FakeSession(world, world.server.gui))
+    assert view.geometry is None
+    assert "No trajectory" in view.handles["status"].content
+    view.on_frame(5)  # nothing to move, and no error
+    view.close()
+
+
+def test_points_colours_marker_and_click(world) -> None:
+    store, video = world.store, world.video
+    frames = np.arange(0, N, 2)
+    store.set_trajectory(video.id, frames, frames * 1.0, np.zeros(len(frames)), "gps")
+    # A finished run with embeddings: frames 0-19 point one way, 20-39 the opposite way.
+    run = store.create_run(video.id, "fast", {"steps": 1})
+    store.update_run(run.id, status="running")
+    run = store.update_run(run.id, status="done")
+    z = np.zeros((N, 4), np.float32)
+    z[:20, 0], z[20:, 0] = 1.0, -1.0
+    path = embeddings_path(world.data, run.id, video.id)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path, z)
+    labels = np.r_[np.zeros(20, int), np.ones(20, int)]
+    store.put_predictions(run.id, video.id, labels, np.zeros((N, 2)), codes=["SR", "TR"])
+
+    session = FakeSession(world, world.server.gui, review_run=run)
+    view = TrajectoryView.attach(session)
+    assert view.handles["status"].content == "Trajectory: gps · metres · 39/40 frames placed"
+    assert len(view.frame_ids) == 39  # frame 39 lies after the last sample
+    colours = np.asarray(view._points.colors)
+    assert colours[:10].tolist() == [[128, 0, 0]] * 10  # similar to frame 0: red
+    assert colours[20:].tolist() == [[0, 0, 128]] * 19  # opposite: blue
+
+    session.frame_listeners[0](30)  # playback reaches frame 30: marker moves there
+    np.testing.assert_allclose(view._marker.position, (30 - 19, 0, 0))
+    view.recolour()
+    assert np.asarray(view._points.colors)[0].tolist() == [0, 0, 128]
+
+    view.handles["colour_by"].value = COLOUR_MODES[1]  # predicted label colours
+    assert np.asarray(view._points.colors)[[0, 25]].tolist() == [[59, 130, 246], [245, 158, 11]]
+    view.handles["colour_by"].value = COLOUR_MODES[2]  # reference label colours
+    assert np.asarray(view._points.colors)[[0, 25]].tolist() == [[59, 130, 246], [245, 158, 11]]
+
+    # A click ray straight down onto x = 12 (scene x = 12 - 19) jumps to frame 12; far off does nothing.
+    view._on_click(SimpleNamespace(client_id=0, ray_origin=(12 - 19.0, 0.0, 50.0), ray_direction=(0.0, 0.0, -1.0)))
+    view._on_click(SimpleNamespace(client_id=0, ray_origin=(0.0, 30.0, 50.0), ray_direction=(0.0, 0.0, -1.0)))
+    assert session.seeks == [12]
+
+    session.run_listeners[0](None)  # no model: similarity mode greys out, status says why
+    view.handles["colour_by"].value = COLOUR_MODES[0]
+    assert np.asarray(view._points.colors)[0].tolist() == [150, 150, 150]
+    assert "need a trained model" in view.handles["status"].content
+    view.close()
