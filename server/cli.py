@@ -129,19 +129,31 @@ def _video_json(store: Store, v: Video) -> dict:
     }
 
 
+def write_output(text: str, output: str | None) -> None:
+    """``text`` to standard output (None or "-") or to the file ``output``."""
+    if output in (None, "-"):
+        sys.stdout.write(text)
+    else:
+        Path(output).write_text(text, encoding="utf-8")
+        print(f"wrote {output}", file=sys.stderr)
+
+
 def cmd_anchors_export(args: argparse.Namespace) -> int:
+    from annotator.formats import export_anchors, labelstudio_config
+
     store, _ = open_data(args)
     with store:
         video = video_ref(store, args.video)
         if args.format == "csv":
             text = anchors_to_csv(store.anchors(video.id))
-        else:
+        elif args.format == "json":
             text = anchor_set_to_json(anchor_set_of(store, video))
-    if args.output in (None, "-"):
-        sys.stdout.write(text)
-    else:
-        Path(args.output).write_text(text, encoding="utf-8")
-        print(f"wrote {args.output}", file=sys.stderr)
+        else:
+            text = export_anchors(anchor_set_of(store, video), args.format)
+        if args.labelstudio_config:
+            Path(args.labelstudio_config).write_text(labelstudio_config(store.categories()), encoding="utf-8")
+            print(f"wrote {args.labelstudio_config}", file=sys.stderr)
+    write_output(text, args.output)
     return 0
 
 
@@ -149,9 +161,35 @@ def cmd_anchors_import(args: argparse.Namespace) -> int:
     store, _ = open_data(args)
     with store:
         video = video_ref(store, args.video)
-        imported = read_anchor_file(Path(args.file), store, video.frame_count, video.fingerprint)
-        n = import_anchors(store, video, imported, author=args.author)
-    print(f"video {video.id}: {n} anchors from {args.file}")
+        fmt = None if args.format == "auto" else args.format
+        read = read_anchor_file(Path(args.file), store, video.frame_count, video.fingerprint, video.fps, fmt)
+        n = import_anchors(store, video, read.imported, author=args.author)
+    for note in read.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"video {video.id}: {n} anchors from {args.file} ({read.format})")
+    return 0
+
+
+def cmd_predictions_export(args: argparse.Namespace) -> int:
+    from annotator.formats import export_predictions
+
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        pred = store.predictions(args.run, video.id)
+        if pred is None:
+            raise CliError(f"run {args.run} has no predictions for video {video.id}; run: scenemark predict {args.run} {video.id}")
+        text = export_predictions(
+            args.format,
+            frames=pred.frames,
+            labels=list(pred.labels),
+            codes=list(pred.codes),
+            divergences=pred.divergences,
+            video=VideoInfo(video.name, video.frame_count, video.fps, video.fingerprint),
+            categories=store.categories(),
+            run_id=args.run,
+        )
+    write_output(text, args.output)
     return 0
 
 
@@ -283,12 +321,45 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_predict(args: argparse.Namespace) -> int:
     from . import pipeline
 
+    if args.online:
+        return cmd_predict_online(args)
     store, data = open_data(args)
     with store, progress_bar("embedding") as update:
         video = video_ref(store, args.video)
         labels = pipeline.predict_video(store, data, args.run, video.id, progress=update)
     counts = {code: int((labels == i).sum()) for i, code in enumerate(pipeline.load_profiles(data.run_dir(args.run) / "profiles.npz").codes)}
     print(f"run {args.run} on video {video.id} ({video.name}): {len(labels)} frames labelled " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
+
+
+def cmd_predict_online(args: argparse.Namespace) -> int:
+    """Label frames as they are decoded from a file or camera; one line (or JSON object) per frame."""
+    import time
+
+    from annotator.online import label_stream, model_frames_of, summarize
+
+    from . import pipeline
+
+    store, data = open_data(args)
+    with store:
+        labeler, codes = pipeline.online_labeler(store, data, args.run)
+    frames = model_frames_of(args.video, fps=args.fps)
+    if args.max_frames is not None:
+        import itertools
+
+        frames = itertools.islice(frames, args.max_frames)
+    results = []
+    start = time.perf_counter()
+    for r in label_stream(labeler, frames):
+        results.append(r)
+        if args.json:
+            print(json.dumps({"frame": r.frame, "label": codes[r.label], "latency_ms": round(r.label_ms, 2),
+                              "divergences": {c: round(float(d), 6) for c, d in zip(codes, r.divergences)}}), flush=True)
+        else:
+            print(f"{r.frame:>7} {codes[r.label]:<6} {r.label_ms:7.1f} ms", flush=True)
+    s = summarize(results, time.perf_counter() - start)
+    print(f"run {args.run}: {s.frames} frames online at {s.fps:.1f} frames/s; latency p50 {s.label_ms_p50:.1f} ms, "
+          f"p95 {s.label_ms_p95:.1f} ms (decode wait p50 {s.wait_ms_p50:.1f} ms)", file=sys.stderr)
     return 0
 
 
@@ -382,14 +453,28 @@ def build_parser() -> argparse.ArgumentParser:
     asub = p.add_subparsers(dest="anchors_command", required=True, metavar="ACTION")
     e = asub.add_parser("export", parents=[db], help="write a video's anchors as JSON or CSV")
     e.add_argument("video", help="video id, path or name")
-    e.add_argument("--format", choices=["json", "csv"], default="json")
+    e.add_argument("--format", choices=["json", "csv", "labelstudio", "cvat", "via"], default="json",
+                   help="scenemark json/csv, Label Studio TimelineLabels, CVAT tags or VIA 3 CSV (docs/formats.md)")
     e.add_argument("-o", "--output", help="file to write (default: standard output)")
+    e.add_argument("--labelstudio-config", metavar="FILE", help="also write the Label Studio labeling config (XML)")
     e.set_defaults(func=cmd_anchors_export)
     i = asub.add_parser("import", parents=[db], help="replace a video's anchors by a file's (all or nothing)")
     i.add_argument("video", help="video id, path or name")
-    i.add_argument("file", help="scenemark JSON or CSV frame,label")
+    i.add_argument("file", help="scenemark JSON or CSV, Label Studio JSON, CVAT JSON or VIA 3 CSV")
+    i.add_argument("--format", choices=["auto", "scenemark-json", "scenemark-csv", "labelstudio", "cvat", "via"],
+                   default="auto", help="the file's format (default: detect it)")
     i.add_argument("--author", default="cli")
     i.set_defaults(func=cmd_anchors_import)
+
+    p = sub.add_parser("predictions", parents=[db], help="export a run's per-frame labels")
+    psub = p.add_subparsers(dest="predictions_command", required=True, metavar="ACTION")
+    e = psub.add_parser("export", parents=[db], help="write a run's labels of a video")
+    e.add_argument("run", type=int)
+    e.add_argument("video", help="video id, path or name")
+    e.add_argument("--format", choices=["csv", "labelstudio", "cvat", "via"], default="csv",
+                   help="per-frame CSV with divergences, or ranges in Label Studio, CVAT or VIA 3 form")
+    e.add_argument("-o", "--output", help="file to write (default: standard output)")
+    e.set_defaults(func=cmd_predictions_export)
 
     p = sub.add_parser("train", parents=[db], help="train an encoder from a video's anchors and label it")
     p.add_argument("video", help="video id, path or name")
@@ -400,7 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("predict", parents=[db], help="label every frame of a video with a finished run")
     p.add_argument("run", type=int)
-    p.add_argument("video", help="video id, path or name")
+    p.add_argument("video", help="video id, path or name; with --online: a video file, image folder or camera index")
+    p.add_argument("--online", action="store_true", help="label frames as they are decoded, printing each with its latency")
+    p.add_argument("--json", action="store_true", help="with --online: one JSON object per frame")
+    p.add_argument("--fps", type=float, help="with --online: frame rate of an image folder")
+    p.add_argument("--max-frames", type=int, help="with --online: stop after this many frames")
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("report", parents=[db], help="TP/AG/FN, accuracy, confusion and S~ of a run on a video")

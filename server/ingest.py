@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Callable
 
 from annotator.framecache import FrameCache, build_cache, open_cache
-from annotator.interchange import AnchorImport, parse_anchor_file
+from annotator.formats import FormatImport, read_format_file
+from annotator.interchange import AnchorImport
 from annotator.trajectory import Trajectory, parse_trajectory_csv
 from annotator.video import open_source
 from store import Store, Video
@@ -48,12 +49,20 @@ def read_trajectory(path: Path, n_frames: int) -> Trajectory:
     return parse_trajectory_csv(Path(path).read_bytes(), source=str(path), n_frames=n_frames)
 
 
-def read_anchor_file(path: Path, store: Store, n_frames: int, video_fingerprint: str | None) -> AnchorImport:
-    """Parse and validate an anchor file for a video of ``n_frames`` frames (raises AnchorFileError)."""
-    return parse_anchor_file(
+def read_anchor_file(
+    path: Path, store: Store, n_frames: int, video_fingerprint: str | None, fps: float, fmt: str | None = None
+) -> FormatImport:
+    """Parse and validate an anchor file of any supported format for one video (raises AnchorFileError).
+
+    ``fmt`` None detects the format: scenemark JSON or CSV, Label Studio, CVAT or VIA 3 (which
+    needs ``fps``: its times are seconds).
+    """
+    return read_format_file(
         Path(path),
         n_frames=n_frames,
-        known_labels=[c.code for c in store.categories()],
+        fps=fps,
+        known_categories=store.categories(),
+        fmt=fmt,
         fingerprint=video_fingerprint,
     )
 
@@ -82,7 +91,8 @@ def ingest(
     path = Path(path).resolve()
     cache, built = load_or_build_cache(path, data, fps, progress)
     traj = read_trajectory(Path(trajectory), cache.n_frames) if trajectory else None
-    imported = read_anchor_file(Path(anchors), store, cache.n_frames, cache.fingerprint) if anchors else None
+    read = read_anchor_file(Path(anchors), store, cache.n_frames, cache.fingerprint, cache.fps) if anchors else None
+    imported = read.imported if read is not None else None
 
     video = store.add_video(
         str(path),

@@ -160,3 +160,73 @@ def test_demo_opens_part_one_with_its_anchors(tmp_path, served, capsys) -> None:
     assert served[0]["video"] == "part1.mp4" and served[0]["anchors"]
     assert run("demo", "--db", str(db), "--minutes", "0.1", "--no-serve") == 0
     assert len(served) == 1
+
+
+@pytest.mark.parametrize("fmt", ["labelstudio", "cvat", "via"])
+def test_other_tools_formats_round_trip_through_the_cli(env, capsys, fmt) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    (tmp / "a.csv").write_text("frame,label\n0,SR\n7,TR\n8,AT\n39,SR\n")
+    run("anchors", "import", "1", str(tmp / "a.csv"), "--db", str(db))
+    exported = tmp / f"a.{fmt}"
+    assert run("anchors", "export", "1", "--format", fmt, "-o", str(exported), "--db", str(db)) == 0
+    (tmp / "b.csv").write_text("frame,label\n0,AT\n")
+    run("anchors", "import", "1", str(tmp / "b.csv"), "--db", str(db))
+    capsys.readouterr()
+    assert run("anchors", "import", "1", str(exported), "--db", str(db)) == 0  # format detected
+    assert f"({fmt})" in capsys.readouterr().out
+    with open_store(db) as store:
+        assert store.anchors(1) == [Anchor(0, "SR"), Anchor(7, "TR"), Anchor(8, "AT"), Anchor(39, "SR")]
+
+
+def test_labelstudio_export_writes_its_labeling_config(env, capsys) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    config = tmp / "config.xml"
+    assert run("anchors", "export", "1", "--format", "labelstudio", "--labelstudio-config", str(config), "--db", str(db)) == 0
+    assert "<TimelineLabels" in config.read_text() and 'value="SR"' in config.read_text()
+
+
+def test_predictions_export_needs_predictions_then_writes_csv(env, capsys) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    with open_store(db) as store:
+        r = store.create_run(1, "fast", {"steps": 1})
+        store.update_run(r.id, status="running")
+        store.update_run(r.id, status="done")
+    assert run("predictions", "export", str(r.id), "1", "--db", str(db)) == 1
+    assert "has no predictions" in capsys.readouterr().err
+    with open_store(db) as store:
+        labels = np.r_[np.zeros(20, int), np.ones(20, int)]
+        store.put_predictions(r.id, 1, labels, np.tile([0.25, 0.5], (40, 1)), codes=["SR", "TR"])
+    assert run("predictions", "export", str(r.id), "1", "--db", str(db)) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "frame,label,divergence_SR,divergence_TR"
+    assert lines[1].startswith("0,SR,0.25") and lines[-1].startswith("39,TR,") and len(lines) == 41
+    assert run("predictions", "export", str(r.id), "1", "--format", "labelstudio", "--db", str(db)) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ranges = [(x["value"]["ranges"][0]["start"], x["value"]["ranges"][0]["end"]) for x in doc[0]["predictions"][0]["result"]]
+    assert ranges == [(1, 20), (21, 40)]  # Label Studio frames are 1-based, inclusive
+
+
+def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    (tmp / "a.csv").write_text("frame,label\n0,SR\n12,TR\n25,AT\n")
+    run("anchors", "import", "1", str(tmp / "a.csv"), "--db", str(db))
+    assert run("train", "1", "--steps", "2", "--db", str(db)) == 0
+    run_id = int(capsys.readouterr().out.split()[-1])
+    assert run("predict", str(run_id), "1", "--db", str(db)) == 0
+    capsys.readouterr()
+    assert run("predict", str(run_id), str(video), "--online", "--json", "--max-frames", "6", "--db", str(db)) == 0
+    captured = capsys.readouterr()
+    rows = [json.loads(line) for line in captured.out.splitlines()]
+    assert [r["frame"] for r in rows] == list(range(6))
+    assert all(r["label"] in ("SR", "TR", "AT") and r["latency_ms"] > 0 for r in rows)
+    assert "6 frames online at" in captured.err
+    # Online labels are the offline ones (same decode path, same model, DS against the training frames).
+    with open_store(db) as store:
+        offline = list(store.predictions(run_id, 1).labels[:6])
+    assert [r["label"] for r in rows] == offline
+    assert run("predict", str(run_id), str(tmp / "missing.mp4"), "--online", "--db", str(db)) == 1
+    assert "missing.mp4" in capsys.readouterr().err
