@@ -135,7 +135,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         hooks.say("training")
         result = train(
             cache.model_frames,
-            [a.frame for a in snapshot.anchors],
+            list(snapshot.anchors),  # Anchor objects: category pairing needs their labels
             config,
             out_dir=out_dir,
             progress=hooks.train_progress,
@@ -276,3 +276,14 @@ def _nan_to_none(m: np.ndarray) -> list:
 
 def dumps(obj: dict) -> str:
     return json.dumps(obj, indent=2, allow_nan=False)
+
+
+def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None = None):
+    """An OnlineLabeler for a finished run (its encoder, training embeddings and SCPs) and its codes."""
+    from annotator.online import OnlineLabeler
+
+    run = finished_run(store, run_id)
+    stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
+    z_train = np.load(embeddings_path(data, run.id, run.video_id))
+    model = load_model(run.checkpoint_path, device=device)
+    return OnlineLabeler(model, z_train, stored.profiles, stored.bins, device=device), stored.codes
