@@ -1,12 +1,15 @@
 """scenemark's SQLite store (sqlite-utils, WAL): plain values in and out, no torch."""
 
 from .database import BUSY_TIMEOUT_S, DEFAULT_DB_PATH, Store, open_store, utc_now
-from .errors import MigrationError, StoreError
+from .errors import JobConflictError, MigrationError, StoreError
 from .records import (
+    ACTIVE_JOB_STATUSES,
+    JOB_KINDS,
     RUN_STATUSES,
     VERDICTS,
     VIDEO_KINDS,
     HistoryEntry,
+    Job,
     Predictions,
     Run,
     StoredAnchor,
@@ -19,6 +22,7 @@ from .records import (
 from .schema import MIGRATIONS, Migration, migrate, sql_migration, user_version
 
 __all__ = [
+    "ACTIVE_JOB_STATUSES",
     "BUSY_TIMEOUT_S",
     "DEFAULT_DB_PATH",
     "MIGRATIONS",
@@ -26,6 +30,9 @@ __all__ = [
     "VERDICTS",
     "VIDEO_KINDS",
     "HistoryEntry",
+    "JOB_KINDS",
+    "Job",
+    "JobConflictError",
     "Migration",
     "MigrationError",
     "Predictions",

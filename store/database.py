@@ -27,10 +27,12 @@ from annotator.categories import Category, validate_category
 
 from . import validate as check
 from .errors import StoreError
+from .jobs import JobTable
 from .records import (
     EDIT_ACTIONS,
     FINISHED_RUN_STATUSES,
     RUN_STATUSES,
+    RUN_TRANSITIONS,
     VERDICTS,
     VIDEO_KINDS,
     HistoryEntry,
@@ -48,15 +50,6 @@ from .schema import MIGRATIONS, Migration, migrate
 DEFAULT_DB_PATH = Path("./scenemark-data/scenemark.db")
 BUSY_TIMEOUT_S = 10.0
 
-# Allowed status changes; a status given equal to the current one is refused, so that two
-# processes cannot both move one queued run to 'running'.
-_RUN_TRANSITIONS: dict[str, tuple[str, ...]] = {
-    "queued": ("running", "failed", "cancelled"),
-    "running": ("done", "failed", "cancelled"),
-    "done": (),
-    "failed": (),
-    "cancelled": (),
-}
 _EDIT_ACTIONS_SQL = "(" + ", ".join(f"'{a}'" for a in EDIT_ACTIONS) + ")"
 _VIDEO_COLUMNS = "id, path, name, fingerprint, fps, frame_count, width, height, kind, cache_dir, created_at"
 
@@ -121,8 +114,8 @@ def open_store(
     return Store(db, file_path, clock)
 
 
-class Store:
-    """Videos, categories, anchors with undo/redo, trajectories, runs, predictions and verdicts."""
+class Store(JobTable):
+    """Videos, categories, anchors with undo/redo, trajectories, runs, predictions, verdicts and jobs."""
 
     def __init__(self, db: Database, path: Path, clock: Callable[[], str] = utc_now) -> None:
         self.db = db
@@ -837,7 +830,7 @@ class Store:
         with self._write() as conn:
             run = self._run(conn, run_id)
             if status is not None:
-                allowed = _RUN_TRANSITIONS[run.status]
+                allowed = RUN_TRANSITIONS[run.status]
                 if status not in allowed:
                     raise StoreError(
                         f"run {run.id} is {run.status!r}: cannot become {status!r}; expected one of {list(allowed)}"
@@ -851,6 +844,9 @@ class Store:
             if updates:
                 assignments = ", ".join(f"{column} = ?" for column in updates)
                 conn.execute(f"UPDATE runs SET {assignments} WHERE id = ?", (*updates.values(), run.id))
+            if status is not None:
+                # Its training job (if any) follows in the same transaction: the two never disagree.
+                self._sync_training_job(conn, run.id, status, updates.get("error"), now)
             return self._run(conn, run.id)
 
     def get_run(self, run_id: int) -> Run:

@@ -9,3 +9,7 @@ class StoreError(ValueError):
 
 class MigrationError(StoreError):
     """The database file could not be brought to this code's schema version."""
+
+
+class JobConflictError(StoreError):
+    """A job was refused because another job is queued or running on the same video."""

@@ -12,6 +12,15 @@ from annotator.anchors import Anchor
 VIDEO_KINDS = ("file", "images")
 RUN_STATUSES = ("queued", "running", "done", "failed", "cancelled")
 FINISHED_RUN_STATUSES = ("done", "failed", "cancelled")
+# Allowed status changes of a run (and of a job); a status given equal to the current one is
+# refused, so that two processes cannot both move one queued run to 'running'.
+RUN_TRANSITIONS: dict[str, tuple[str, ...]] = {
+    "queued": ("running", "failed", "cancelled"),
+    "running": ("done", "failed", "cancelled"),
+    "done": (),
+    "failed": (),
+    "cancelled": (),
+}
 VERDICTS = ("FN", "AG")  # paper Sec. IV-C: False Negative (wrong) / Arguable (reasonable) mismatch
 EDIT_ACTIONS = ("add", "relabel", "move", "delete", "import")
 HISTORY_TARGETS = ("anchor", "typical")
@@ -155,3 +164,47 @@ class TrainingSnapshot:
     anchors: list[Anchor]  # sorted by frame
     typical_frames: dict[str, int]
     anchor_revision: int
+
+
+JOB_KINDS = ("train", "predict")
+ACTIVE_JOB_STATUSES = ("queued", "running")
+
+
+@dataclass(frozen=True)
+class Job:
+    """A background job: train run ``run_id`` (on ``video_id``) or label ``video_id`` with run ``run_id``.
+
+    ``pid``/``host``/``process_start`` name the worker process (``process_start`` is its start time
+    in clock ticks after boot, from /proc, so a reused pid is told apart). ``heartbeat_at`` is unix
+    seconds. ``step``/``total``/``loss``/``eta_s`` are training progress; ``frames_done``/
+    ``frames_total`` the current embedding pass. ``loss_history`` holds (step, loss) points, at most
+    a few hundred (decimated), for a live curve.
+    """
+
+    id: int
+    kind: str  # 'train' | 'predict'
+    run_id: int
+    video_id: int
+    status: str
+    error: str | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    pid: int | None
+    host: str | None
+    process_start: int | None
+    heartbeat_at: float
+    cancel_requested: bool
+    stage: str | None
+    step: int
+    total: int
+    loss: float | None
+    eta_s: float | None
+    frames_done: int
+    frames_total: int
+    loss_history: tuple[tuple[int, float], ...] = field(repr=False)
+
+    @property
+    def active(self) -> bool:
+        """Queued or running: the job holds its video."""
+        return self.status in ACTIVE_JOB_STATUSES

@@ -184,7 +184,45 @@ def _v1_initial(conn: sqlite3.Connection) -> None:
     )
 
 
-MIGRATIONS: tuple[Migration, ...] = (Migration(1, "initial schema", _v1_initial),)
+# Background jobs (issue 5): one row per training or prediction job, with the worker process that
+# runs it, a heartbeat and live progress. A separate table rather than columns on ``runs`` so that the
+# frequent progress writes touch a small row and the Run record keeps its shape. A training job's
+# status mirrors its run's (Store.update_run changes both in one transaction).
+_V2_JOBS = """
+CREATE TABLE jobs (
+    id INTEGER PRIMARY KEY,
+    kind TEXT NOT NULL CHECK (kind IN ('train', 'predict')),
+    run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'done', 'failed', 'cancelled')),
+    error TEXT,
+    created_at TEXT NOT NULL,
+    started_at TEXT,
+    finished_at TEXT,
+    pid INTEGER,
+    host TEXT,
+    process_start INTEGER,
+    heartbeat_at REAL NOT NULL,
+    cancel_requested INTEGER NOT NULL DEFAULT 0 CHECK (cancel_requested IN (0, 1)),
+    stage TEXT,
+    step INTEGER NOT NULL DEFAULT 0 CHECK (step >= 0),
+    total INTEGER NOT NULL DEFAULT 0 CHECK (total >= 0),
+    loss REAL,
+    eta_s REAL,
+    frames_done INTEGER NOT NULL DEFAULT 0 CHECK (frames_done >= 0),
+    frames_total INTEGER NOT NULL DEFAULT 0 CHECK (frames_total >= 0),
+    loss_history_json TEXT NOT NULL DEFAULT '[]'
+);
+CREATE UNIQUE INDEX jobs_train_run ON jobs (run_id) WHERE kind = 'train';
+-- One job per video at a time, enforced by the file itself (two servers on one database included).
+CREATE UNIQUE INDEX jobs_active_video ON jobs (video_id) WHERE status IN ('queued', 'running');
+CREATE INDEX jobs_run ON jobs (run_id);
+"""
+
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration(1, "initial schema", _v1_initial),
+    sql_migration(2, "background jobs", _V2_JOBS),
+)
 
 
 def user_version(conn: sqlite3.Connection) -> int:

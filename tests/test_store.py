@@ -17,6 +17,7 @@ from annotator.anchors import Anchor
 from annotator.categories import DEFAULT_CATEGORIES, Category
 from store import (
     MIGRATIONS,
+    JobConflictError,
     Migration,
     MigrationError,
     Store,
@@ -71,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 1
+        assert user_version(conn) == len(MIGRATIONS) == 2
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history",
@@ -93,11 +94,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1]
+    assert calls == [1, 2]
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1]
+    assert calls == [1, 2]
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -622,3 +623,117 @@ def test_import_creates_declared_categories_in_the_same_transaction(store: Store
             video, [Anchor(500, "XX")], None, "ann", new_categories=[Category("XX", "other", "#000000")]
         )
     assert dump(db_path) == before
+
+
+# ------------------------------------------------------------------------------ jobs (schema version 2)
+
+
+def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path) -> None:
+    with open_store(db_path, migrations=MIGRATIONS[:1], clock=FakeClock()) as s:
+        video = add_demo_video(s, frames=10)
+        s.set_anchor(video, 0, "SR", "ann")
+        s.set_anchor(video, 5, "TR", "ann")
+        done = s.create_run(video, "fast", {"steps": 3})
+        # update_run of this code also writes the jobs table, which a version-1 file lacks: raw SQL here.
+        s.db.conn.execute("UPDATE runs SET status = 'done', metrics_json = '{\"acc\": 0.5}' WHERE id = ?", (done.id,))
+        s.put_predictions(done.id, video, ["SR"] * 5 + ["TR"] * 5, np.zeros((10, 3)))
+        s.set_verdict(done.id, video, 2, 4, "AG", "fine", "ann")
+        s.create_run(video, "fast", {"steps": 4})  # a queued run from before jobs existed
+        assert user_version(s.db.conn) == 1
+    before = dump(db_path)
+    with open_store(db_path, clock=FakeClock()) as s:
+        assert user_version(s.db.conn) == 2
+        after = dump(db_path)
+        assert set(before) <= set(after)  # every old row and table, unchanged
+        assert [line for line in after if line not in before and line.startswith("INSERT")] == []
+        assert s.list_jobs() == [] and s.training_job(done.id) is None
+        assert [r.status for r in s.list_runs()] == ["queued", "done"]
+        job = s.create_training_job(video, "fast", {"steps": 5}, now=100.0)  # the new table works
+        assert (job.id, job.run_id, job.status, job.heartbeat_at, job.loss_history) == (1, 3, "queued", 100.0, ())
+
+
+def test_training_job_is_created_with_its_run_and_refuses_a_busy_video(store: Store) -> None:
+    video = add_demo_video(store)
+    job = store.create_training_job(video, "fast", {"steps": 3}, now=5.0)
+    assert (job.kind, job.run_id, job.video_id, job.status, job.pid, job.cancel_requested) == ("train", 1, video, "queued", None, False)
+    with pytest.raises(JobConflictError, match=r"^run 1 is already training video 1 \(queued\); cancel it or wait"):
+        store.create_training_job(video, "fast", {"steps": 3})
+    assert [r.id for r in store.list_runs()] == [1]  # the refused job left no run behind
+    with pytest.raises(StoreError, match=r"run 1 is 'queued': labelling a video needs a finished \('done'\) run"):
+        store.create_prediction_job(1, video)
+    other = add_demo_video(store, fingerprint="fp-b", name="b.mp4")
+    assert store.create_training_job(other, "fast", {}).run_id == 2  # another video is free
+    assert store.active_job(video) == job and [j.id for j in store.list_jobs(active_only=True)] == [2, 1]
+
+
+def test_run_status_moves_its_training_job_in_the_same_transaction(store: Store) -> None:
+    video = add_demo_video(store)  # t001
+    job = store.create_training_job(video, "fast", {})  # run t002, job t003
+    store.update_run(job.run_id, status="running")  # t004
+    assert (store.get_job(job.id).status, store.get_job(job.id).started_at) == ("running", "t004")
+    store.update_run(job.run_id, status="failed", error="boom")  # t005
+    failed = store.get_job(job.id)
+    assert (failed.status, failed.error, failed.finished_at, failed.active) == ("failed", "boom", "t005", False)
+    assert store.active_job(video) is None
+    store.create_training_job(video, "fast", {})  # the video is free again
+
+
+def test_prediction_job_status_transitions_and_cancel_flag(store: Store) -> None:
+    video = add_demo_video(store)
+    other = add_demo_video(store, fingerprint="fp-b", name="b.mp4")
+    run = store.create_training_job(video, "fast", {}).run_id
+    store.update_job_status(store.training_job(run).id, "running")  # a training job moves its run
+    store.update_job_status(store.training_job(run).id, "done")
+    assert store.get_run(run).status == "done"
+    job = store.create_prediction_job(run, other)
+    with pytest.raises(JobConflictError, match=rf"job {job.id} is already labelling video {other} with run {run} \(queued\)"):
+        store.create_prediction_job(run, other)
+    assert store.job_heartbeat(job.id, now=7.0) is False
+    assert store.request_job_cancel(job.id).cancel_requested is True
+    assert store.update_job_progress(job.id, frames_done=3, frames_total=10, now=8.0) is True
+    stored = store.get_job(job.id)
+    assert (stored.frames_done, stored.frames_total, stored.heartbeat_at) == (3, 10, 8.0)
+    assert store.update_job_status(job.id, "cancelled").status == "cancelled"
+    assert store.get_run(run).status == "done"  # a prediction job leaves its run alone
+    with pytest.raises(StoreError, match=rf"job {job.id} is 'cancelled': cannot become 'running'"):
+        store.update_job_status(job.id, "running")
+    with pytest.raises(StoreError, match=rf"job {job.id} \(run {run}\) is 'cancelled': expected a queued or running job"):
+        store.request_job_cancel(job.id)
+
+
+def test_job_progress_and_worker_validation(store: Store) -> None:
+    video = add_demo_video(store)
+    job = store.create_training_job(video, "fast", {})
+    attached = store.attach_job_worker(job.id, 4321, "box", 99, now=3.0)
+    assert (attached.pid, attached.host, attached.process_start, attached.heartbeat_at) == (4321, "box", 99, 3.0)
+    store.update_job_progress(job.id, stage="training", step=2, total=9, loss=0.5, eta_s=7.0, loss_history=[(1, 0.7), (2, 0.5)])
+    stored = store.get_job(job.id)
+    assert (stored.stage, stored.step, stored.total, stored.loss, stored.eta_s, stored.loss_history) == (
+        "training", 2, 9, 0.5, 7.0, ((1, 0.7), (2, 0.5)))
+    before = store.get_job(job.id)
+    for kwargs, message in [
+        ({"step": -1}, r"job step -1: expected an integer >= 0"),
+        ({"loss": float("nan")}, r"job loss nan: expected a finite number or None"),
+        ({"loss_history": [(1, 0.5, 2)]}, r"loss history point 0 \(1, 0.5, 2\): expected a \(step, loss\) pair"),
+        ({"loss_history": [(0, 1.0)] * 2001}, r"loss history of 2001 points: expected at most 2000"),
+    ]:
+        with pytest.raises(StoreError, match=message):
+            store.update_job_progress(job.id, **kwargs)
+    with pytest.raises(StoreError, match=r"worker pid 0: expected a process id >= 1"):
+        store.attach_job_worker(job.id, 0, "box", None)
+    with pytest.raises(StoreError, match=r"unknown job id 9: expected one of the stored jobs \(latest: \[1\]\)"):
+        store.get_job(9)
+    assert store.get_job(job.id) == before
+
+
+def test_second_active_job_on_a_video_is_refused_by_the_file_itself(db_path: Path) -> None:
+    with open_store(db_path) as s:
+        video = add_demo_video(s)
+        job = s.create_training_job(video, "fast", {})
+        conn = s.db.conn
+        # Another process that skipped the check would still be stopped by the partial unique index.
+        with pytest.raises(sqlite3.IntegrityError, match="UNIQUE constraint failed: jobs.video_id"):
+            conn.execute(
+                "INSERT INTO jobs (kind, run_id, video_id, status, created_at, heartbeat_at) VALUES ('predict', ?, ?, 'running', 't', 0)",
+                (job.run_id, video),
+            )
