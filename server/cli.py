@@ -99,6 +99,26 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         print(f"  trajectory: {result.trajectory_points} points")
     if args.anchors:
         print(f"  anchors: {result.anchors_imported}")
+    if args.estimate_trajectory and not args.trajectory:
+        with open_store(data.db) as store:
+            estimate_and_report(store, data, v, step=1, replace=False)
+    return 0
+
+
+def estimate_and_report(store: Store, data: DataDir, video: Video, step: int, replace: bool) -> None:
+    from .ingest import estimate_trajectory_for
+
+    with progress_bar(f"visual odometry on {video.name}") as update:
+        points, notes = estimate_trajectory_for(store, data, video, step=step, replace=replace, progress=update)
+    print(f"  trajectory: {points} points estimated by visual odometry")
+    for note in notes:
+        print(f"  note: {note}")
+
+
+def cmd_trajectory_estimate(args: argparse.Namespace) -> int:
+    store, data = open_data(args)
+    with store:
+        estimate_and_report(store, data, video_ref(store, args.video), step=args.step, replace=args.replace)
     return 0
 
 
@@ -442,8 +462,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video", help="video file or folder of images")
     p.add_argument("--fps", type=float, help="frame rate (needed for image folders; default 10)")
     p.add_argument("--trajectory", help="CSV frame,x,y (metres) or frame,lat,lon")
-    p.add_argument("--anchors", help="anchor file (scenemark JSON or CSV frame,label)")
+    p.add_argument("--anchors", help="anchor file (scenemark JSON/CSV, Label Studio, CVAT or VIA 3)")
+    p.add_argument("--estimate-trajectory", action="store_true",
+                   help="without --trajectory: estimate a track by visual odometry (scale unknown)")
     p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("trajectory", parents=[db], help="estimate a video's trajectory from the video itself")
+    tsub = p.add_subparsers(dest="trajectory_command", required=True, metavar="ACTION")
+    t = tsub.add_parser("estimate", parents=[db], help="monocular visual odometry; scale unknown")
+    t.add_argument("video", help="video id, path or name")
+    t.add_argument("--step", type=int, default=1, help="use every N-th frame (the rest interpolated; default 1)")
+    t.add_argument("--replace", action="store_true", help="overwrite an imported (GPS or x/y) trajectory")
+    t.set_defaults(func=cmd_trajectory_estimate)
 
     p = sub.add_parser("videos", parents=[db], help="list stored videos")
     p.add_argument("--json", action="store_true", help="one JSON array")

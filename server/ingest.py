@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 from annotator.framecache import FrameCache, build_cache, open_cache
 from annotator.formats import FormatImport, read_format_file
 from annotator.interchange import AnchorImport
@@ -112,3 +114,33 @@ def ingest(
         )
     n_anchors = import_anchors(store, video, imported, author) if imported is not None else 0
     return IngestResult(video, cache, built, points, n_anchors)
+
+
+class TrajectoryExistsError(ValueError):
+    """The video already has an imported track, which wins over an estimate unless replaced."""
+
+
+def estimate_trajectory_for(
+    store: Store, data: DataDir, video: Video, *, step: int = 1, replace: bool = False, progress: Progress | None = None
+) -> tuple[int, list[str]]:
+    """Estimate the video's track by monocular visual odometry and store it with source 'vo'.
+
+    The scale is unknown (units are camera heights, not metres). An imported track (GPS, x/y,
+    synthetic) is kept unless ``replace``; an earlier estimate is simply replaced. Returns the
+    stored point count and the estimator's notes.
+    """
+    from annotator.odometry import estimate_trajectory
+
+    existing = store.trajectory(video.id)
+    if existing is not None and existing.source != "vo" and not replace:
+        raise TrajectoryExistsError(
+            f"video {video.id} ({video.name}) already has a {existing.source} trajectory, which wins over an "
+            "estimate; pass --replace to overwrite it"
+        )
+    cache = open_cache(data.cache, video.fingerprint)
+    if cache is None:
+        raise ValueError(f"video {video.id} ({video.name}): its frame cache is missing; run: scenemark ingest {video.path}")
+    result = estimate_trajectory(cache, cache.fps, step=step, progress=progress)
+    frames = np.arange(result.n_frames)
+    points = store.set_trajectory(video.id, frames, result.xy[:, 0], result.xy[:, 1], "vo")
+    return points, list(result.notes)

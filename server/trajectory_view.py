@@ -110,7 +110,8 @@ def trajectory_status(source: str | None, n_known: int, n_frames: int, has_embed
     if source is None:
         return (
             "**No trajectory** for this video. Import one with "
-            "`scenemark ingest VIDEO --trajectory track.csv` (frame,x,y or frame,lat,lon)."
+            "`scenemark ingest VIDEO --trajectory track.csv` (frame,x,y or frame,lat,lon), or press "
+            "*Estimate trajectory from the video* (visual odometry, scale unknown)."
         )
     scale = " · scale unknown (estimated from the video)" if source.lower() in SOURCES_WITHOUT_SCALE else " · metres"
     parts = [f"Trajectory: {source}{scale} · {n_known}/{n_frames} frames placed"]
@@ -141,6 +142,8 @@ class TrajectoryView:
     _colour_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _pending: threading.Event = field(default_factory=threading.Event, repr=False)
     _closed: bool = False
+    _estimating: bool = False
+    _click_registered: bool = False
 
     # -------------------------------------------------------------- building
 
@@ -169,7 +172,9 @@ class TrajectoryView:
             mode = gui.add_dropdown("Colour by", COLOUR_MODES, initial_value=COLOUR_MODES[0])
             mode.on_update(lambda _: self.recolour())
             status = gui.add_markdown("")
-        self.handles.update(colour_by=mode, status=status)
+            estimate = gui.add_button("Estimate trajectory from the video", hint="monocular visual odometry; scale unknown")
+            estimate.on_click(lambda _: self.start_estimate())
+        self.handles.update(colour_by=mode, status=status, estimate=estimate)
 
     def load_track(self) -> None:
         """Read the video's trajectory from the store and put it in the scene (or the no-track state)."""
@@ -191,10 +196,46 @@ class TrajectoryView:
             "/trajectory/points", points, self._colours(), point_size=size, point_shape="circle", precision="float32"
         )
         self._marker = self.scene.add_icosphere("/trajectory/here", radius=size * 4, color=(20, 20, 20))
-        self.scene.on_click()(self._on_click)
+        if not self._click_registered:
+            self.scene.on_click()(self._on_click)
+            self._click_registered = True
         self._place_camera()
         self._update_status()
         self.on_frame(self.session.frame)
+
+    def start_estimate(self) -> threading.Thread | None:
+        """Estimate the track by visual odometry in a background thread (the page stays live)."""
+        if self.geometry is not None and self.source != "vo":
+            self.handles["status"].content = (
+                f"Trajectory: {self.source} is imported and wins over an estimate "
+                "(`scenemark trajectory estimate VIDEO --replace` overwrites it)"
+            )
+            return None
+        if self._estimating:
+            return None
+        self._estimating = True
+        thread = threading.Thread(target=self._estimate, name="trajectory-vo", daemon=True)
+        thread.start()
+        return thread
+
+    def _estimate(self) -> None:
+        from server.ingest import estimate_trajectory_for
+
+        app = self.session.app
+        status = self.handles["status"]
+
+        def progress(done: int, total: int | None) -> None:
+            status.content = f"Estimating the trajectory by visual odometry: frame {done} of {total or app.cache.n_frames}"
+
+        try:
+            estimate_trajectory_for(app.store, app.data, app.video, progress=progress)
+            self.load_track()
+            app.publish()  # other browsers pick the new track up from the snapshot
+        except Exception as exc:  # shown in the page; the stored track is unchanged on failure
+            status.content = f"Not done: {exc}"
+            log.exception("trajectory estimate failed")
+        finally:
+            self._estimating = False
 
     def _place_camera(self) -> None:
         client = self.session.client
@@ -231,7 +272,12 @@ class TrajectoryView:
         self.recolour()
 
     def on_snapshot(self, _snapshot: Any) -> None:
-        """Anchors or categories changed: reference colours (and label colours) follow."""
+        """Anchors or categories changed: reference colours (and label colours) follow; a video
+        that had no track picks up one estimated meanwhile (in another browser)."""
+        if self.geometry is None and not self._estimating:
+            if self.session.app.store.trajectory(self.session.app.video.id) is not None:
+                self.load_track()
+            return
         if self.handles["colour_by"].value != COLOUR_MODES[0]:
             self.recolour()
 

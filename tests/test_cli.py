@@ -230,3 +230,19 @@ def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> No
     assert [r["label"] for r in rows] == offline
     assert run("predict", str(run_id), str(tmp / "missing.mp4"), "--online", "--db", str(db)) == 1
     assert "missing.mp4" in capsys.readouterr().err
+
+
+def test_trajectory_estimate_by_visual_odometry_keeps_an_imported_track(env, capsys) -> None:
+    video, db, tmp = env
+    assert run("ingest", str(video), "--estimate-trajectory", "--db", str(db)) == 0
+    assert "40 points estimated by visual odometry" in capsys.readouterr().out
+    with open_store(db) as store:
+        track = store.trajectory(1)
+        assert track.source == "vo" and len(track.frames) == 40 and np.isfinite(track.x).all()
+    assert run("trajectory", "estimate", "1", "--step", "2", "--db", str(db)) == 0  # an estimate is replaced
+    (tmp / "t.csv").write_text("frame,x,y\n" + "".join(f"{k},{k},0\n" for k in range(40)))
+    assert run("ingest", str(video), "--trajectory", str(tmp / "t.csv"), "--db", str(db)) == 0
+    capsys.readouterr()
+    assert run("trajectory", "estimate", "1", "--db", str(db)) == 1
+    assert "already has a xy trajectory" in capsys.readouterr().err
+    assert run("trajectory", "estimate", "1", "--replace", "--db", str(db)) == 0

@@ -169,3 +169,31 @@ def test_points_colours_marker_and_click(world) -> None:
     assert np.asarray(view._points.colors)[0].tolist() == [150, 150, 150]
     assert "need a trained model" in view.handles["status"].content
     view.close()
+
+
+def test_estimate_button_fills_a_missing_track_by_visual_odometry(tmp_path: Path) -> None:
+    from annotator.videowrite import write_h264
+    from server.ingest import ingest
+    from tests.test_odometry import render_pinhole_clip  # a true pinhole drive with a turn
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    data = DataDir(tmp_path / "scenemark.db")
+    store = open_store(data.db)
+    try:
+        clip = render_pinhole_clip(n=40)
+        path = tmp_path / "drive.mp4"
+        write_h264(path, [np.repeat(f[:, :, None], 3, axis=2) for f in clip.frames], fps=15.0)
+        result = ingest(store, data, path)
+        snapshot = SimpleNamespace(categories=tuple(store.categories()), anchors=())
+        app = SimpleNamespace(store=store, data=data, video=result.video, cache=result.cache, server=server,
+                              snapshot=snapshot, listeners=[], publish=lambda: None)
+        view = TrajectoryView.attach(FakeSession(app, server.gui))
+        assert view.geometry is None and "Estimate trajectory" in view.handles["status"].content
+        view.start_estimate().join(timeout=60)
+        assert view.source == "vo" and view.geometry is not None
+        assert "scale unknown" in view.handles["status"].content
+        assert store.trajectory(result.video.id).source == "vo"
+        view.close()
+    finally:
+        store.close()
+        server.stop()
