@@ -122,6 +122,23 @@ def cmd_trajectory_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_join(args: argparse.Namespace) -> int:
+    from annotator.joined import write_manifest
+
+    manifest = write_manifest(args.output, args.clips, fps=args.fps)
+    print(f"wrote {manifest}", file=sys.stderr)
+    store, data = open_data(args)
+    with store, progress_bar(f"decoding {manifest.name}") as update:
+        result = ingest(store, data, manifest, progress=update)
+        clips = store.clips(result.video.id)
+    v = result.video
+    print(f"video {v.id}: {v.name}, {v.frame_count} frames at {v.fps:g} fps from {len(clips)} clips; cuts recorded at frames "
+          + ", ".join(str(c.start_frame) for c in clips[1:]))
+    for c in clips:
+        print(f"  {c.position + 1}. {c.name}: frames {c.start_frame}-{c.start_frame + c.frame_count - 1}")
+    return 0
+
+
 def cmd_videos(args: argparse.Namespace) -> int:
     store, _ = open_data(args)
     with store:
@@ -474,6 +491,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--step", type=int, default=1, help="use every N-th frame (the rest interpolated; default 1)")
     t.add_argument("--replace", action="store_true", help="overwrite an imported (GPS or x/y) trajectory")
     t.set_defaults(func=cmd_trajectory_estimate)
+
+    p = sub.add_parser("join", parents=[db], help="join clips, in the order given, into one project video and ingest it")
+    p.add_argument("output", help="the join manifest to write (NAME.join.json); the project video's name is NAME")
+    p.add_argument("clips", nargs="+", help="video files or image folders, in order")
+    p.add_argument("--fps", type=float, help="frame rate of the joined video (needed when all clips are image folders)")
+    p.set_defaults(func=cmd_join)
 
     p = sub.add_parser("videos", parents=[db], help="list stored videos")
     p.add_argument("--json", action="store_true", help="one JSON array")

@@ -16,6 +16,7 @@ import numpy as np
 from annotator.framecache import FrameCache, build_cache, open_cache
 from annotator.formats import FormatImport, read_format_file
 from annotator.interchange import AnchorImport
+from annotator.joined import JoinedSource, count_clip_frames, is_join_manifest, open_joined
 from annotator.trajectory import Trajectory, parse_trajectory_csv
 from annotator.video import open_source
 from store import Store, Video
@@ -39,11 +40,37 @@ class IngestResult:
     anchors_imported: int
 
 
-def load_or_build_cache(path: Path, data: DataDir, fps: float | None, progress: Progress | None) -> tuple[FrameCache, bool]:
-    """The frame cache of ``path``: reused when its fingerprint matches, else built by one decode."""
-    source = open_source(path, fps=fps)
+def open_any_source(path: Path, fps: float | None):
+    """A video file, image folder, or join manifest (``*.join.json``: clips played one after another)."""
+    return open_joined(path, fps=fps) if is_join_manifest(path) else open_source(path, fps=fps)
+
+
+def cache_for_source(source, data: DataDir, progress: Progress | None) -> tuple[FrameCache, bool]:
+    """The source's frame cache: reused when its fingerprint matches, else built by one decode."""
     existed = open_cache(data.cache, source.fingerprint) is not None
     return build_cache(source, data.cache, progress=progress), not existed
+
+
+def load_or_build_cache(path: Path, data: DataDir, fps: float | None, progress: Progress | None) -> tuple[FrameCache, bool]:
+    """The frame cache of ``path``: reused when its fingerprint matches, else built by one decode."""
+    return cache_for_source(open_any_source(path, fps), data, progress)
+
+
+def clip_rows(store: Store, source: JoinedSource, fingerprint: str, built: bool) -> list[tuple]:
+    """(path, name, fingerprint, start, count) of each clip of a joined source.
+
+    Learned during the decode that built the cache; for a reused cache taken from the store, or
+    counted by a quick decode when the store has lost them.
+    """
+    if built and source.cuts:
+        spans = source.cuts
+    else:
+        known = next((v for v in store.list_videos() if v.fingerprint == fingerprint), None)
+        stored = store.clips(known.id) if known is not None else []
+        if stored:
+            return [(c.path, c.name, c.fingerprint, c.start_frame, c.frame_count) for c in stored]
+        spans = count_clip_frames(source)
+    return [(str(c.path), c.name, c.fingerprint, c.start_frame, c.frame_count) for c in spans]
 
 
 def read_trajectory(path: Path, n_frames: int) -> Trajectory:
@@ -91,14 +118,16 @@ def ingest(
 ) -> IngestResult:
     """Decode ``path`` once into its frame cache, store the video, then its trajectory and anchors."""
     path = Path(path).resolve()
-    cache, built = load_or_build_cache(path, data, fps, progress)
+    source = open_any_source(path, fps)
+    cache, built = cache_for_source(source, data, progress)
+    clips = clip_rows(store, source, cache.fingerprint, built) if isinstance(source, JoinedSource) else None
     traj = read_trajectory(Path(trajectory), cache.n_frames) if trajectory else None
     read = read_anchor_file(Path(anchors), store, cache.n_frames, cache.fingerprint, cache.fps) if anchors else None
     imported = read.imported if read is not None else None
 
     video = store.add_video(
         str(path),
-        path.name,
+        source.name if clips is not None else path.name,
         cache.fingerprint,
         cache.fps,
         cache.n_frames,
@@ -107,6 +136,8 @@ def ingest(
         kind="images" if path.is_dir() else "file",
         cache_dir=str(cache.path),
     )
+    if clips is not None:
+        store.set_clips(video.id, clips)
     points = 0
     if traj is not None:
         points = store.set_trajectory(

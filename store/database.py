@@ -29,6 +29,7 @@ from . import validate as check
 from .errors import StoreError
 from .jobs import JobTable
 from .records import (
+    Clip,
     EDIT_ACTIONS,
     FINISHED_RUN_STATUSES,
     RUN_STATUSES,
@@ -771,6 +772,43 @@ class Store(JobTable):
                 np.asarray(ys, dtype=np.float64),
                 sources[0],
             )
+
+    def set_clips(self, video_id: int, clips: Sequence[tuple[str, str, str, int, int]]) -> list[Clip]:
+        """Record the clips (path, name, fingerprint, start_frame, frame_count) a video was joined from.
+
+        They must tile the video exactly, in order, from frame 0 to its last frame.
+        """
+        with self._write() as conn:
+            video = self._video_by_id(conn, video_id)
+            rows, expected_start = [], 0
+            for position, (path, name, fingerprint, start, count) in enumerate(clips):
+                start_i, count_i = check.as_int(start, "clip start_frame"), check.as_int(count, "clip frame_count")
+                if start_i != expected_start or count_i < 1:
+                    raise StoreError(
+                        f"clip {position + 1} ({name}): starts at frame {start_i} with {count_i} frames; expected "
+                        f"to start at frame {expected_start} with at least 1 frame (clips tile the video in order)"
+                    )
+                rows.append((video.id, position, check.text(path, "clip path", 4096), check.text(name, "clip name"),
+                             check.text(fingerprint, "clip fingerprint"), start_i, count_i))
+                expected_start += count_i
+            if rows and expected_start != video.frame_count:
+                raise StoreError(
+                    f"clips of video {video.name!r} cover {expected_start} frames; expected its {video.frame_count}"
+                )
+            conn.execute("DELETE FROM clips WHERE video_id = ?", (video.id,))
+            conn.executemany("INSERT INTO clips VALUES (?, ?, ?, ?, ?, ?, ?)", rows)
+            return [Clip(*row) for row in rows]
+
+    def clips(self, video_id: int) -> list[Clip]:
+        """The clips a joined video was made of, in order (empty for an ordinary video)."""
+        with self._read() as conn:
+            video = self._video_by_id(conn, video_id)
+            rows = conn.execute(
+                "SELECT video_id, position, path, name, fingerprint, start_frame, frame_count FROM clips "
+                "WHERE video_id = ? ORDER BY position",
+                (video.id,),
+            ).fetchall()
+            return [Clip(*row) for row in rows]
 
     # ---------------------------------------------------------------- runs
 

@@ -128,6 +128,19 @@ class Trajectory:
     source: str
 
 
+@dataclass(frozen=True)
+class Clip:
+    """One clip of a joined video: frames [start_frame, start_frame + frame_count) came from ``path``."""
+
+    video_id: int
+    position: int
+    path: str
+    name: str
+    fingerprint: str
+    start_frame: int
+    frame_count: int
+
+
 @dataclass(frozen=True, eq=False)
 class Predictions:
     """A run's labels for the frames of one video; ``divergences[:, j]`` belongs to ``codes[j]``."""

@@ -219,9 +219,25 @@ CREATE UNIQUE INDEX jobs_active_video ON jobs (video_id) WHERE status IN ('queue
 CREATE INDEX jobs_run ON jobs (run_id);
 """
 
+# Joined videos (issue 6): the clips a project video was joined from, in order, so the cut between
+# two clips is recorded (a scene change the driver did not mark) rather than hidden.
+_V3_CLIPS = """
+CREATE TABLE clips (
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    position INTEGER NOT NULL CHECK (position >= 0),
+    path TEXT NOT NULL,
+    name TEXT NOT NULL,
+    fingerprint TEXT NOT NULL,
+    start_frame INTEGER NOT NULL CHECK (start_frame >= 0),
+    frame_count INTEGER NOT NULL CHECK (frame_count >= 1),
+    PRIMARY KEY (video_id, position)
+);
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
+    sql_migration(3, "clips of joined videos", _V3_CLIPS),
 )
 
 

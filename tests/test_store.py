@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 2
+        assert user_version(conn) == len(MIGRATIONS) == 3
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history",
@@ -94,11 +94,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1, 2]
+    assert calls == [1, 2, 3]
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1, 2]
+    assert calls == [1, 2, 3]
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -642,7 +642,7 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
         assert user_version(s.db.conn) == 1
     before = dump(db_path)
     with open_store(db_path, clock=FakeClock()) as s:
-        assert user_version(s.db.conn) == 2
+        assert user_version(s.db.conn) == len(MIGRATIONS)
         after = dump(db_path)
         assert set(before) <= set(after)  # every old row and table, unchanged
         assert [line for line in after if line not in before and line.startswith("INSERT")] == []
@@ -737,3 +737,31 @@ def test_second_active_job_on_a_video_is_refused_by_the_file_itself(db_path: Pat
                 "INSERT INTO jobs (kind, run_id, video_id, status, created_at, heartbeat_at) VALUES ('predict', ?, ?, 'running', 't', 0)",
                 (job.run_id, video),
             )
+
+
+# ------------------------------------------------------------------------------ clips (schema version 3)
+
+
+def test_version_2_file_upgrades_to_clips_keeping_every_row(db_path: Path) -> None:
+    with open_store(db_path, migrations=MIGRATIONS[:2], clock=FakeClock()) as s:
+        video = add_demo_video(s, frames=10)
+        s.set_anchor(video, 0, "SR", "ann")
+        s.create_training_job(video, "fast", {"steps": 3}, now=1.0)
+    before = dump(db_path)
+    with open_store(db_path, clock=FakeClock()) as s:
+        assert user_version(s.db.conn) == 3
+        after = dump(db_path)
+        assert set(before) <= set(after)
+        assert s.clips(video) == []
+
+
+def test_clips_tile_the_video_in_order(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    clips = store.set_clips(video, [("/a.mp4", "a.mp4", "fa", 0, 4), ("/b.mp4", "b.mp4", "fb", 4, 6)])
+    assert [(c.position, c.name, c.start_frame, c.frame_count) for c in store.clips(video)] == [(0, "a.mp4", 0, 4), (1, "b.mp4", 4, 6)]
+    assert store.clips(video) == clips
+    with pytest.raises(StoreError, match=r"clip 2 \(b.mp4\): starts at frame 5 with 5 frames; expected to start at frame 4"):
+        store.set_clips(video, [("/a.mp4", "a.mp4", "fa", 0, 4), ("/b.mp4", "b.mp4", "fb", 5, 5)])
+    with pytest.raises(StoreError, match="cover 9 frames; expected its 10"):
+        store.set_clips(video, [("/a.mp4", "a.mp4", "fa", 0, 4), ("/b.mp4", "b.mp4", "fb", 4, 5)])
+    assert len(store.clips(video)) == 2  # a refused call changed nothing
