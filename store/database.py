@@ -408,6 +408,22 @@ class Store(JobTable):
                 self._record(conn, video.id, "relabel", [_Change("anchor", (at, current), (at, code))], who)
             return Anchor(at, code)
 
+    def relabel_anchor(self, video_id: int, frame: int, label: str, author: str) -> Anchor:
+        """Give the anchor at ``frame`` the label ``label``; StoreError when there is no anchor there.
+
+        Unlike :meth:`set_anchor` it never creates one: a relabel aimed at an anchor another browser
+        just deleted fails instead of bringing it back.
+        """
+        who = check.author(author)
+        with self._write() as conn:
+            video = self._video_by_id(conn, video_id)
+            at = check.frame_in_video(frame, video.frame_count, video.name)
+            code = self._category(conn, label, "label").code
+            current = self._existing_anchor(conn, video, at)
+            if current != code:
+                self._record(conn, video.id, "relabel", [_Change("anchor", (at, current), (at, code))], who)
+            return Anchor(at, code)
+
     def move_anchor(self, video_id: int, from_frame: int, to_frame: int, author: str) -> Anchor:
         """Move the anchor at ``from_frame`` to the free frame ``to_frame``, keeping its label."""
         who = check.author(author)

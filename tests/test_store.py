@@ -765,3 +765,14 @@ def test_clips_tile_the_video_in_order(store: Store) -> None:
     with pytest.raises(StoreError, match="cover 9 frames; expected its 10"):
         store.set_clips(video, [("/a.mp4", "a.mp4", "fa", 0, 4), ("/b.mp4", "b.mp4", "fb", 4, 5)])
     assert len(store.clips(video)) == 2  # a refused call changed nothing
+
+
+def test_relabel_never_creates_an_anchor(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    store.set_anchor(video, 3, "SR", "a")
+    assert store.relabel_anchor(video, 3, "TR", "b") == Anchor(3, "TR")
+    assert [h.action for h in store.history(video)] == ["add", "relabel"]
+    store.delete_anchor(video, 3, "a")
+    with pytest.raises(StoreError, match="has no anchor at frame 3"):
+        store.relabel_anchor(video, 3, "AT", "b")
+    assert store.anchors(video) == []
