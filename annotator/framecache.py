@@ -17,8 +17,13 @@ never served for it.
 
 The frame count is unknown until the decode ends. ``model.npy`` is therefore written as it
 streams: a fixed-size .npy header with a placeholder shape, then frames appended one by one
-(memory stays at one frame whatever the video's length), then the header rewritten in place
-with the true count. No over-allocation to guess, no truncation, no second copy of the data.
+(memory stays at the few frames in flight whatever the video's length), then the header
+rewritten in place with the true count. No over-allocation to guess, no truncation, no second
+copy of the data.
+
+Model frames are made from the display frames (one small resize on the worker thread) when the
+display frame covers the model size, as it does for the defaults (640x360 and 224); otherwise
+the decoder scales them from the source.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ import os
 import re
 import secrets
 import shutil
+import sys
+import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -39,7 +46,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from .video import DecodeStats, FrameSource, Size, VideoError, fingerprint, fit_within
+from .video import DecodeStats, FrameSource, Size, VideoError, downscale, fingerprint, fit_within
 
 CACHE_FORMAT_VERSION = 1
 DEFAULT_DISPLAY_BOX: Size = (640, 360)
@@ -52,7 +59,16 @@ MODEL_FILE = "model.npy"
 META_FILE = "meta.json"
 
 _NPY_HEADER_BYTES = 128  # magic + version + length + dict, padded: room for any frame count
-_JPEG_QUEUE = 8  # frames the JPEG worker may lag behind the decode
+# Frames the worker may lag behind the decode: ~0.85 MB each at 640x360 + 224^2 (~14 MB in all),
+# so a burst of decoder work need not stall on the worker, nor the worker idle for want of frames.
+_WORKER_QUEUE = 16
+# The worker's niceness above the decoding thread's (Linux, per thread): the decoder's frame
+# threads and the thread feeding them form a dependency chain that sets the pace, while the
+# worker's frames can wait in the queue; at equal priority the scheduler keeps preempting the
+# chain for the worker and the cores idle on the chain's waits. Measured on the 2-core machine
+# (loaded, medians of 9 interleaved pairs): build / plain decode 0.46 without, 0.62 with this
+# and the model frame made in the worker.
+_WORKER_NICE = 5
 _FINGERPRINT_RE = re.compile(r"[0-9a-f]{32}")
 
 ProgressCallback = Callable[[int, "int | None"], None]
@@ -357,6 +373,42 @@ def _encode_jpeg(rgb: np.ndarray, params: list[int]) -> bytes:
     return jpeg.tobytes()
 
 
+def _lower_worker_priority() -> None:
+    """Raise the calling thread's niceness by _WORKER_NICE (Linux only, where it is per thread).
+
+    Elsewhere ``setpriority(PRIO_PROCESS, ...)`` would renice the whole process, so nothing
+    is done there. Raising niceness needs no privilege; failure only costs speed.
+    """
+    if sys.platform != "linux":
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + _WORKER_NICE))
+    except OSError:
+        pass
+
+
+def _model_from_display(display: Size, model_size: int) -> bool:
+    """Whether model frames are made from the display frames rather than from the source.
+
+    True when the display frame covers the model size on both axes (e.g. 640x360 for 224):
+    then one small resize of the display frame, on the worker, replaces a second scaling pass
+    on the decoding thread. Otherwise (a model side larger than the display frame) the model
+    frame comes from the source, as upscaling the display frame would lose detail.
+    """
+    return model_size <= min(display)
+
+
+def _frame_job(
+    display_rgb: np.ndarray, model_rgb: np.ndarray | None, model_size: int, params: list[int]
+) -> tuple[bytes, np.ndarray]:
+    """The worker's part of one frame: its JPEG bytes and its model frame (made from the
+    display frame when the decoder did not make one)."""
+    if model_rgb is None:
+        model_rgb = downscale(display_rgb, (model_size, model_size))
+    return _encode_jpeg(display_rgb, params), np.ascontiguousarray(model_rgb)
+
+
 def _write_cache_files(
     source: FrameSource,
     directory: Path,
@@ -372,25 +424,29 @@ def _write_cache_files(
     stats = DecodeStats()
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
     display_path, model_path = directory / DISPLAY_FILE, directory / MODEL_FILE
-    # JPEG encoding (OpenCV releases the GIL) runs on a worker thread, overlapping the decode and
-    # scaling here; results are written in frame order, at most _JPEG_QUEUE frames behind.
-    pending: deque[Future[bytes]] = deque()
+    from_display = _model_from_display(display, model_size)
+    sizes = [display] if from_display else [display, (model_size, model_size)]
+    # This thread only decodes and scales to display size; a worker thread (OpenCV releases
+    # the GIL), at a lower priority, makes the model frame and the JPEG. Results are written
+    # here in frame order, at most _WORKER_QUEUE frames behind the decode.
+    pending: deque[Future[tuple[bytes, np.ndarray]]] = deque()
 
     def write_oldest() -> None:
-        jpeg = pending.popleft().result()
+        jpeg, model_rgb = pending.popleft().result()
         display_out.write(jpeg)
         offsets.append(offsets[-1] + len(jpeg))
+        model_out.write(model_rgb.data)
 
     with (
         open(display_path, "wb") as display_out,
         open(model_path, "wb") as model_out,
-        ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpeg") as encoder,
+        ThreadPoolExecutor(max_workers=1, thread_name_prefix="cache", initializer=_lower_worker_priority) as worker,
     ):
         model_out.write(_npy_header(0, model_size))
-        for display_rgb, model_rgb in source.iter_resized([display, (model_size, model_size)], stats):
-            pending.append(encoder.submit(_encode_jpeg, display_rgb, params))
-            model_out.write(np.ascontiguousarray(model_rgb).data)
-            if len(pending) > _JPEG_QUEUE:
+        for scaled in source.iter_resized(sizes, stats):
+            model_rgb = None if from_display else scaled[1]
+            pending.append(worker.submit(_frame_job, scaled[0], model_rgb, model_size, params))
+            if len(pending) > _WORKER_QUEUE:
                 write_oldest()
             if progress is not None:
                 progress(stats.frames, max(total_hint, stats.frames) if total_hint else None)

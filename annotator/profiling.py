@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import queue
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -152,6 +153,52 @@ def _bin_counts_kernel(sims, bins, sub_counts):  # pragma: no cover - compiled b
             h[0, idx[j]] += 1
 
 
+def _bin_counts_shared_kernel(sims, bins, sub_counts, col_counts, first_both, idx):  # pragma: no cover - numba
+    """``_bin_counts_kernel`` for a tile of the self-similarity block (queries == training
+    frames): every value also counts for its column's frame, in ``col_counts`` (int32,
+    cols x bins), except the first ``first_both`` columns, which lie in the tile's diagonal
+    square (computed in full, so both orders of such a pair are already rows). ``idx`` is a
+    uint8 scratch tile at least the shape of ``sims``.
+
+    The bin index is computed once and counted twice, so a pair (i, j) costs one matmul
+    element instead of two. Columns are counted after the rows, four columns at a time down
+    the tile: four independent histograms, so consecutive increments never wait on each
+    other (on a tile binned repeatedly, 1.1-1.15 vs 1.3-1.7 ns a value when each value's
+    column is counted as its row is done).
+    """
+    n, m = sims.shape
+    half = bins * 0.5
+    top = bins - 1.0
+    m4 = m - m % 4
+    for i in range(n):
+        row = sims[i]
+        r = idx[i]
+        for j in range(m):
+            r[j] = np.uint8(min(max((np.float64(row[j]) + 1.0) * half, 0.0), top))
+        h = sub_counts[i]
+        for j in range(0, m4, 4):
+            h[0, r[j]] += 1
+            h[1, r[j + 1]] += 1
+            h[2, r[j + 2]] += 1
+            h[3, r[j + 3]] += 1
+        for j in range(m4, m):
+            h[0, r[j]] += 1
+    j = first_both
+    while j + 4 <= m:
+        c0, c1, c2, c3 = col_counts[j], col_counts[j + 1], col_counts[j + 2], col_counts[j + 3]
+        for i in range(n):
+            c0[idx[i, j]] += 1
+            c1[idx[i, j + 1]] += 1
+            c2[idx[i, j + 2]] += 1
+            c3[idx[i, j + 3]] += 1
+        j += 4
+    while j < m:
+        c0 = col_counts[j]
+        for i in range(n):
+            c0[idx[i, j]] += 1
+        j += 1
+
+
 @functools.cache
 def _numba_bin_counts():
     """The compiled binning kernel (serial, releases the GIL), or None without numba."""
@@ -160,6 +207,16 @@ def _numba_bin_counts():
     except ImportError:
         return None
     return numba.njit(nogil=True, cache=True)(_bin_counts_kernel)
+
+
+@functools.cache
+def _numba_bin_counts_shared():
+    """The compiled self-similarity binning kernel, or None without numba."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba.njit(nogil=True, cache=True)(_bin_counts_shared_kernel)
 
 
 def numba_available() -> bool:
@@ -194,43 +251,84 @@ def _torch_threads(n: int):
         torch.set_num_threads(before)
 
 
+def _shared_prefix_rows(q: torch.Tensor, p: torch.Tensor) -> int:
+    """len(p) when the first queries are exactly the training frames (DS of the training video
+    itself, ``ds_histograms(z, z)`` or ``(z, z[:n])``), else 0. A bitwise check: ~1 ms."""
+    n_train = p.shape[0]
+    if q.shape[0] < n_train:
+        return 0
+    return n_train if torch.equal(q[:n_train], p) else 0
+
+
+def _fused_work_items(n_query: int, rows: int, shared: int) -> list[tuple[int, int, bool]]:
+    """(first row, end row, in the shared block) of every query block, most work first: the
+    blocks past the shared part (all training frames each), then the shared blocks by row
+    (block r0 computes only training frames >= r0: a triangle). Workers take them in turn."""
+    items = [(r0, min(r0 + rows, n_query), False) for r0 in range(shared, n_query, rows)]
+    items += [(r0, min(r0 + rows, shared), True) for r0 in range(0, shared, rows)]
+    return items
+
+
 def _ds_counts_fused(q: torch.Tensor, p: torch.Tensor, bins: int, rows: int, cols: int, mm_dtype) -> np.ndarray:
-    """(Nq, bins) int64 counts on the CPU: one worker thread per torch thread, each taking
-    every n-th block of ``rows`` queries and, per ``cols`` training frames, a single-threaded
+    """(Nq, bins) int64 counts on the CPU: one worker thread per torch thread, each taking the
+    next block of ``rows`` queries and, per ``cols`` training frames, a single-threaded
     torch.mm into its own small tile followed by the numba kernel on that tile (both release
     the GIL). torch's own pool stays idle meanwhile (its thread count is 1 for the duration,
     process-wide), so no pool spins against the workers.
+
+    When the first queries are the training frames themselves, their block of the similarity
+    matrix is symmetric: only its upper triangle is computed, each value counted for its row
+    and (in a per-worker array, so workers never write the same counts) for its column.
+    That is 2/3 of the matmul at the paper's 36,924 x 25,000, and the common offline case.
     """
     kernel = _numba_bin_counts()
+    shared_kernel = _numba_bin_counts_shared()
     n_query, n_train = q.shape[0], p.shape[0]
     workers = max(1, torch.get_num_threads())
+    shared = _shared_prefix_rows(q, p)
     sub_counts = np.zeros((n_query, 4, bins), dtype=np.int32)
-    blocks = list(range(0, n_query, rows))
+    col_counts = [np.zeros((shared, bins), dtype=np.int32) for _ in range(workers)]
+    items = _fused_work_items(n_query, rows, shared)
+    todo: queue.SimpleQueue = queue.SimpleQueue()  # taken in turn: the blocks' work is uneven
+    for item in items:
+        todo.put(item)
     p_mm = p.to(mm_dtype)
 
-    def work(first: int) -> None:
+    def work(worker: int) -> None:
         tile = torch.empty((rows, cols), dtype=torch.float32)
         staged = torch.empty((rows, cols), dtype=mm_dtype) if mm_dtype != torch.float32 else tile
-        for r0 in blocks[first::workers]:
-            r1 = min(r0 + rows, n_query)
+        cols_seen = col_counts[worker]
+        idx_scratch = np.empty((rows, cols), dtype=np.uint8)
+        while True:
+            try:
+                r0, r1, in_shared = todo.get_nowait()
+            except queue.Empty:
+                return
             q_blk = q[r0:r1].to(mm_dtype)
-            for c0 in range(0, n_train, cols):
+            for c0 in range(r0 if in_shared else 0, n_train, cols):
                 c1 = min(c0 + cols, n_train)
                 s_out = staged[: r1 - r0, : c1 - c0]
                 torch.mm(q_blk, p_mm[c0:c1].T, out=s_out)
                 s = tile[: r1 - r0, : c1 - c0]
                 if s_out is not s:
                     s.copy_(s_out)
-                kernel(np.ascontiguousarray(s.numpy()), bins, sub_counts[r0:r1])
+                a = np.ascontiguousarray(s.numpy())
+                if in_shared:
+                    first_both = min(max(r1 - c0, 0), c1 - c0)
+                    shared_kernel(a, bins, sub_counts[r0:r1], cols_seen[c0:c1], first_both, idx_scratch)
+                else:
+                    kernel(a, bins, sub_counts[r0:r1])
 
     with _torch_threads(1):
-        if workers == 1 or len(blocks) == 1:
-            for w in range(workers):
-                work(w)
+        if workers == 1 or len(items) == 1:
+            work(0)
         else:
             with ThreadPoolExecutor(workers, thread_name_prefix="ds") as pool:
                 list(pool.map(work, range(workers)))  # list(): re-raise a worker's exception
-    return sub_counts.sum(axis=1, dtype=np.int64)
+    counts = sub_counts.sum(axis=1, dtype=np.int64)
+    for c in col_counts:
+        counts[:shared] += c
+    return counts
 
 
 def _ds_counts_torch(q: torch.Tensor, p: torch.Tensor, bins: int, chunk: int | None, dev, mm_dtype) -> np.ndarray:
@@ -266,6 +364,10 @@ def ds_histograms(
     stays bounded for any video length: on the CPU with numba, ``chunk`` query rows (default
     128) x 2,048 training frames per worker thread, binned while in cache; on the torch path,
     ``chunk`` rows (default: as many as fit 32 MiB) x all (or as many as fit) training frames.
+    When the queries begin with the training frames themselves (``ds_histograms(z, z)``, or
+    the whole video against its first part), the numba path computes that symmetric block's
+    similarities once per pair (its upper triangle) and counts each for both frames; the
+    result is the same (but for a value within a float ulp of an edge, as above).
     ``device``: None/"cpu" computes on the CPU; a CUDA device computes there (torch binning).
     ``matmul_dtype``: "float32" (default, exact) or "bfloat16" (faster on AMX CPUs, but rounds
     the similarities to bf16 and so moves some histogram mass to neighbouring bins; see the

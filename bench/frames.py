@@ -107,16 +107,17 @@ def bench_video(seconds: int, fps: int, gop: int) -> tuple[Path, float | None]:
     return path, time.perf_counter() - started
 
 
-def decode_fps(path: Path) -> tuple[float, int]:
-    """Plain sequential PyAV decode (decoder threads as in the cache build): fps and frame count."""
-    started = time.perf_counter()
+def decode_fps(path: Path) -> tuple[float, int, float]:
+    """Plain sequential PyAV decode (decoder threads as in the cache build): fps, frame count
+    and CPU milliseconds a frame (all threads of this process)."""
+    started, cpu = time.perf_counter(), time.process_time()
     n = 0
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
         for _ in container.decode(stream):
             n += 1
-    return n / (time.perf_counter() - started), n
+    return n / (time.perf_counter() - started), n, (time.process_time() - cpu) * 1000 / n
 
 
 def opencv_read_fps(path: Path) -> float:
@@ -130,12 +131,13 @@ def opencv_read_fps(path: Path) -> float:
     return n / (time.perf_counter() - started)
 
 
-def build_fps(path: Path, root: Path) -> tuple[float, FrameCache]:
-    """A fresh cache build (reuse off): frames per second and the cache."""
+def build_fps(path: Path, root: Path) -> tuple[float, FrameCache, float]:
+    """A fresh cache build (reuse off): frames per second, the cache, CPU milliseconds a frame."""
     source = open_source(path)
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     cache = build_cache(source, root, reuse=False)
-    return cache.n_frames / (time.perf_counter() - started), cache
+    n = cache.n_frames
+    return n / (time.perf_counter() - started), cache, (time.process_time() - cpu) * 1000 / n
 
 
 def percentiles(ms: list[float]) -> dict[str, float]:
@@ -200,16 +202,18 @@ def run(seconds: int, reps: int, fetches: int, seeks: int) -> dict:
     fps, gop = 30, 250
     path, generated_s = bench_video(seconds, fps, gop)
     load_before = os.getloadavg()[0]
-    decode, build, ratios = [], [], []
+    decode, build, ratios, decode_cpu, build_cpu = [], [], [], [], []
     with tempfile.TemporaryDirectory(prefix="scenemark-bench-") as tmp:
         root = Path(tmp)
         n = 0
         for _ in range(reps):
-            d, n = decode_fps(path)
-            b, cache = build_fps(path, root)
+            d, n, d_cpu = decode_fps(path)
+            b, cache, b_cpu = build_fps(path, root)
             cache.close()
             decode.append(d)
             build.append(b)
+            decode_cpu.append(d_cpu)
+            build_cpu.append(b_cpu)
             ratios.append(b / d)
         cv_read = opencv_read_fps(path)
         # No cache may be open during the fetch timing: mapped pages cannot be evicted.
@@ -234,6 +238,7 @@ def run(seconds: int, reps: int, fetches: int, seeks: int) -> dict:
         },
         "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
         "decode_fps": {"pyav_median": statistics.median(decode), "pyav_runs": decode, "opencv_read": cv_read},
+        "cpu_ms_per_frame": {"decode_median": statistics.median(decode_cpu), "build_median": statistics.median(build_cpu)},
         "build": {
             "fps_median": statistics.median(build),
             "fps_runs": build,
@@ -285,6 +290,8 @@ def print_table(r: dict) -> None:
         f">= {b['target_ratio']}: {yes[b['meets_target']]} (runs {ratios})"
     )
     print(f"{'cache build / OpenCV read()':44s} {b['ratio_to_opencv_read']:22.2f}")
+    cpu = r["cpu_ms_per_frame"]
+    print(f"{'CPU ms a frame, decode / build (median)':44s} {cpu['decode_median']:10.2f} / {cpu['build_median']:9.2f}   all threads")
     print(f"{'cache size (MB)':44s} {b['cache_mbytes']:22.1f}")
     for key, label in [
         ("jpeg_cold", "fetch JPEG bytes, cold"),

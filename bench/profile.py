@@ -4,20 +4,29 @@ Paper scale by default: 36,924 query frames x 25,000 training frames, D = 128, 5
 random unit vectors. As in the paper's offline case, the training frames are the first 25,000
 query frames (part I of the video), so their DS rows give the profiles.
 
-Timings are medians of interleaved repetitions (floor, full, floor, full, ...) so that noise
-from other processes hits both alike; the targets are ratios measured in this one process:
+Timings are medians of interleaved repetitions (floor, full, new video, floor, ...) so that
+noise from other processes hits all alike; the targets are ratios measured in this one process:
 full DS+SCP+labels <= 1.5 x the floor, >= 5 x faster than the per-frame np.histogram loop
 (one matvec and one np.histogram a frame, extrapolated from a subset; also reported: the
 loop's np.histogram calls alone plus the floor), peak extra memory < 1 GiB.
 
-    python bench/profile.py            # table
-    python bench/profile.py --json     # one JSON object
+Also timed, beside the target: the same work for a *new* video, whose frames share none with
+the training video (``ds_histograms`` then cannot use the symmetry of the training video's own
+block and computes every similarity). The bf16 variant's effect is measured on these random
+vectors and, with ``--real DIR``, on real embeddings: a data folder kept by
+``bench/quality.py --keep DIR`` (its latest finished run: fp32 vs bf16 DS, labels and JS-D of
+every video the run embedded, profiles from each variant's own DS of the training video).
+
+    python bench/profile.py                      # table
+    python bench/profile.py --json               # one JSON object
+    python bench/profile.py --real /tmp/q1       # plus bf16 vs fp32 on real embeddings
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import threading
@@ -29,7 +38,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# Replace (not prepend to) bench/ on the path: this file would shadow the stdlib module profile.
+sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 from annotator import profiling  # noqa: E402
 
@@ -111,6 +121,63 @@ def full_pipeline(query: np.ndarray, n_train: int, ref: np.ndarray, typical: dic
     return run
 
 
+def new_video_pipeline(query: np.ndarray, train: np.ndarray, n_profile: int, ref: np.ndarray, typical: dict):
+    """As ``full_pipeline`` but against training frames that are not among the queries."""
+
+    def run():
+        ds = profiling.ds_histograms(query, train)
+        prof = profiling.build_profiles(ds[:n_profile], typical, ref)
+        return profiling.label_frames(ds, prof)
+
+    return run
+
+
+def bf16_effect_on_real_embeddings(folder: Path) -> dict:
+    """fp32 vs bf16 DS, profiles and labels on a kept quality-bench data folder's latest run."""
+    from server.paths import DataDir
+    from server.pipeline import embeddings_path, run_codes
+    from store import open_store
+    from annotator.anchors import reference_labels
+
+    data = DataDir(folder / "scenemark.db")
+    if not data.db.is_file():
+        raise SystemExit(f"--real {folder}: no scenemark.db there; expected a folder kept by bench/quality.py --keep")
+    store = open_store(data.db)
+    runs = [r for r in store.list_runs(status="done")]
+    if not runs:
+        raise SystemExit(f"--real {folder}: no finished training run in {data.db}")
+    run = max(runs, key=lambda r: r.id)
+    anchors, typical_codes = store.anchors(run.video_id), store.typical_frames(run.video_id)
+    codes = run_codes(store, anchors, typical_codes)
+    cfg = (run.config or {}).get("profile", {})
+    z_train = np.load(embeddings_path(data, run.id, run.video_id))
+    ref = reference_labels(anchors, len(z_train), codes)
+    typical = {i: typical_codes.get(c) for i, c in enumerate(codes)}
+    others = sorted(int(f.stem.split("-v")[1]) for f in data.run_dir(run.id).glob("embeddings-v*.npy"))
+    out: dict = {"folder": str(folder), "run": run.id, "training_video": run.video_id, "videos": {}}
+    prof = {}
+    for dtype in profiling.MATMUL_DTYPES:
+        ds = profiling.ds_histograms(z_train, z_train, matmul_dtype=dtype)
+        prof[dtype] = profiling.build_profiles(
+            ds, typical, ref, **{k: cfg[k] for k in ("sigma", "min_members") if k in cfg}
+        )
+    for vid in others:
+        z = z_train if vid == run.video_id else np.load(embeddings_path(data, run.id, vid))
+        res = {}
+        for dtype in profiling.MATMUL_DTYPES:
+            ds = profiling.ds_histograms(z, z_train, matmul_dtype=dtype)
+            labels, div = profiling.label_frames(ds, prof[dtype])
+            res[dtype] = (ds.astype(np.float64), labels, div)
+        (d32, l32, j32), (d16, l16, j16) = res["float32"], res["bfloat16"]
+        out["videos"][vid] = {
+            "frames": int(len(z)),
+            "mass_moved_fraction": round(float(np.abs(d16 - d32).sum(axis=1).mean() / 2), 5),
+            "labels_changed_fraction": round(float((l16 != l32).mean()), 5),
+            "max_js_change": round(float(np.abs(j16 - j32).max()), 5),
+        }
+    return out
+
+
 def per_frame_loop(query: torch.Tensor, train: torch.Tensor, bins: int) -> Callable[[], None]:
     """The naive way, per query frame: its similarity row (one matvec), then np.histogram."""
     edges = np.linspace(-1.0, 1.0, bins + 1)
@@ -154,11 +221,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--loop-frames", type=int, default=300, help="subset timed for the per-frame loop")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, help="torch threads (default: torch's); 1 is steadier on a loaded machine")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    ap.add_argument("--real", type=Path, help="data folder kept by bench/quality.py --keep: bf16 vs fp32 there")
     args = ap.parse_args(argv)
     if not 0 < args.train <= args.queries:
         ap.error("--train must be in 1..--queries (the training frames are the first queries)")
 
+    if args.threads is not None:
+        if args.threads < 1:
+            ap.error("--threads must be at least 1")
+        torch.set_num_threads(args.threads)
     rng = np.random.default_rng(args.seed)
     query = unit_vectors(args.queries, args.dim, rng)
     ref = toy_reference_labels(args.train, 3, rng)
@@ -172,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     floor = matmul_floor(q_t, q_t[: args.train], rows)
     full = full_pipeline(query, args.train, ref, typical)
     full_bf16 = full_pipeline(query, args.train, ref, typical, matmul_dtype="bfloat16")
+    new_video = new_video_pipeline(query, unit_vectors(args.train, args.dim, rng), args.train, ref, typical)
 
     # Warm-up (numba compile / load from cache, MKL and oneDNN init), then memory on one run.
     profiling.ds_histograms(query[:64], query[:256])
@@ -183,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     _, traced_peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
 
-    timed = interleaved_medians({"floor": floor, "full": full}, args.reps)
+    timed = interleaved_medians({"floor": floor, "full": full, "new_video": new_video}, args.reps)
     med = {k: w for k, (w, _) in timed.items()}
     cpu = {k: c for k, (_, c) in timed.items()}
 
@@ -227,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
         "full_ds_scp_labels_s": round(med["full"], 4),
         "ratio_full_to_floor": round(med["full"] / med["floor"], 3),
         "cpu_ratio_full_to_floor": round(cpu["full"] / cpu["floor"], 3),
+        "new_video_ds_labels_s": round(med["new_video"], 4),
+        "ratio_new_video_to_floor": round(med["new_video"] / med["floor"], 3),
+        "cpu_ratio_new_video_to_floor": round(cpu["new_video"] / cpu["floor"], 3),
         "target_ratio_full_to_floor": 1.5,
         "components_s": {"ds": round(t_ds, 4), "profiles": round(t_scp, 4), "labels": round(t_label, 4)},
         "loop_frames_timed": n_loop,
@@ -243,7 +320,10 @@ def main(argv: list[str] | None = None) -> int:
         "bf16_mass_moved_fraction": round(moved, 5),
         "bf16_label_agreement": round(float((labels_bf == labels).mean()), 5),
         "auto_chosen_notes": [n for n, a in zip(prof.notes, prof.auto_chosen) if a],
+        "load_average": [round(x, 2) for x in os.getloadavg()],
     }
+    if args.real is not None:
+        report["bf16_on_real_embeddings"] = bf16_effect_on_real_embeddings(args.real)
     report["meets_targets"] = bool(
         report["ratio_full_to_floor"] <= 1.5
         and report["speedup_vs_loop"] >= 5.0
@@ -260,7 +340,11 @@ def main(argv: list[str] | None = None) -> int:
             ("full: DS + SCP + labels", f"{med['full']:.3f} s",
              f"{report['ratio_full_to_floor']:.2f}x floor (target <= 1.5); CPU time "
              f"{report['cpu_ratio_full_to_floor']:.2f}x"),
-            ("  DS / profiles / labels", f"{t_ds:.3f} / {t_scp:.3f} / {t_label:.3f} s", ""),
+            ("  DS / profiles / labels", f"{t_ds:.3f} / {t_scp:.3f} / {t_label:.3f} s",
+             "the queries include the training frames: their block is symmetric, half computed"),
+            ("same for a new video", f"{med['new_video']:.3f} s",
+             f"{report['ratio_new_video_to_floor']:.2f}x floor; CPU time {report['cpu_ratio_new_video_to_floor']:.2f}x "
+             "(no frame shared: every similarity computed)"),
             ("per-frame loop (matvec+histogram)", f"{t_loop_full:.2f} s",
              f"extrapolated from {n_loop} frames; full is {report['speedup_vs_loop']:.1f}x faster (target >= 5)"),
             ("floor + per-frame np.histogram", f"{t_hist_plus_floor:.2f} s",
@@ -272,6 +356,14 @@ def main(argv: list[str] | None = None) -> int:
         ]
         for name, val, note in rows_out:
             print(f"  {name:30s} {val:>24s}  {note}")
+        real = report.get("bf16_on_real_embeddings")
+        if real:
+            print(f"  bf16 vs fp32 on real embeddings ({real['folder']}, run {real['run']}, "
+                  f"training video {real['training_video']}):")
+            for vid, r in real["videos"].items():
+                print(f"    video {vid} ({r['frames']} frames): mass moved {100 * r['mass_moved_fraction']:.2f} %, "
+                      f"labels changed {100 * r['labels_changed_fraction']:.2f} %, max JS-D change {r['max_js_change']:.4f}")
+        print("  load average:", " ".join(f"{x:.2f}" for x in report["load_average"]))
         print("  meets targets:", report["meets_targets"])
     return 0
 

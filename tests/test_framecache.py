@@ -6,6 +6,8 @@ import io
 import json
 import os
 import re
+import sys
+import threading
 import tracemalloc
 from pathlib import Path
 
@@ -21,7 +23,7 @@ from annotator.framecache import (
     build_cache,
     open_cache,
 )
-from annotator.video import FrameSource, VideoError, fingerprint, open_source
+from annotator.video import FrameSource, VideoError, downscale, fingerprint, open_source
 from tests.test_video import (
     H,
     W,
@@ -84,6 +86,38 @@ def test_model_npy_is_a_plain_npy_file(built):
     assert loaded.shape == (N, 64, 64, 3)
     np.testing.assert_array_equal(loaded[123], built.model_frames[123])
     assert len(framecache._npy_header(10**12, 224)) == 128
+
+
+def test_model_frames_come_from_the_display_frames_when_those_cover_them(built, long_gop_video):
+    assert framecache._model_from_display((640, 360), 224)
+    assert framecache._model_from_display((W, H), 64) and not framecache._model_from_display((W, H), 224)
+    # built: display 320x192, model 64, so each model frame is the display frame scaled down
+    for k, (display_rgb,) in enumerate(open_source(long_gop_video).iter_resized([(W, H)])):
+        np.testing.assert_array_equal(built.model_frames[k], downscale(display_rgb, (64, 64)))
+        if k == 3:
+            break
+
+
+def test_model_frames_larger_than_the_display_come_from_the_source(long_gop_video, tmp_path):
+    cache = build_cache(open_source(long_gop_video), tmp_path, display_size=(160, 96), model_size=128)
+    (expected,) = next(open_source(long_gop_video).iter_resized([(128, 128)]))
+    np.testing.assert_array_equal(cache.model_frames[0], expected)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread niceness is Linux's")
+def test_the_worker_thread_runs_at_a_lower_priority(long_gop_video, tmp_path, monkeypatch):
+    seen = []
+    encode = framecache._encode_jpeg
+
+    def recording(rgb, params):
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+        return encode(rgb, params)
+
+    monkeypatch.setattr(framecache, "_encode_jpeg", recording)
+    build_cache(open_source(long_gop_video), tmp_path, model_size=16)
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert set(seen) == {min(19, mine + framecache._WORKER_NICE)} and len(seen) == N
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine  # this thread untouched
 
 
 def test_build_and_scrubbing_never_seek_and_scrubbing_never_touches_the_codec(tmp_path, monkeypatch):

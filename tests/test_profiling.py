@@ -94,6 +94,57 @@ def test_numba_kernel_accumulates_sub_histograms() -> None:
         np.testing.assert_array_equal(sub.sum(axis=1), expected)
 
 
+@pytest.mark.skipif(not profiling.numba_available(), reason="numba not installed")
+def test_shared_kernel_counts_rows_and_columns_past_the_diagonal_square() -> None:
+    sims = (unit_rows(6, 8, 21) @ unit_rows(11, 8, 22).T).astype(np.float32)  # 11: a tail of 3
+    kernel = profiling._numba_bin_counts_shared()
+    edges = np.linspace(-1, 1, 6)
+    sub, col = np.zeros((6, 4, 5), np.int32), np.zeros((11, 5), np.int32)
+    kernel(sims, 5, sub, col, 2, np.empty((8, 16), np.uint8))  # scratch larger than the tile
+    np.testing.assert_array_equal(sub.sum(axis=1), np.stack([np.histogram(r, edges)[0] for r in sims]))
+    expected_cols = np.stack([np.histogram(c, edges)[0] for c in sims.T])
+    expected_cols[:2] = 0  # the diagonal square's columns count for their rows only
+    np.testing.assert_array_equal(col, expected_cols)
+
+
+def test_shared_prefix_rows() -> None:
+    z = profiling._as_embeddings(unit_rows(10, 4, 23), "z")
+    assert profiling._shared_prefix_rows(z, z) == 10
+    assert profiling._shared_prefix_rows(z, z[:4].clone()) == 4  # equal values, another array
+    assert profiling._shared_prefix_rows(z, z[1:5]) == 0
+    assert profiling._shared_prefix_rows(z[:3], z) == 0  # fewer queries than training frames
+
+
+def test_fused_work_items_put_the_most_work_first() -> None:
+    # 10 queries, the first 7 shared, blocks of 3: full-width blocks first, then the triangle.
+    assert profiling._fused_work_items(10, 3, 7) == [(7, 10, False), (0, 3, True), (3, 6, True), (6, 7, True)]
+    assert profiling._fused_work_items(5, 3, 0) == [(0, 3, False), (3, 5, False)]
+
+
+@pytest.mark.skipif(not profiling.numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("n_train", [110, 50, 1])
+def test_ds_of_the_training_video_itself_equals_every_similarity_computed(n_train: int, monkeypatch) -> None:
+    # Queries that start with the training frames take the symmetric path (half the matmul);
+    # the torch backend computes every similarity. Off the edges they must agree exactly, for
+    # any tiling: blocks inside one column tile, and blocks taller than the tiles (the
+    # diagonal square then spans several column tiles).
+    z = unit_rows(150, 8, 40)  # seed 40: no similarity within 5e-6 of an inner edge
+    train = z[:n_train]
+    ref = ds_histograms(z, train, backend="torch")
+    edges = np.linspace(-1, 1, 51)
+    # self-similarities a hair above 1 belong in the last bin, where np.histogram drops them
+    sims = np.clip(z.astype(np.float64) @ train.T.astype(np.float64), -1, 1)
+    assert np.abs(sims[..., None] - edges[1:-1]).min() > 5e-6  # precondition: off the inner edges
+    counts = np.stack([np.histogram(r, edges)[0] for r in sims])
+    np.testing.assert_array_equal(np.rint(ref.astype(np.float64) * n_train), counts)
+    np.testing.assert_array_equal(ds_histograms(z, train, backend="numba"), ref)
+    np.testing.assert_array_equal(ds_histograms(z, train, chunk=7, backend="numba"), ref)
+    monkeypatch.setattr(profiling, "_FUSED_TILE_COLS", 32)
+    np.testing.assert_array_equal(ds_histograms(z, train, backend="numba"), ref)
+    np.testing.assert_array_equal(ds_histograms(z, train, chunk=70, backend="numba"), ref)
+    np.testing.assert_array_equal(ds_histograms(z, train, chunk=3, backend="numba"), ref)
+
+
 def test_ds_backends_agree_and_bf16_is_close() -> None:
     q, t = unit_rows(40, 32, 5), unit_rows(500, 32, 6)
     ref = ds_histograms(q, t, backend="torch")
