@@ -399,6 +399,23 @@ def _model_from_display(display: Size, model_size: int) -> bool:
     return model_size <= min(display)
 
 
+def iter_model_frames(
+    source: FrameSource, display_size: Size = DEFAULT_DISPLAY_BOX, model_size: int = DEFAULT_MODEL_SIZE
+):
+    """The model frames :func:`build_cache` stores for ``source``, one at a time, without a cache.
+
+    The same sequential decode and the same scaling (through the display frame when it covers
+    the model size), so online labelling sees exactly the pixels the offline pipeline embeds.
+    """
+    display = fit_within((source.width, source.height), display_size)
+    if _model_from_display(display, model_size):
+        for (display_rgb,) in source.iter_resized([display]):
+            yield np.ascontiguousarray(downscale(display_rgb, (model_size, model_size)))
+    else:
+        for _, model_rgb in source.iter_resized([display, (model_size, model_size)]):
+            yield model_rgb
+
+
 def _frame_job(
     display_rgb: np.ndarray, model_rgb: np.ndarray | None, model_size: int, params: list[int]
 ) -> tuple[bytes, np.ndarray]:

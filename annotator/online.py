@@ -2,8 +2,9 @@
 
 A frame is embedded, its DS is taken against the *training* video's embeddings and it gets
 argmin_c JS(ds(q), scp(c)), one frame at a time, with the latency of each step measured. Frames are
-reduced to the model's cache resolution exactly as the frame cache does it (the same decoder-side
-scaling for files; :func:`annotator.video.downscale` for cameras), so a stored video labelled
+reduced to the model's cache resolution exactly as the frame cache does it
+(:func:`annotator.framecache.iter_model_frames` for files; :func:`annotator.video.downscale` for
+cameras), so a stored video labelled
 online gets the labels the offline pipeline gives it.
 """
 
@@ -17,6 +18,7 @@ import cv2
 import numpy as np
 import torch
 
+from .framecache import iter_model_frames
 from .model import AlexNetEncoder, resize_frames
 from .profiling import ds_histograms, label_frames
 from .train import autocast_for, resolve_device, resolve_precision
@@ -86,8 +88,7 @@ def file_model_frames(path: str, fps: float | None = None) -> Iterator[np.ndarra
 
     The source is opened at once, so a missing or unreadable file fails here, not at the first frame.
     """
-    source = open_source(path, fps=fps)
-    return (frame for (frame,) in source.iter_resized([(MODEL_FRAME_SIZE, MODEL_FRAME_SIZE)]))
+    return iter_model_frames(open_source(path, fps=fps), model_size=MODEL_FRAME_SIZE)
 
 
 def camera_model_frames(index: int, max_frames: int | None = None) -> Iterator[np.ndarray]:

@@ -51,7 +51,10 @@ def model():
     return build_encoder(EncoderConfig(input_size=64, embed_dim=16, width=0.25, head_hidden=0)).eval()
 
 
-def test_file_frames_are_the_cache_model_frames(clip: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("size", [(160, 96), (640, 360)])  # model frames from the source / from the display frame
+def test_file_frames_are_the_cache_model_frames(tmp_path: Path, size) -> None:
+    clip = tmp_path / "c.mp4"
+    write_h264(clip, moving_bars(6, *size), fps=12.0)
     cache = build_cache(open_source(clip), tmp_path / "cache")
     online = np.stack(list(file_model_frames(str(clip))))
     assert online.shape == cache.model_frames.shape
