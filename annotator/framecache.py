@@ -57,6 +57,7 @@ DISPLAY_FILE = "display.bin"
 INDEX_FILE = "display_index.npy"
 MODEL_FILE = "model.npy"
 META_FILE = "meta.json"
+TIMES_FILE = "times.npy"  # (N,) float64 presentation seconds from the first frame
 
 _NPY_HEADER_BYTES = 128  # magic + version + length + dict, padded: room for any frame count
 # Frames the worker may lag behind the decode: ~0.85 MB each at 640x360 + 224^2 (~14 MB in all),
@@ -148,6 +149,22 @@ class FrameCache:
     def model_size(self) -> int:
         """Side of the square model frames."""
         return self.meta.model_size
+
+    @property
+    def times(self) -> np.ndarray:
+        """(N,) presentation time of each frame in seconds from the first: the stream's own
+        timestamps (variable frame rate honoured), or k / fps for caches and sources without them."""
+        if getattr(self, "_times", None) is None:
+            path = self.path / TIMES_FILE
+            times = np.load(path) if path.exists() else None
+            if times is None or len(times) != self.n_frames:
+                times = np.arange(self.n_frames) / self.fps
+            self._times = times
+        return self._times
+
+    def time_of(self, k: int) -> float:
+        """Seconds from the first frame to frame ``k``."""
+        return float(self.times[self._check_frame(k)])
 
     @property
     def model_frames(self) -> np.memmap:
@@ -477,6 +494,10 @@ def _write_cache_files(
             os.fsync(f.fileno())
     np.save(directory / INDEX_FILE, np.asarray(offsets, dtype=np.int64))
     _fsync_file(directory / INDEX_FILE)
+    times = np.asarray(getattr(stats, "times", [])[:n], dtype=np.float64)
+    if len(times) == n:
+        np.save(directory / TIMES_FILE, times)
+        _fsync_file(directory / TIMES_FILE)
     meta = CacheMeta(
         version=CACHE_FORMAT_VERSION,
         fingerprint=fp,

@@ -141,11 +141,15 @@ class JoinedSource:
         stats = stats if stats is not None else DecodeStats()
         self.cuts = []
         start = 0
+        offset = 0.0  # each clip's clock starts one frame after the previous clip's last frame
         for index, clip in enumerate(self.clips):
             clip_stats = DecodeStats()
             for item in clip.iter_resized(sizes, clip_stats):
                 stats.frames += 1
+                stats.times.append(offset + clip_stats.times[-1])
                 yield item
+            if clip_stats.times:
+                offset += clip_stats.times[-1] + 1.0 / self.fps
             stats.skipped_packets += clip_stats.skipped_packets
             self.cuts.append(ClipSpan(index, clip.path, clip.name, clip.fingerprint, start, clip_stats.frames))
             start += clip_stats.frames

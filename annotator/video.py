@@ -64,6 +64,9 @@ class DecodeStats:
 
     frames: int = 0
     skipped_packets: int = 0
+    # Presentation time of each delivered frame in seconds from the first (video files: the
+    # stream's timestamps, so variable frame rate is honoured; image folders: k / fps).
+    times: list[float] = field(default_factory=list)
 
 
 def _expected_input() -> str:
@@ -215,6 +218,7 @@ class FrameSource:
     frame_count_hint: int | None
     fingerprint: str
     image_files: tuple[Path, ...] = field(default=(), repr=False)
+    rotation: int = 0  # degrees counter-clockwise a player turns the decoded frames (display matrix)
 
     def __iter__(self) -> Iterator[np.ndarray]:
         """Full-size RGB frames, in order."""
@@ -240,7 +244,10 @@ class FrameSource:
             raise VideoError(f"{self.path}: no decodable frames; {_expected_input()}")
 
     def _iter_video(self, sizes: list[Size], stats: DecodeStats) -> Iterator[tuple[np.ndarray, ...]]:
-        scaler = _FrameScaler(sizes)
+        # A rotated stream (phones record portrait as landscape plus a display matrix) is scaled in
+        # its stored orientation, then turned as a player shows it: width and height swap at 90/270.
+        turns = (self.rotation // 90) % 4
+        scaler = _FrameScaler([(h, w) for w, h in sizes] if turns % 2 else sizes)
         try:
             container = av.open(str(self.path))
         except (av.error.FFmpegError, OSError) as e:
@@ -253,6 +260,7 @@ class FrameSource:
             # content are unchanged.
             stream.thread_type = "AUTO"
             flushed = False
+            first_time: float | None = None
             packets = container.demux(stream)
             while not flushed:
                 try:
@@ -270,7 +278,14 @@ class FrameSource:
                     stats.skipped_packets += 1
                     continue
                 for frame in decoded:
-                    yield scaler(frame)
+                    t = frame.time
+                    if t is None or not math.isfinite(t):  # no timestamp: continue the clock
+                        stats.times.append(stats.times[-1] + 1.0 / self.fps if stats.times else 0.0)
+                    else:
+                        first_time = t if first_time is None else first_time
+                        stats.times.append(t - first_time)
+                    scaled = scaler(frame)
+                    yield tuple(np.ascontiguousarray(np.rot90(f, turns)) for f in scaled) if turns else scaled
 
     def _iter_images(self, sizes: list[Size], stats: DecodeStats) -> Iterator[tuple[np.ndarray, ...]]:
         for index, path in enumerate(self.image_files):
@@ -280,6 +295,7 @@ class FrameSource:
                     f"{path}: image {index} is {rgb.shape[1]}x{rgb.shape[0]}, expected "
                     f"{self.width}x{self.height} like the folder's first image"
                 )
+            stats.times.append(index / self.fps)
             yield tuple(downscale(rgb, size) for size in sizes)
 
 
@@ -397,7 +413,9 @@ def _open_video(path: Path, given_fps: float | None) -> FrameSource:
         hint = _frame_count_hint(container, stream, float(rate) if rate else None)
     # The size the decoder really produces (a stream header can disagree), from the first frame;
     # this also proves there is a decodable frame.
-    width, height = _first_frame_size(path)
+    width, height, rotation = _first_frame_geometry(path)
+    if rotation % 180:
+        width, height = height, width
     if given_fps is not None:
         fps, origin = given_fps, "given"
     elif rate and float(rate) > 0:
@@ -405,17 +423,20 @@ def _open_video(path: Path, given_fps: float | None) -> FrameSource:
     else:
         fps, origin = DEFAULT_FPS, "default"
     return FrameSource(
-        path, path.name, "video", fps, origin, width, height, hint, fingerprint(path)  # type: ignore[arg-type]
+        path, path.name, "video", fps, origin, width, height, hint, fingerprint(path), rotation=rotation  # type: ignore[arg-type]
     )
 
 
-def _first_frame_size(path: Path) -> Size:
+def _first_frame_geometry(path: Path) -> tuple[int, int, int]:
+    """(width, height, rotation) of the first decodable frame: stored size, display rotation in
+    degrees counter-clockwise rounded to a quarter turn (0, 90, 180 or 270)."""
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         for packet in container.demux(stream):
             try:
                 for frame in stream.decode(packet) if packet.size else stream.decode(None):
-                    return frame.width, frame.height
+                    rotation = int(round(float(getattr(frame, "rotation", 0) or 0) / 90.0)) * 90 % 360
+                    return frame.width, frame.height, rotation
             except av.error.InvalidDataError:
                 continue
     raise VideoError(f"{path}: no decodable frames; {_expected_input()}")

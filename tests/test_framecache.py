@@ -75,6 +75,7 @@ def test_meta_json_records_the_build(built, long_gop_video):
         "display_index.npy",
         "meta.json",
         "model.npy",
+        "times.npy",
     ]
     offsets = np.load(built.path / "display_index.npy")
     assert offsets.shape == (N + 1,) and offsets[0] == 0
@@ -411,3 +412,24 @@ def test_real_clips_ingest_with_the_readme_frame_counts(tmp_path):
         seen[path] = cache.n_frames
         cache.close()
     assert seen == expected
+
+
+def test_variable_frame_rate_timestamps_are_kept_per_frame(tmp_path: Path) -> None:
+    from tests.test_video import write_vfr_barcode_video
+
+    path = write_vfr_barcode_video(tmp_path / "vfr.mp4", 90)
+    cache = build_cache(open_source(path), tmp_path / "cache")
+    # Runs of 30 frames alternate 1 and 3 ticks (1/30 s) apart.
+    expected = np.cumsum([0] + [1 if (k // 30) % 2 == 0 else 3 for k in range(89)]) / 30
+    np.testing.assert_allclose(cache.times, expected, atol=1e-6)
+    assert cache.time_of(31) == pytest.approx(expected[31])
+    assert (tmp_path / "cache" / cache.fingerprint / "times.npy").exists()
+
+
+def test_image_folder_times_follow_the_given_fps(tmp_path: Path) -> None:
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for k in range(4):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), np.full((36, 64, 3), k * 40, np.uint8))
+    cache = build_cache(open_source(folder, fps=4), tmp_path / "cache")
+    np.testing.assert_allclose(cache.times, [0, 0.25, 0.5, 0.75])

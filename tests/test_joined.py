@@ -37,6 +37,7 @@ def test_joined_frames_run_on_across_the_cut_and_cuts_are_recorded(tmp_path: Pat
         assert (result.video.name, result.video.frame_count) == ("trip", 55)
         assert [(c.name, c.start_frame, c.frame_count) for c in store.clips(result.video.id)] == [("a.mp4", 0, 30), ("b.mp4", 30, 25)]
         assert read_barcode(result.cache.display_frame(30)) == 30
+        np.testing.assert_allclose(result.cache.times, np.arange(55) / 30, atol=1e-6)  # the clock runs on
         again = ingest(store, data, manifest)  # cache reused: the clips come from the store
         assert not again.cache_built and len(store.clips(again.video.id)) == 2
     fresh = DataDir(tmp_path / "data" / "other.db")  # a new store beside the old cache: counted again

@@ -433,3 +433,56 @@ def test_fingerprint_of_a_folder(tmp_path):
 def test_fingerprint_of_missing_path(tmp_path):
     with pytest.raises(VideoError, match=r"nope\.mp4: no such file or folder"):
         fingerprint(tmp_path / "nope.mp4")
+
+
+# ----------------------------------------------------------------------------- odd but valid inputs
+
+
+def _write_with(path: Path, frames: list[np.ndarray], *, rotation: int | None = None, pix_fmt: str = "yuv420p") -> Path:
+    container = av.open(str(path), "w")
+    stream = container.add_stream("libx264", rate=30)
+    stream.height, stream.width = frames[0].shape[:2]
+    stream.pix_fmt = pix_fmt
+    if rotation is not None:
+        stream.set_display_rotation(rotation)  # a display matrix, as phones write for portrait video
+    for f in frames:
+        for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+            container.mux(packet)
+    for packet in stream.encode():
+        container.mux(packet)
+    container.close()
+    return path
+
+
+def _marked_frame(w: int = 320, h: int = 180) -> np.ndarray:
+    frame = np.zeros((h, w, 3), np.uint8)
+    frame[: h // 4, : w // 5] = (255, 255, 255)  # a bright top-left block shows the orientation
+    return frame
+
+
+@pytest.mark.parametrize("rotation", [90, 180, 270])
+def test_rotation_metadata_is_honoured_like_a_player(tmp_path: Path, rotation: int) -> None:
+    path = _write_with(tmp_path / "rot.mp4", [_marked_frame()] * 3, rotation=rotation)
+    source = open_source(path)
+    assert source.rotation == rotation
+    assert (source.width, source.height) == ((180, 320) if rotation % 180 else (320, 180))
+    ours = next(iter(source))
+    cap = cv2.VideoCapture(str(path))  # OpenCV applies the display matrix by default
+    ok, bgr = cap.read()
+    cap.release()
+    assert ok and ours.shape == bgr.shape
+    assert np.abs(ours.astype(int) - cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(int)).mean() < 3
+    (small,) = next(source.iter_resized([(source.width // 2, source.height // 2)]))
+    assert small.shape == (source.height // 2, source.width // 2, 3)
+
+
+def test_portrait_odd_sized_and_4k_videos_decode_at_their_size(tmp_path: Path) -> None:
+    portrait = open_source(_write_with(tmp_path / "p.mp4", [barcode_frame(k, 180, 320) for k in range(4)]))
+    assert (portrait.width, portrait.height) == (180, 320)
+    assert [read_barcode(f) for f in portrait] == [0, 1, 2, 3]
+    odd = open_source(_write_with(tmp_path / "o.mp4", [barcode_frame(k, 333, 197) for k in range(4)], pix_fmt="yuv444p"))
+    assert (odd.width, odd.height) == (333, 197)
+    assert [read_barcode(f) for (f,) in odd.iter_resized([(111, 65)])] == [0, 1, 2, 3]
+    uhd = open_source(_write_with(tmp_path / "u.mp4", [barcode_frame(k, 3840, 2160) for k in range(3)]))
+    assert (uhd.width, uhd.height) == (3840, 2160)
+    assert [read_barcode(f) for (f,) in uhd.iter_resized([(640, 360)])] == [0, 1, 2]
