@@ -77,7 +77,12 @@ class ProfilingError(ValueError):
 
 def _as_embeddings(z: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
     """(N, D) float32 CPU tensor sharing memory with ``z`` where possible; checks unit norms."""
-    t = torch.as_tensor(z) if not isinstance(z, torch.Tensor) else z
+    if not isinstance(z, torch.Tensor):
+        a = np.asarray(z)
+        # A read-only array (e.g. a memory-mapped embeddings file) is copied: torch may not share it.
+        t = torch.from_numpy(a if a.flags.writeable else a.copy()) if a.dtype != object else torch.as_tensor(a)
+    else:
+        t = z
     if t.ndim != 2:
         raise ProfilingError(f"{name}: expected an (N, D) array of embeddings, got shape {tuple(t.shape)}")
     if t.shape[1] == 0:
