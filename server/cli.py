@@ -31,10 +31,17 @@ class CliError(ValueError):
 
 @contextmanager
 def progress_bar(desc: str) -> Iterator:
-    """A tqdm bar fed by ``(done, total)`` callbacks; total may be an estimate or None."""
-    bar = tqdm(desc=desc, unit="frame", dynamic_ncols=True, leave=False, file=sys.stderr)
+    """A tqdm bar fed by ``(done, total)`` callbacks; total may be an estimate or None.
+
+    The bar appears with the first callback, so an input refused before any work leaves only
+    its one error line.
+    """
+    bar: tqdm | None = None
 
     def update(done: int, total: int | None) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = tqdm(desc=desc, unit="frame", dynamic_ncols=True, leave=False, file=sys.stderr)
         if total is not None and total != bar.total and total >= done:
             bar.total = total
         bar.update(done - bar.n)  # update() honours tqdm's mininterval; refresh() would redraw every frame
@@ -42,7 +49,8 @@ def progress_bar(desc: str) -> Iterator:
     try:
         yield update
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
 
 
 def open_data(args: argparse.Namespace) -> tuple[Store, DataDir]:
@@ -55,7 +63,8 @@ def video_ref(store: Store, ref: str) -> Video:
     try:
         return store.get_video(ref)
     except ValueError as exc:
-        raise CliError(f"{exc} (ingest it first: scenemark ingest {ref})") from exc
+        hint = "" if "expected one" in str(exc) else f" (ingest it first: scenemark ingest {ref})"
+        raise CliError(f"{exc}{hint}") from exc
 
 
 def format_duration(frames: int, fps: float) -> str:
@@ -87,10 +96,15 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def cmd_ingest(args: argparse.Namespace) -> int:
     store, data = open_data(args)
     with store, progress_bar(f"decoding {Path(args.video).name}") as update:
+        before = {v.id: v for v in store.list_videos()}
         result = ingest(
             store, data, args.video, fps=args.fps, trajectory=args.trajectory, anchors=args.anchors, progress=update
         )
     v = result.video
+    changed = [old for old in before.values() if old.path == v.path and old.id != v.id]
+    for old in changed:
+        print(f"scenemark: warning: {v.path} changed on disk since it was ingested as video {old.id}; its new content "
+              f"is video {v.id}. Video {old.id} keeps its anchors and frame cache; refer to each by id.", file=sys.stderr)
     print(
         f"video {v.id}: {v.name}, {v.frame_count} frames at {v.fps:g} fps ({format_duration(v.frame_count, v.fps)}), "
         f"{v.width}x{v.height}; cache {'built' if result.cache_built else 'reused'} at {result.cache.path}"
