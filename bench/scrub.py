@@ -16,6 +16,10 @@ it is sent, so every frame really goes out over a socket). Then:
 - playback at 1x for ``--play-seconds``: frames shown per wall second (target: the video's 30)
   and frames skipped.
 
+``--with-training`` first starts a background training job (fast preset) on the bench video (six
+anchors cycling SR/TR/AT) and scrubs only once it trains: slider -> frame while a worker process
+competes for the CPU (target p95 <= 100 ms); the job is cancelled afterwards.
+
 ``--mode inprocess`` sets the slider from a thread in this process instead of sending a
 websocket message (the server path without the websocket receive). The machine is shared:
 figures are noisy; the report says which mode produced them.
@@ -30,6 +34,7 @@ import argparse
 import importlib.util
 import json
 import random
+import shutil
 import sys
 import threading
 import time
@@ -46,6 +51,7 @@ import viser  # noqa: E402
 from viser import _messages  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
+from annotator.anchors import Anchor  # noqa: E402
 from server.app import AnnotatorApp, ClientSession  # noqa: E402
 from server.ingest import IngestResult, ingest  # noqa: E402
 from server.paths import DataDir  # noqa: E402
@@ -56,6 +62,39 @@ bench_frames = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench_frames)
 
 P95_TARGET_MS = 50.0
+P95_TARGET_WITH_TRAINING_MS = 100.0
+TRAINING_START_TIMEOUT_S = 300.0  # the worker imports torch and loads frames first; slow on a loaded machine
+
+
+def start_training(app: AnnotatorApp) -> dict:
+    """Anchor the bench video and start a fast-preset job; returns once it has trained a step."""
+    video, n = app.video, app.cache.n_frames
+    codes = ("SR", "TR", "AT")
+    anchors = [Anchor(k, codes[i % 3]) for i, k in enumerate(range(0, n, max(1, n // 6)))]
+    app.store.replace_anchors(video.id, anchors, None, "bench")
+    run = app.jobs.start(video.id, "fast")
+    started = time.monotonic()
+    while True:
+        progress = app.jobs.progress(run.id)
+        if progress.step >= 1 or not progress.active:
+            break
+        if time.monotonic() - started > TRAINING_START_TIMEOUT_S:
+            raise TimeoutError(f"run {run.id} trained no step in {TRAINING_START_TIMEOUT_S:g} s")
+        time.sleep(0.2)
+    if not progress.active:
+        raise RuntimeError(f"training run {run.id} ended before the scrub: {progress.status} {progress.error}")
+    return {"run": run.id, "seconds_to_first_step": round(time.monotonic() - started, 1), "step_at_start": progress.step,
+            "total_steps": progress.total}
+
+
+def stop_training(app: AnnotatorApp, training: dict) -> dict:
+    """Record how far the job got while the bench ran, then cancel it and wait for it to stop."""
+    progress = app.jobs.progress(training["run"])
+    training = {**training, "step_at_end": progress.step, "status_at_end": progress.status}
+    if progress.active:
+        app.jobs.cancel(training["run"])
+        training["final_status"] = app.jobs.wait(training["run"], 120).status
+    return training
 
 
 class Browser:
@@ -188,6 +227,7 @@ def prepare(seconds: int) -> tuple[DataDir, Store, IngestResult, float]:
     data.root.mkdir(parents=True, exist_ok=True)
     for leftover in data.root.glob("scrub.db*"):
         leftover.unlink()
+    shutil.rmtree(data.runs, ignore_errors=True)  # run ids restart with the fresh database
     store = open_store(data.db)
     started = time.perf_counter()
     result = ingest(store, data, video_path)
@@ -222,12 +262,13 @@ def scrub_by_clicks(chromium: Chromium, session: ClientSession, log: ShownLog, r
 
 
 def run(mode: str, seconds: int, requests: int, interval_ms: float, play_seconds: float, seed: int,
-        chromium_path: str = "/usr/bin/chromium") -> dict:
+        chromium_path: str = "/usr/bin/chromium", with_training: bool = False) -> dict:
     """Scrub, burst and playback on one app with one connected client; the figures as a dict."""
     data, store, result, ingest_s = prepare(seconds)
     app = AnnotatorApp.start(store, data, result.video, result.cache, port=0)
     chromium = Chromium(app.url, chromium_path) if mode == "browser" else None
     browser = Browser(app.server.get_port()) if chromium is None else None
+    training: dict | None = None
     try:
         deadline = time.monotonic() + 10
         while not app.sessions and time.monotonic() < deadline:
@@ -248,28 +289,41 @@ def run(mode: str, seconds: int, requests: int, interval_ms: float, play_seconds
 
         rng = random.Random(seed)
         n = result.cache.n_frames
-        latencies, wrong, lost = [], 0, 0
-        previous = 0
         page_latencies: list[float] = []
-        if chromium is not None:
-            latencies, wrong, lost = scrub_by_clicks(chromium, session, log, requests, interval_ms, rng, page_latencies)
-        for _ in range(requests if chromium is None else 0):
-            frame = rng.randrange(n)
-            while frame == previous:
+
+        def scrub() -> tuple[list[float], int, int]:
+            """``requests`` random slider moves: latencies (ms), wrong frames, moves without a new frame."""
+            if chromium is not None:
+                return scrub_by_clicks(chromium, session, log, requests, interval_ms, rng, page_latencies)
+            latencies, wrong, lost, previous = [], 0, 0, session.frame
+            for _ in range(requests):
                 frame = rng.randrange(n)
-            tick = time.monotonic()
-            after = len(log.entries)
-            received = move_slider(frame)
-            entry = log.wait_for(frame, after)
-            if entry is None:
-                lost += 1
-                continue
-            if mode == "websocket":
-                received = slider._impl.update_timestamp
-            latencies.append((entry[1] - received) * 1000)
-            wrong += sent_barcode(session) != frame
-            previous = frame
-            time.sleep(max(0.0, interval_ms / 1000 - (time.monotonic() - tick)))
+                while frame == previous:
+                    frame = rng.randrange(n)
+                tick = time.monotonic()
+                after = len(log.entries)
+                received = move_slider(frame)
+                entry = log.wait_for(frame, after)
+                if entry is None:
+                    lost += 1
+                    continue
+                if mode == "websocket":
+                    received = slider._impl.update_timestamp
+                latencies.append((entry[1] - received) * 1000)
+                wrong += sent_barcode(session) != frame
+                previous = frame
+                time.sleep(max(0.0, interval_ms / 1000 - (time.monotonic() - tick)))
+            return latencies, wrong, lost
+
+        baseline = baseline_page = None
+        if with_training:
+            # The same scrub first without a job: the with-training figure is read against it (same process).
+            quiet, _, _ = scrub()
+            baseline = percentiles(quiet)
+            baseline_page = percentiles(page_latencies) if page_latencies else None
+            page_latencies.clear()
+            training = start_training(app)
+        latencies, wrong, lost = scrub()
 
         # Burst: ten messages back to back (not in browser mode: clicks cannot be sent that fast).
         session.wait_shown()
@@ -320,8 +374,13 @@ def run(mode: str, seconds: int, requests: int, interval_ms: float, play_seconds
                 "expected_last_frame": int(wall * result.cache.fps),
             },
             "bytes_received_by_client": None if browser is None else browser.received_bytes,
+            "training": None if training is None else {**stop_training(app, training), "latency_ms_without_job": baseline,
+                                                       "click_to_image_in_page_ms_without_job": baseline_page,
+                                                       "p95_target_ms": P95_TARGET_WITH_TRAINING_MS},
         }
     finally:
+        if training is not None and app.jobs is not None and app.jobs.progress(training["run"]).active:
+            app.jobs.cancel(training["run"])  # an error mid-bench must not leave a worker training
         if browser is not None:
             browser.close()
         if chromium is not None:
@@ -339,6 +398,17 @@ def print_table(r: dict) -> None:
     print(f"  slider -> frame flushed: p50 {lat['p50']:.1f} ms  p95 {lat['p95']:.1f} ms  max {lat['max']:.1f} ms  "
           f"(target p95 <= {s['p95_target_ms']:.0f}: {'met' if lat['p95'] <= s['p95_target_ms'] else 'MISSED'}); "
           f"{s['requests']} requests, {s['wrong_frames']} wrong frames, {s['lost']} lost")
+    if r.get("training"):
+        t = r["training"]
+        met = "met" if lat["p95"] <= t["p95_target_ms"] else "MISSED"
+        quiet = t["latency_ms_without_job"]
+        print(f"  the slider figures above ran while training run {t['run']} (fast, {t['total_steps']} steps) trained steps "
+              f"{t['step_at_start']} -> {t['step_at_end']}; target p95 <= {t['p95_target_ms']:.0f} ms: {met}")
+        print(f"  the same scrub before the job: p50 {quiet['p50']:.1f} ms  p95 {quiet['p95']:.1f} ms  "
+              f"(p95 ratio with/without: {lat['p95'] / quiet['p95']:.2f})")
+        if t["click_to_image_in_page_ms_without_job"]:
+            page = t["click_to_image_in_page_ms_without_job"]
+            print(f"  before the job, in the page, click -> new image: p50 {page['p50']:.1f} ms  p95 {page['p95']:.1f} ms")
     if s["click_to_image_in_page_ms"]:
         page = s["click_to_image_in_page_ms"]
         print(f"  in the page, click -> new image: p50 {page['p50']:.1f} ms  p95 {page['p95']:.1f} ms  max {page['max']:.1f} ms")
@@ -361,10 +431,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--interval-ms", type=float, default=50.0, help="time between slider moves (default 50)")
     parser.add_argument("--play-seconds", type=float, default=10.0, help="playback duration (default 10)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--with-training", action="store_true",
+                        help="scrub while a fast-preset training job runs on the bench video (cancelled afterwards)")
     args = parser.parse_args(argv)
     if args.requests < 1 or args.play_seconds <= 0 or args.seconds < 1:
         parser.error("--requests, --play-seconds and --seconds must be positive")
-    result = run(args.mode, args.seconds, args.requests, args.interval_ms, args.play_seconds, args.seed, args.chromium)
+    result = run(args.mode, args.seconds, args.requests, args.interval_ms, args.play_seconds, args.seed, args.chromium,
+                 with_training=args.with_training)
     if args.json:
         print(json.dumps(result))
     else:

@@ -11,6 +11,12 @@ Structure (so that later panels, e.g. training and review, add to it without rew
   its own current frame, playback and speed), its own ``RenderLoop`` thread, and one method per
   user action. Extra panels register with ``app.panel_builders``; each is called with the
   session after the built-in panels and receives later snapshots through ``app.listeners``.
+  Per session, ``frame_listeners`` hear each newly shown frame (on a notifier thread, newest
+  wins, so the render loop never waits on them) and ``run_listeners`` the run under review
+  (``review_run``); ``app.tick_listeners`` run on every store poll.
+- Training and review (``server.review``) are installed by ``AnnotatorApp.start``: a JobManager
+  (reconciled at start), the Train/Review/Current-frame panels, and ``switch_video`` to show
+  another ingested video in every browser.
 
 Every action commits through the Store (whose methods return after COMMIT) before the page shows
 it done. A user error (a ValueError from the store or a file reader) is shown in the status line
@@ -19,6 +25,7 @@ and as a notification, and changes nothing.
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 from contextlib import contextmanager
@@ -46,13 +53,17 @@ from annotator.interchange import (
     parse_anchor_csv,
     parse_anchor_json,
 )
-from store import Store, Video
+from store import Run, Store, Video
 
 from .ingest import import_anchors
+from .jobs import JobManager
+from .pipeline import PipelineError, video_cache
 from .paths import DataDir
 from .player import SPEEDS, RenderLoop, format_frame_time
 from .timeline import DEFAULT_WIDTH as TIMELINE_WIDTH
-from .timeline import TimelineRenderer
+from .timeline import TimelineRenderer, draw_cursor
+
+log = logging.getLogger(__name__)
 
 MAX_UPLOAD_BYTES = 5 * 1024 * 1024
 POLL_INTERVAL_S = 0.5
@@ -76,6 +87,9 @@ HELP_MARKDOWN = """
 | X | delete the anchor at or just before this frame |
 | Z / Y | undo / redo |
 | P / N | previous / next anchor |
+| M / B | next / previous mismatch (review) |
+| F / G | tag the selected mismatch FN (wrong) / AG (arguable) |
+| C | clear the selected mismatch's verdict |
 
 Click an empty part of the page (the 3D view, not a text box) before using keys. W/A/S/D/Q/E and the arrow keys move
 the 3D camera, so they are not used.
@@ -202,6 +216,63 @@ def _status_markdown(message: str, error: bool) -> str:
     return f"**Not done:**\n\n```\n{body}\n```"
 
 
+class FrameNotifier:
+    """Calls frame listeners with the newest shown frame on a thread of its own ("latest wins").
+
+    The render loop only records the frame and wakes this thread, so a slow listener (a DS plot,
+    a trajectory recolour) never delays the next frame; frames shown while a listener runs
+    collapse into the newest. A listener's exception is logged, not raised.
+    """
+
+    def __init__(self, listeners: list[Callable[[int], None]]) -> None:
+        self.listeners = listeners
+        self._cond = threading.Condition()
+        self._pending: int | None = None
+        self._busy = False
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Start the notifier thread."""
+        self._thread = threading.Thread(target=self._run, name="scenemark-frame-listeners", daemon=True)
+        self._thread.start()
+
+    def notify(self, frame: int) -> None:
+        """Frame ``frame`` is on screen: the listeners get it (or a newer one) soon."""
+        with self._cond:
+            self._pending = frame
+            self._cond.notify()
+
+    def wait_idle(self, timeout: float = 5.0) -> bool:
+        """Wait until no frame is pending or being handled; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout)
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """End the thread (``timeout`` 0: do not wait for it)."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+        if self._thread is not None and timeout > 0 and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending is not None or self._stopped)
+                if self._stopped:
+                    return
+                frame, self._pending, self._busy = self._pending, None, True
+            for listener in list(self.listeners):
+                try:
+                    listener(frame)
+                except Exception:
+                    log.exception("frame listener failed on frame %d", frame)
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()
+
+
 _applying = threading.local()  # set while the app itself writes GUI values: their callbacks are echoes
 
 
@@ -238,11 +309,20 @@ class ClientSession:
     _thumbnail_codes: tuple[str, ...] = field(default=(), repr=False)
     _thumbnail_frames: dict[str, int | None] = field(default_factory=dict, repr=False)  # what each thumbnail shows
     _closed: bool = field(default=False, repr=False)
+    # Hooks for extra panels (review, trajectory): called after a new current frame is shown (on
+    # a notifier thread, newest frame wins, off the render path) and when the reviewed run changes.
+    frame_listeners: list[Callable[[int], None]] = field(default_factory=list)
+    run_listeners: list[Callable[[Run | None], None]] = field(default_factory=list)
+    panels: dict[str, Any] = field(default_factory=dict)  # extra panels by name (e.g. "review")
+    close_listeners: list[Callable[[], None]] = field(default_factory=list)  # panels' cleanup on close
+    _review_run: Run | None = field(default=None, repr=False)
+    _lower_strip: np.ndarray | None = field(default=None, repr=False)  # static strip under the timeline
 
     def __post_init__(self) -> None:
         cache = self.app.cache
         self.timeline = TimelineRenderer(cache.n_frames, TIMELINE_WIDTH)
         self.loop = RenderLoop(self._show, cache.n_frames, cache.fps, on_stop=self._playback_ended)
+        self.frame_notifier = FrameNotifier(self.frame_listeners)
 
     # ------------------------------------------------------------------ properties
 
@@ -272,9 +352,47 @@ class ClientSession:
         assert self._snapshot is not None
         return self._snapshot
 
+    @property
+    def review_run(self) -> Run | None:
+        """The run this browser reviews (None before the first model)."""
+        return self._review_run
+
+    def set_review_run(self, run: Run | None) -> None:
+        """Review ``run`` from now on; every run listener is told (its errors are logged, not raised)."""
+        self._review_run = run
+        for listener in list(self.run_listeners):
+            try:
+                listener(run)
+            except Exception:
+                log.exception("run listener failed for run %s", None if run is None else run.id)
+
+    def set_lower_strip(self, strip: np.ndarray | None) -> None:
+        """Show ``strip`` (same width as the timeline; e.g. the predicted labels) under the timeline strip."""
+        self._lower_strip = strip
+        shown = self.loop.last_shown
+        if shown is not None:
+            image = self._timeline_image(shown)
+            with self._lock, _programmatic(), self._sending():
+                if not self._closed:
+                    self.handles["timeline"].image = image
+
+    def _timeline_image(self, frame: int) -> np.ndarray:
+        """The reference strip, and under it the lower strip (if any), both with the cursor at ``frame``."""
+        reference = self.timeline.render(frame)
+        lower = self._lower_strip
+        if lower is None:
+            return reference
+        from .review import stack_strips  # review builds on this module
+
+        return stack_strips(reference, draw_cursor(lower, frame, self.n_frames))
+
     def wait_shown(self, timeout: float = 5.0) -> bool:
         """Wait until the newest requested frame is on screen (tests and benchmarks)."""
         return self.loop.wait_idle(timeout)
+
+    def wait_listeners(self, timeout: float = 5.0) -> bool:
+        """Wait until every frame listener has seen the newest shown frame (tests)."""
+        return self.wait_shown(timeout) and self.frame_notifier.wait_idle(timeout)
 
     # ------------------------------------------------------------------ GUI construction
 
@@ -298,6 +416,7 @@ class ClientSession:
             for builder in self.app.panel_builders:
                 builder(self)
             self._apply_snapshot(self.snapshot)
+        self.frame_notifier.start()
         self.loop.start()
         self.seek(0)
         self._set_status(f"{READY_TEXT}: {self.app.video.name}, {self.n_frames} frames at {self.app.cache.fps:g} fps")
@@ -307,7 +426,9 @@ class ClientSession:
         gui, cache = self.gui, self.app.cache
         panel = gui.add_panel()
         self.handles["player_panel"] = panel
-        with panel.add_tab("Player", viser.Icon.MOVIE):
+        tab = panel.add_tab("Player", viser.Icon.MOVIE)
+        self.handles["player_tab"] = tab  # extra panels (review) add folders under the player
+        with tab:
             blank = np.zeros((cache.display_size[1], cache.display_size[0], 3), np.uint8)
             self.handles["image"] = gui.add_image(blank, label=None, format="jpeg")
             self.handles["timeline"] = gui.add_image(self.timeline.render(0), label=None, format="png")
@@ -427,7 +548,7 @@ class ClientSession:
     def _show(self, frame: int) -> None:
         """Put ``frame`` on screen (called only by the render loop thread)."""
         jpeg = self.app.cache.display_jpeg(frame)
-        strip = self.timeline.render(frame)
+        strip = self._timeline_image(frame)
         with self._lock, _programmatic():
             if self._closed:
                 return
@@ -444,6 +565,7 @@ class ClientSession:
                     if control != driver:
                         self.handles[control].value = frame
                 self.handles["time"].content = format_frame_time(frame, self.app.cache.fps)
+        self.frame_notifier.notify(frame)
 
     def _set_status(self, message: str, error: bool = False) -> None:
         self.status = message
@@ -468,7 +590,7 @@ class ClientSession:
             self._apply_snapshot(snapshot)
         shown = self.loop.last_shown
         if shown is not None:
-            strip = self.timeline.render(shown)
+            strip = self._timeline_image(shown)
             with self._lock, _programmatic(), self._sending():
                 self.handles["timeline"].image = strip
 
@@ -531,6 +653,12 @@ class ClientSession:
         with self._lock:
             self._closed = True
         self.loop.stop(timeout=2.0 if wait else 0.0)
+        self.frame_notifier.stop(timeout=2.0 if wait else 0.0)
+        for listener in list(self.close_listeners):
+            try:
+                listener()
+            except Exception:  # one panel's cleanup must not keep the others from theirs
+                log.exception("close listener failed")
 
     # ------------------------------------------------------------------ player actions
 
@@ -768,7 +896,10 @@ class AnnotatorApp:
     poll_interval_s: float = POLL_INTERVAL_S
     panel_builders: list[Callable[[ClientSession], None]] = field(default_factory=list)
     listeners: list[Callable[[VideoSnapshot], None]] = field(default_factory=list)
+    tick_listeners: list[Callable[[], None]] = field(default_factory=list)  # called on every store poll
     sessions: dict[int, ClientSession] = field(default_factory=dict)
+    jobs: JobManager | None = None
+    review: Any = None  # the ReviewHub (server.review) when background jobs are on
     snapshot: VideoSnapshot | None = None
     _publish_lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _stop: threading.Event = field(default_factory=threading.Event, repr=False)
@@ -789,12 +920,19 @@ class AnnotatorApp:
         per_client: bool = True,
         poll_interval_s: float = POLL_INTERVAL_S,
         server: viser.ViserServer | None = None,
+        jobs: JobManager | None = None,
+        background_jobs: bool = True,
+        train_overrides: dict[str, Any] | None = None,
     ) -> "AnnotatorApp":
         """Start a viser server on ``host:port`` (0: any free port) serving the annotator; ``server``:
         use one already started by ``start_server`` instead (e.g. one that showed ingest progress).
 
         With ``per_client`` every browser gets its own GUI on connect (the normal case); without it
         no GUI is built on connect and the caller opens sessions with ``open_session`` (tests).
+
+        With ``background_jobs`` (the default) the page trains and reviews models: ``jobs`` (else a
+        JobManager on the app's store, which first marks dead workers' jobs failed) runs them;
+        ``train_overrides`` are TrainConfig fields every Train press uses (tests: ``steps=2``).
         """
         if cache.n_frames != video.frame_count:
             raise AppError(
@@ -806,6 +944,14 @@ class AnnotatorApp:
         server.gui.set_panel_label(f"scenemark · {video.name}")
         app = cls(store, data, video, cache, server, author=author, poll_interval_s=poll_interval_s)
         app.snapshot = read_snapshot(store, video.id)
+        if background_jobs:
+            from . import review  # review builds on this module's sessions
+
+            app.jobs = jobs if jobs is not None else JobManager(data, store=store, reconcile_every_s=10.0)
+            app.review = review.install(app, app.jobs, train_overrides)
+        from .trajectory_view import TrajectoryView  # the 3D view: the drive's track, coloured
+
+        app.panel_builders.append(TrajectoryView.attach)
         if per_client:
             server.on_client_connect(lambda client: app.open_session(client.gui, client))
             # async: viser runs it on its event loop, not its thread pool (which is already shut
@@ -868,8 +1014,29 @@ class AnnotatorApp:
                 listener(snapshot)
         return snapshot
 
+    def switch_video(self, video_id: int) -> None:
+        """Show another ingested video in every browser: each page is rebuilt on it (same connection)."""
+        video = self.store.get_video(video_id)
+        try:
+            cache = video_cache(self.data, video)
+        except PipelineError as exc:
+            raise AppError(str(exc)) from exc
+        with self._publish_lock:
+            old = dict(self.sessions)
+            for session in old.values():
+                session.close()  # its render and listener threads end before its GUI goes
+            self.video, self.cache = video, cache
+            self.snapshot = read_snapshot(self.store, video.id)
+            if self.review is not None:
+                self.review.reset_for_video()
+            self.server.gui.set_panel_label(f"scenemark · {video.name}")
+            for key, session in old.items():
+                session.gui.reset()
+                self.sessions[key] = ClientSession(self, session.gui, session.client).build()
+
     def _poll(self) -> None:
-        """Pick up writes made by other processes: a cheap revision and category check twice a second."""
+        """Pick up writes made by other processes: a cheap revision and category check twice a second;
+        then the tick listeners (job progress)."""
         while not self._stop.wait(self.poll_interval_s):
             try:
                 current = self.snapshot
@@ -879,6 +1046,15 @@ class AnnotatorApp:
                 return
             if current is None or revision != current.revision or categories != current.categories:
                 self.publish()
+            for listener in list(self.tick_listeners):
+                try:
+                    listener()
+                except ValueError:  # closed store during shutdown, or a job row gone: next tick retries
+                    if self._stop.is_set():
+                        return
+                    log.exception("tick listener failed")
+                except Exception:
+                    log.exception("tick listener failed")
 
     def close(self) -> None:
         """Stop the poll thread, every render loop and the viser server."""
@@ -887,6 +1063,8 @@ class AnnotatorApp:
             self._poller.join(2.0)
         for key in list(self.sessions):
             self.close_session(key)
+        if self.jobs is not None:
+            self.jobs.close()  # workers keep running; a restarted server picks their jobs up
         self.server.stop()
 
 

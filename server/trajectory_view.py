@@ -157,6 +157,8 @@ class TrajectoryView:
         session.frame_listeners.append(view.on_frame)
         session.run_listeners.append(view.set_run)
         session.app.listeners.append(view.on_snapshot)
+        session.close_listeners.append(view.close)
+        session.panels["trajectory"] = view
         threading.Thread(target=view._colour_worker, name="trajectory-colours", daemon=True).start()
         return view
 
@@ -346,6 +348,16 @@ class TrajectoryView:
             self.session.seek(frame)
 
     def close(self) -> None:
-        """Stop the colour worker (the session is closing)."""
+        """Stop the colour worker and leave the scene and the app's listeners (the session is closing)."""
         self._closed = True
         self._pending.set()
+        try:
+            self.session.app.listeners.remove(self.on_snapshot)
+        except ValueError:
+            pass
+        for node in (self._points, self._marker):
+            if node is not None:
+                try:
+                    node.remove()
+                except Exception:  # the browser (and its scene) may already be gone
+                    pass

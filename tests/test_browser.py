@@ -3,6 +3,10 @@
 Open the page, scrub, drop three anchors (two by keys, one by a button), undo one, reload and see
 the same anchors, download the JSON and check it, upload a bad file and see the CLI's error with
 nothing changed. A screenshot is saved to ``test-artifacts/annotator.png``.
+
+Review: on a run stored with known labels (tests.test_review.fake_run; training itself is covered
+by tests/test_review.py), go to the first mismatch by key, tag it FN, the next AG, and read the
+updated Table I in the page; a screenshot of the review view goes to ``test-artifacts/review.png``.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from server.ingest import ingest
 from server.paths import DataDir
 from store import open_store
 from tests.browser import chromium_page, wait_for_clients
+from tests.test_review import ANCHORS, fake_run
 from tests.test_video import write_barcode_video
 
 pytestmark = pytest.mark.browser
@@ -137,3 +142,47 @@ def test_annotate_reload_export_and_reject_a_bad_upload(served, tmp_path):
 
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "annotator.png"))
+
+
+def table_row(page, name: str) -> str:
+    """The text of the Table I row whose first cell is ``name``, as the page renders it."""
+    cell = page.locator("td", has_text=re.compile(rf"^{re.escape(name)}$"))  # not the Keyboard help's rows
+    return page.locator("tr", has=cell).first.inner_text()
+
+
+def test_review_tags_mismatches_by_key_and_the_table_follows(tmp_path):
+    clip = write_barcode_video(tmp_path / "clip.mp4", 60)
+    data = DataDir(tmp_path / "data" / "scenemark.db")
+    store = open_store(data.db)
+    video = ingest(store, data, clip).video
+    store.replace_anchors(video.id, ANCHORS, None, "driver")
+    run, _ = fake_run(store, data, video)  # mismatches at 5-7, 30-31 and 50-59 of 60 frames
+    app = AnnotatorApp.start(store, data, video, app_cache(data, video), port=0)
+    try:
+        with chromium_page(VIEWPORT) as page:
+            open_page(page, app)
+            eventually(lambda: "unreviewed mismatch" in table_row(page, "unreviewed mismatch"), what="Table I")
+            assert re.search(r"15\s+25\.0 %", table_row(page, "unreviewed mismatch"))
+            focus_canvas(page)
+            page.keyboard.press("m")
+            eventually(lambda: slider_value(page) == 5, what="the first mismatch")
+            page.keyboard.press("f")
+            eventually(lambda: [(v.start_frame, v.verdict) for v in store.verdicts(run.id)] == [(5, "FN")], what="FN stored")
+            page.keyboard.press("m")
+            eventually(lambda: slider_value(page) == 30, what="the second mismatch")
+            page.keyboard.press("g")
+            eventually(lambda: len(store.verdicts(run.id)) == 2, what="AG stored")
+            eventually(lambda: re.search(r"3\s+5\.0 %", table_row(page, "FN (wrong)")), what="FN in the page's table")
+            eventually(lambda: re.search(r"2\s+3\.3 %", table_row(page, "AG (arguable)")), what="AG in the page's table")
+            assert re.search(r"10\s+16\.7 %", table_row(page, "unreviewed mismatch"))
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "review.png"))
+    finally:
+        app.close()
+        store.close()
+
+
+def app_cache(data: DataDir, video):
+    from server.pipeline import video_cache
+
+    return video_cache(data, video)

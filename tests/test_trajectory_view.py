@@ -96,6 +96,8 @@ class FakeSession:
     review_run: Any = None
     frame_listeners: list = field(default_factory=list)
     run_listeners: list = field(default_factory=list)
+    close_listeners: list = field(default_factory=list)
+    panels: dict = field(default_factory=dict)
     seeks: list = field(default_factory=list)
 
     def seek(self, frame: int) -> None:
