@@ -309,13 +309,15 @@ class TrajectoryView:
         if self.geometry is None or self._points is None:
             return
         with self._colour_lock:
+            if self._closed:  # the scene nodes are gone with the session
+                return
             self._points.colors = self._colours()
             self._last_colour_time = time.monotonic()
 
     def on_frame(self, frame: int) -> None:
         """The session shows ``frame``: move the marker; similarity colours follow (throttled)."""
         self._frame = int(frame)
-        if self.geometry is None or self._marker is None:
+        if self.geometry is None or self._marker is None or self._closed:
             return
         xy = self.geometry.scene_xy(self._frame)
         self._marker.visible = xy is not None
@@ -349,7 +351,8 @@ class TrajectoryView:
 
     def close(self) -> None:
         """Stop the colour worker and leave the scene and the app's listeners (the session is closing)."""
-        self._closed = True
+        with self._colour_lock:  # a recolour in progress finishes first
+            self._closed = True
         self._pending.set()
         try:
             self.session.app.listeners.remove(self.on_snapshot)

@@ -1,0 +1,100 @@
+"""Issue 5's loop on the demo: press Train (fast preset) in the page, wait for the predictions on
+screen; meanwhile measure slider -> frame on the page while the worker trains.
+
+    python bench/retrain.py [--minutes 3] [--preset fast] [--steps N] [--json] [--keep DIR]
+
+Drives the page's own handles in-process (the same callbacks a browser fires). Prints seconds from
+the press to the prediction strip being shown, split into the job's stages, and the slider ->
+frame latency p50/p95 while training. Targets: <= 300 s on this 2-core CPU; p95 <= 100 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[0] = str(ROOT)  # replace bench/ on the path: bench/profile.py would shadow the stdlib module
+
+from server.app import AnnotatorApp  # noqa: E402
+from server.demo import prepare_demo  # noqa: E402
+from server.paths import DataDir  # noqa: E402
+from store import open_store  # noqa: E402
+
+TARGET_S, TARGET_SCRUB_P95_MS = 300.0, 100.0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=3.0)
+    ap.add_argument("--preset", default="fast")
+    ap.add_argument("--steps", type=int, help="override the preset's training steps")
+    ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-retrain-")
+    data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
+    store = open_store(data.db)
+    part1, _ = prepare_demo(store, data, minutes=args.minutes)
+    overrides = {"steps": args.steps} if args.steps else None
+    app = AnnotatorApp.start(store, data, part1.video, part1.cache, port=0, per_client=False, train_overrides=overrides)
+    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "load_before": os.getloadavg()[0]}
+    try:
+        page = app.open_session(app.server.gui, None)
+        page.wait_shown()
+        before = {r.id for r in store.list_runs(part1.video.id)}
+        review = page.panels["review"]
+        review.handles["preset"].value = args.preset
+        t0 = time.perf_counter()
+        page.handles["Train"].value = True
+        latencies, stages, rng = [], {}, random.Random(0)
+        while True:
+            run = page.review_run
+            if run is not None and run.id not in before and review.data is not None:
+                break
+            job = app.jobs.active_job(part1.video.id)
+            if job is not None and job.stage:
+                stages.setdefault(job.stage, round(time.perf_counter() - t0, 1))
+            # Scrub while the worker trains: slider message -> frame shown, in this process.
+            frame = rng.randrange(part1.video.frame_count)
+            t = time.perf_counter()
+            page.handles["slider"].value = frame
+            page.wait_shown()
+            latencies.append((time.perf_counter() - t) * 1e3)
+            time.sleep(0.2)
+            if time.perf_counter() - t0 > 3600:
+                raise SystemExit("no predictions after an hour")
+        out["seconds_to_predictions_on_screen"] = round(time.perf_counter() - t0, 1)
+        out["stage_started_at_s"] = stages
+        lat = np.array(latencies)
+        out["scrub_while_training_ms"] = {"n": len(lat), "p50": round(float(np.percentile(lat, 50)), 1),
+                                          "p95": round(float(np.percentile(lat, 95)), 1)}
+        out["run"] = page.review_run.id
+        out["load_after"] = os.getloadavg()[0]
+    finally:
+        app.close()
+        store.close()
+    out["targets_met"] = {"train_to_screen": out["seconds_to_predictions_on_screen"] <= TARGET_S,
+                          "scrub_p95": out["scrub_while_training_ms"]["p95"] <= TARGET_SCRUB_P95_MS}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"demo part I, {out['frames']} frames, {args.preset} preset (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
+        print(f"  Train pressed -> predictions on screen: {out['seconds_to_predictions_on_screen']} s "
+              f"(target <= {TARGET_S:.0f} s); stages began at {stages}")
+        s = out["scrub_while_training_ms"]
+        print(f"  slider -> frame while training: p50 {s['p50']} ms, p95 {s['p95']} ms over {s['n']} seeks "
+              f"(target p95 <= {TARGET_SCRUB_P95_MS:.0f} ms)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
