@@ -95,6 +95,7 @@ class AlexNetEncoder(nn.Module):
             )
         else:
             self.head = nn.Sequential(nn.Linear(pooled, config.embed_dim))
+        init_weights(self)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -138,6 +139,21 @@ class AlexNetEncoder(nn.Module):
     def embed(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 (B, H, W, 3) frames -> (B, D) unit vectors."""
         return self(self.preprocess(frames))
+
+
+def init_weights(model: nn.Module) -> None:
+    """He (Kaiming) normal weights for every conv and linear layer, zero biases.
+
+    Why: with PyTorch's default init the signal shrinks layer by layer through five convs and the
+    head until z is the last layer's bias direction for every image: on the demo drives the
+    initial embeddings of 90 different frames had mean pairwise cosine 0.995 (He init: 0.946, min
+    0.87), so every logit of eq. (1) was equal, the loss sat at log(1 + n) and runs stayed collapsed
+    there for hundreds of steps, or for good.
+    """
+    for module in model.modules():
+        if isinstance(module, (nn.Conv2d, nn.Linear)):
+            nn.init.kaiming_normal_(module.weight, mode="fan_in", nonlinearity="relu")
+            nn.init.zeros_(module.bias)
 
 
 def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:

@@ -22,6 +22,8 @@ from .anchors import window_bounds
 
 MIN_ANCHORS = 3  # with fewer there is no anchor with two neighbours and training collapses to one contrast
 DEFAULT_WINDOW_SECONDS = 0.5  # delta = round(0.5 s x fps); see default_delta for why
+# A driver marks a change 0.2-0.6 s late, so the last ~0.6 s before an anchor may show the next scene.
+DEFAULT_GUARD_SECONDS = 0.6
 DEFAULT_NEGATIVES = 16  # paper Sec. IV-B.1: "one positive and n=16 negative samples"
 
 
@@ -92,16 +94,21 @@ def _checked_anchor_frames(anchor_frames: Sequence[int], n_frames: int) -> np.nd
     return frames
 
 
-def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int) -> WindowPlan:
+def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int, guard: int = 0) -> WindowPlan:
     """The window [k_i, k_i + delta] of every anchor, clipped to the next anchor and the video end.
 
-    ``anchor_frames`` may be unsorted; windows come back sorted by frame. Raises SamplingError on
-    fewer than 3 anchors, duplicates, anchors outside 0..n_frames-1 or a negative delta.
+    ``guard`` > 0 (beyond the paper) also leaves out the ``guard`` frames just before the next
+    anchor: a driver marks a change late, so those frames may already show the next scene. A
+    window always keeps at least its anchor frame. ``anchor_frames`` may be unsorted; windows come
+    back sorted by frame. Raises SamplingError on fewer than 3 anchors, duplicates, anchors outside
+    0..n_frames-1 or a negative delta or guard.
     """
     if int(n_frames) != n_frames or n_frames <= 0:
         raise SamplingError(f"n_frames must be a positive integer, got {n_frames!r}")
     if int(delta) != delta or delta < 0:
         raise SamplingError(f"delta must be an integer >= 0 (frames after the anchor), got {delta!r}")
+    if int(guard) != guard or guard < 0:
+        raise SamplingError(f"guard must be an integer >= 0 (frames before the next anchor), got {guard!r}")
     frames = _checked_anchor_frames(anchor_frames, int(n_frames))
     windows: list[Window] = []
     notes: list[str] = []
@@ -110,8 +117,12 @@ def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int) -> W
         wanted = k + int(delta)
         next_anchor = int(frames[i + 1]) if i + 1 < len(frames) else None
         limit_by_anchor = next_anchor - 1 if next_anchor is not None else wanted
+        if guard and next_anchor is not None and end > max(k, next_anchor - 1 - int(guard)):
+            end = max(k, next_anchor - 1 - int(guard))
+            limit_by_anchor = end
         if end < wanted:
-            reason = (f"the next anchor at frame {next_anchor}" if end == limit_by_anchor
+            reason = (f"the next anchor at frame {next_anchor}" + (f" less a guard of {int(guard)}" if guard else "")
+                      if end == limit_by_anchor
                       else f"the video end (last frame {int(n_frames) - 1})")
             notes.append(
                 f"anchor {i} (frame {k}): window clipped to {k}..{end} "
@@ -178,3 +189,43 @@ def sample_batch(
     ``n_negatives``). Deterministic for a given ``rng`` state.
     """
     return sample_from_plan(anchor_windows(anchor_frames, n_frames, delta), batch_queries, n_negatives, rng)
+
+
+PAIRINGS = ("window", "category")
+
+
+def sample_by_category(
+    plan: WindowPlan, window_labels: Sequence[int], batch_queries: int, n_negatives: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Beyond the paper: pairs chosen by the anchors' *labels*, same layout as :func:`sample_from_plan`.
+
+    The paper's rule (q+ from the query's own window, negatives from the neighbouring windows) can
+    be solved by telling places apart: a window's frames were all shot within a few metres, its
+    neighbours' elsewhere. Here the query is drawn as before (a uniform anchor, a uniform frame of
+    its window), but q+ comes from the window of *another* anchor with the same label (the own
+    window only when the label has no other anchor), and the n negatives from the windows of all
+    anchors with a different label. A positive from another place in the drive leaves the category
+    as the one thing the pair shares. The loss stays eq. (1). ``window_labels[i]`` is the label of
+    ``plan.windows[i]``; at least two distinct labels are needed.
+    """
+    if int(batch_queries) != batch_queries or batch_queries < 1:
+        raise SamplingError(f"batch_queries must be an integer >= 1, got {batch_queries!r}")
+    if int(n_negatives) != n_negatives or n_negatives < 1:
+        raise SamplingError(f"n_negatives must be an integer >= 1, got {n_negatives!r}")
+    labels = np.asarray(window_labels)
+    windows = plan.windows
+    if labels.shape != (len(windows),):
+        raise SamplingError(f"window_labels: expected one label per window ({len(windows)}), got shape {labels.shape}")
+    if np.unique(labels).size < 2:
+        raise SamplingError("category pairing needs anchors of at least two labels (negatives have another label)")
+    chosen = rng.choice(len(windows), size=int(batch_queries), replace=batch_queries > len(windows))
+    out = np.empty((int(batch_queries), 2 + int(n_negatives)), dtype=np.int64)
+    for row, i in enumerate(chosen.tolist()):
+        w = windows[i]
+        q = w.start + int(rng.integers(w.length))
+        same = [windows[j] for j in np.flatnonzero(labels == labels[i]).tolist() if j != i] or [w]
+        other = [windows[j] for j in np.flatnonzero(labels != labels[i]).tolist()]
+        out[row, 0] = q
+        out[row, 1] = _draw_from_ranges(same, 1, rng)[0]
+        out[row, 2:] = _draw_from_ranges(other, int(n_negatives), rng)
+    return out

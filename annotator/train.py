@@ -1,20 +1,21 @@
-"""Train the scene encoder from anchors alone (paper Sec. III-C), readable top to bottom.
+"""Train the scene encoder from anchors (paper Sec. III-C), readable top to bottom.
 
 One step: sample B queries with a positive and n negatives each from the anchor windows
 (``annotator.sampling``), load those frames from the (memmapped) frame cache, resize to the
-preset's input, augment lightly, encode, InfoNCE (eq. 1), Adam. Labels never enter the loss.
+preset's input, augment, encode, InfoNCE (eq. 1), Adam. Labels never enter the loss; with
+``pairing="category"`` (beyond the paper, the fast preset) they choose which windows pair.
 
 Augmentation (each image independently):
 - random resized crop covering 85-100 % of the area, square (the cached frames are already
   squashed to a square; an aspect jitter would bend road geometry, which is what a turn looks like);
 - brightness and contrast jitter of +-10 % (lighting changes along a drive, meaning does not);
-- no horizontal flip: it turns a left turn into a right turn. The labels would survive, but the
-  model would waste capacity learning mirror images it never sees (traffic drives on one side).
+- optional hue, saturation, grayscale, blur and horizontal flip (``annotator.augment``; off by
+  default, the fast preset flips half the images: a mirrored turn is still a turn).
 
 An *epoch* is ceil(total window frames / B) steps: as many queries as the windows hold frames.
-A checkpoint (model, optimiser, step, losses, every RNG state, config, the anchors) is written
-atomically at the end of every epoch, when cancelled, and at the end; resuming from it continues
-the same run exactly (bit for bit on CPU in fp32).
+A checkpoint (model, optimiser, step, losses, every RNG state, config, the anchors and their
+labels) is written atomically at the end of every epoch, when cancelled, and at the end; resuming
+from it continues the same run exactly (bit for bit on CPU in fp32).
 """
 
 from __future__ import annotations
@@ -34,9 +35,11 @@ import torch
 
 from .anchors import Anchor
 from .atomic import write_atomically
+from .augment import Augmentation, augment_images
 from .model import (DEFAULT_TAU, AlexNetEncoder, EncoderConfig, build_encoder, info_nce_loss, load_pretrained,
                     resize_frames)
-from .sampling import DEFAULT_NEGATIVES, WindowPlan, anchor_windows, default_delta, sample_from_plan
+from .sampling import (DEFAULT_GUARD_SECONDS, DEFAULT_NEGATIVES, PAIRINGS, WindowPlan, anchor_windows, default_delta, sample_by_category,
+                       sample_from_plan)
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +47,8 @@ CHECKPOINT_FORMAT = "scenemark.encoder-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 PRECISIONS = ("auto", "bf16", "fp32")
+CPU_THREADS_ENV = "SCENEMARK_CPU_THREADS"
+FAST_WINDOW_SECONDS = 10.0  # longer than any segment: the fast preset's windows run to the next anchor
 
 ProgressFn = Callable[[int, int, float, float], None]  # (step, total, loss, eta_s)
 
@@ -71,19 +76,33 @@ class TrainConfig:
     precision: str = "auto"  # bf16 autocast where fast (3.6x on an AMX CPU), else fp32; or force one
     crop_scale_min: float = 0.85  # random resized crop keeps this fraction of the area at least
     jitter: float = 0.1  # brightness and contrast factors in [1 - jitter, 1 + jitter]
+    # Extra augmentation (annotator.augment); the defaults switch it off, as in the first runs.
+    hue: float = 0.0  # largest hue shift, degrees
+    saturation: float = 0.0  # saturation factor in [1 - s, 1 + s]
+    grayscale: float = 0.0  # probability of a gray image
+    blur: float = 0.0  # probability of a Gaussian blur, sigma uniform in [0.1, blur_sigma] px
+    blur_sigma: float = 1.5
+    flip: float = 0.0  # probability of a horizontal mirror (a left turn stays a turn)
+    guard: int = 0  # frames left out of a window before the next anchor (the driver marks late)
+    # "window": the paper's pairs (q+ from the own window, negatives from the neighbours');
+    # "category" (beyond the paper): q+ from another anchor of the same label, negatives from other labels.
+    pairing: str = "window"
     pretrained_path: str | None = None  # torchvision alexnet state dict (features.*), local file
 
     def __post_init__(self) -> None:
         self.encoder_config()  # validates the encoder fields
-        for name in ("delta", "batch_queries", "n_negatives", "steps", "seed"):
+        self.augmentation()  # validates the augmentation fields
+        for name in ("delta", "batch_queries", "n_negatives", "steps", "seed", "guard"):
             value = getattr(self, name)
-            lowest = 0 if name in ("delta", "seed") else 1
+            lowest = 0 if name in ("delta", "seed", "guard") else 1
             if int(value) != value or value < lowest:
                 raise ValueError(f"TrainConfig.{name} must be an integer >= {lowest}, got {value!r}")
         if not self.tau > 0:
             raise ValueError(f"TrainConfig.tau must be > 0, got {self.tau!r}")
         if not self.lr > 0 or self.weight_decay < 0:
             raise ValueError(f"TrainConfig.lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}")
+        if self.pairing not in PAIRINGS:
+            raise ValueError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0 < self.crop_scale_min <= 1 or not 0 <= self.jitter < 1:
@@ -96,6 +115,10 @@ class TrainConfig:
         """The encoder shape this run trains."""
         return EncoderConfig(self.input_size, self.embed_dim, self.width, self.head_hidden)
 
+    def augmentation(self) -> Augmentation:
+        """The extra augmentations this run applies after the crop (before brightness/contrast)."""
+        return Augmentation(self.hue, self.saturation, self.grayscale, self.blur, self.blur_sigma, self.flip)
+
     @classmethod
     def paper(cls, fps: float = 30.0, **overrides) -> "TrainConfig":
         """The paper's setting: AlexNet at 224x224, fc 9216-4096-128, n = 16, delta = 0.5 s."""
@@ -103,11 +126,20 @@ class TrainConfig:
 
     @classmethod
     def fast(cls, fps: float = 30.0, **overrides) -> "TrainConfig":
-        """A CPU-friendly run: 112 px, a 512-wide head, 400 steps (0.22-0.25 s each on 2 idle cores).
+        """A CPU-friendly run: 112 px, a 512-wide head, 800 steps (about 0.21 s each on 2 idle cores).
 
-        lr stays 1e-4: 3e-4 ended 200 steps on the MetaDrive drive at loss 0.36, 1e-4 at 0.08.
+        Unlike ``paper`` it trains on whole segments with category pairing (beyond the paper, see
+        docs/method.md section 2): delta = FAST_WINDOW_SECONDS (each window runs to the next anchor),
+        a guard of DEFAULT_GUARD_SECONDS before the next anchor, q+ from another anchor of the same
+        label, and horizontal flips. On the synthetic demo drives (with He init, model.init_weights)
+        strict accuracy against the truth went from 45 % / 36 % (parts I / II, the paper's 0.5 s
+        windows, 400 steps) to 84-87 % / 64-66 % at 400 steps and 85-91 % / 61-68 % at 800 (two seeds
+        each; 800 separates S~ better); the paper's pairing on the same windows got 58 % / 45 %.
+        lr stays 1e-4: 3e-4 ended 200 steps on the MetaDrive drive at loss 0.36, 1e-4 at 0.08, and
+        5e-4 on the demo drive collapsed every embedding onto one point (loss stuck at log(1 + n)).
         """
-        base = cls(input_size=112, head_hidden=512, steps=400, delta=default_delta(fps))
+        base = cls(input_size=112, head_hidden=512, steps=800, delta=default_delta(fps, FAST_WINDOW_SECONDS),
+                   guard=default_delta(fps, DEFAULT_GUARD_SECONDS), pairing="category", flip=0.5)
         return replace(base, **overrides)
 
 
@@ -128,14 +160,24 @@ def resolve_device(device: str | torch.device | None) -> torch.device:
 
     Every core is right on a machine of one's own. On a shared, busy 2-core machine one thread was
     up to 9x faster for bf16 (another process at 200 % CPU: 0.37 s vs 3.4 s a fast-preset step):
-    callers there can lower torch.set_num_threads after this.
+    there the environment variable SCENEMARK_CPU_THREADS (a positive integer) sets the thread count.
     """
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(device)
     if device.type == "cpu":
-        torch.set_num_threads(os.cpu_count() or 1)
+        torch.set_num_threads(cpu_threads())
     return device
+
+
+def cpu_threads() -> int:
+    """SCENEMARK_CPU_THREADS when set, else every core."""
+    raw = os.environ.get(CPU_THREADS_ENV, "").strip()
+    if not raw:
+        return os.cpu_count() or 1
+    if not raw.isdigit() or int(raw) < 1:
+        raise ValueError(f"{CPU_THREADS_ENV}={raw!r}: expected a positive integer number of threads")
+    return int(raw)
 
 
 def bf16_is_fast(device: torch.device) -> bool:
@@ -198,6 +240,11 @@ def load_batch(
     contrast about the image mean m, c * (b x - b m) + b m = (b c) x + b m (1 - c).
     """
     pixels = crop_and_resize(frames[idx.reshape(-1)], config.input_size, config.crop_scale_min, rng)
+    aug = config.augmentation()
+    if aug.active:
+        if not (pixels.flags.owndata and pixels.flags.writeable):
+            pixels = np.array(pixels)  # augment in place only on memory of our own
+        augment_images(pixels, aug, rng)
     x = torch.from_numpy(pixels).to(device).permute(0, 3, 1, 2)  # channels_last view
     if config.jitter == 0:
         return model.normalize_uint8(x)
@@ -211,10 +258,19 @@ def load_batch(
 def train_step(
     model: AlexNetEncoder, optimizer: torch.optim.Optimizer, frames: np.ndarray, plan: WindowPlan,
     config: TrainConfig, rng: np.random.Generator, device: torch.device,
+    window_labels: Sequence[int] | None = None,
 ) -> float:
-    """One optimisation step on a freshly sampled batch; returns its InfoNCE loss."""
+    """One optimisation step on a freshly sampled batch; returns its InfoNCE loss.
+
+    ``window_labels`` (one per window) are needed, and used, only with ``config.pairing == "category"``.
+    """
     b, n = config.batch_queries, config.n_negatives
-    idx = sample_from_plan(plan, b, n, rng)  # (B, 2 + n): query, positive, negatives
+    if config.pairing == "category":
+        if window_labels is None:
+            raise ValueError('TrainConfig.pairing "category" needs the anchors\' labels (pass Anchor objects)')
+        idx = sample_by_category(plan, window_labels, b, n, rng)  # (B, 2 + n): query, positive, negatives
+    else:
+        idx = sample_from_plan(plan, b, n, rng)
     x = load_batch(frames, idx, model, config, rng, device)
     with autocast_for(device, config.precision):
         z = model(x).view(b, 2 + n, -1)
@@ -270,6 +326,15 @@ def _anchor_frames(anchors: Sequence[int | Anchor]) -> list[int]:
     return sorted(int(a.frame) if isinstance(a, Anchor) else int(a) for a in anchors)
 
 
+def _window_labels(anchors: Sequence[int | Anchor], config: TrainConfig) -> list[str] | None:
+    """The anchors' labels in frame order, for category pairing (None for the paper's pairing)."""
+    if config.pairing != "category":
+        return None
+    if not all(isinstance(a, Anchor) for a in anchors):
+        raise ValueError('TrainConfig.pairing "category" needs the anchors\' labels: pass Anchor objects, not frame numbers')
+    return [a.label for a in sorted(anchors, key=lambda a: a.frame)]
+
+
 def train(
     frames: np.ndarray,
     anchors: Sequence[int | Anchor],
@@ -294,7 +359,9 @@ def train(
     device = resolve_device(device)
     n_frames = int(frames.shape[0])
     anchor_frames = _anchor_frames(anchors)
-    plan: WindowPlan = anchor_windows(anchor_frames, n_frames, config.delta)
+    label_names = _window_labels(anchors, config)
+    window_labels = None if label_names is None else [sorted(set(label_names)).index(x) for x in label_names]
+    plan: WindowPlan = anchor_windows(anchor_frames, n_frames, config.delta, guard=config.guard)
     for note in plan.notes:
         log.info("sampling: %s", note)
     steps_per_epoch = math.ceil(plan.total_frames / config.batch_queries)
@@ -313,6 +380,8 @@ def train(
     if resume_from is not None:
         ckpt = read_checkpoint(resume_from)
         _check_resume(ckpt, config, anchor_frames, n_frames)
+        if ckpt.get("anchor_labels") != label_names:
+            raise CheckpointError("cannot resume: the checkpoint was trained on anchors with other labels")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         step, losses = int(ckpt["step"]), list(ckpt["losses"])
@@ -325,6 +394,7 @@ def train(
             "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
             "config": asdict(config), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "step": step, "losses": losses, "anchors": anchor_frames, "n_frames": n_frames,
+            "anchor_labels": label_names,
             "numpy_rng": np_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
         })
 
@@ -335,7 +405,7 @@ def train(
         if should_stop is not None and should_stop():
             cancelled = True
             break
-        losses.append(train_step(model, optimizer, frames, plan, config, np_rng, device))
+        losses.append(train_step(model, optimizer, frames, plan, config, np_rng, device, window_labels))
         step += 1
         if progress is not None:
             per_step = (time.perf_counter() - loop_started) / (step - first_step)

@@ -6,6 +6,14 @@ DS/SCP rule beside a k-nearest-anchor-window rule on the same embeddings, and a 
 baseline (nearest anchor window by downscaled raw pixels and by colour histograms).
 
     python bench/quality.py [--minutes 3] [--steps N] [--preset fast] [--json] [--keep DIR]
+                            [--delta-seconds S] [--set FIELD=VALUE ...] [--profile FIELD=VALUE ...]
+
+``--set`` overrides any TrainConfig field (``--set hue=30 --set flip=0.5``), ``--profile`` any
+ProfileConfig field (``--profile sigma=0.1``), so each experiment is one command line. With
+``--keep DIR`` the drives and frame caches in DIR are reused (rendered once, ingested again in
+seconds). The learn-nothing baselines always use the paper's 0.5 s windows (their definition does
+not move with the trained model's delta); when the training delta differs they are also reported
+with the training delta's windows (``baseline_*_accuracy_train_delta``).
 """
 
 from __future__ import annotations
@@ -15,7 +23,9 @@ import csv
 import json
 import sys
 import tempfile
+import os
 import time
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +38,8 @@ from annotator.anchors import reference_labels  # noqa: E402
 from annotator.baselines import nearest_window_baseline  # noqa: E402
 from annotator.evaluation import evaluate  # noqa: E402
 from annotator.profiling import anchor_window_frames, knn_window_labels  # noqa: E402
+from annotator.sampling import default_delta  # noqa: E402
+from annotator.train import TrainConfig  # noqa: E402
 from server import pipeline  # noqa: E402
 from server.demo import prepare_demo  # noqa: E402
 from server.paths import DataDir  # noqa: E402
@@ -50,6 +62,26 @@ def s_tilde_margin(s: list[list[float | None]]) -> float:
     return float(np.nanmin(margins))
 
 
+def parse_overrides(pairs: list[str], cls: type, what: str) -> dict:
+    """``["hue=30", "flip=0.5"]`` -> ``{"hue": 30.0, "flip": 0.5}``, typed after ``cls``'s fields."""
+    types = {f.name: f.type for f in fields(cls)}
+    out: dict = {}
+    for pair in pairs:
+        name, sep, raw = pair.partition("=")
+        if not sep or name not in types:
+            raise SystemExit(f"{what} {pair!r}: expected FIELD=VALUE with FIELD one of {', '.join(types)}")
+        kind = str(types[name])
+        if raw.lower() in ("none", "null") and "None" in kind:
+            out[name] = None
+        elif kind.startswith("int"):
+            out[name] = int(raw)
+        elif kind.startswith("float"):
+            out[name] = float(raw)
+        else:
+            out[name] = raw
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
@@ -57,25 +89,37 @@ def main() -> int:
     ap.add_argument("--preset", default="fast", choices=pipeline.PRESETS)
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
     ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
+    ap.add_argument("--delta-seconds", type=float, help="training window length delta in seconds (overrides the preset's)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a TrainConfig field")
+    ap.add_argument("--profile", action="append", default=[], metavar="FIELD=VALUE", help="override a ProfileConfig field")
+    ap.add_argument("--tag", default="", help="a name for this run, echoed in the output")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args()
+    train_overrides = parse_overrides(args.set, TrainConfig, "--set")
+    profile_config = pipeline.ProfileConfig(**parse_overrides(args.profile, pipeline.ProfileConfig, "--profile"))
 
     tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-quality-")
     data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
-    out: dict = {"minutes": args.minutes, "preset": args.preset, "seconds": {}}
+    out: dict = {"minutes": args.minutes, "preset": args.preset, "tag": args.tag, "seconds": {},
+                 "load_average_start": [round(x, 2) for x in os.getloadavg()]}  # timings are noisy on a shared machine
     t0 = time.perf_counter()
     with open_store(data.db) as store:
         part1, part2 = prepare_demo(store, data, minutes=args.minutes, seed=args.seed)
         out["seconds"]["generate_and_ingest"] = round(time.perf_counter() - t0, 1)
 
         t = time.perf_counter()
-        config = pipeline.train_config_for(args.preset, part1.video.fps, steps=args.steps)
-        run = pipeline.create_training_run(store, part1.video, args.preset, config, pipeline.ProfileConfig())
+        if args.delta_seconds is not None:
+            train_overrides["delta"] = default_delta(part1.video.fps, args.delta_seconds)
+        config = pipeline.train_config_for(args.preset, part1.video.fps, steps=args.steps, **train_overrides)
+        run = pipeline.create_training_run(store, part1.video, args.preset, config, profile_config)
         outcome = pipeline.execute_run(store, data, run.id)
         out["seconds"]["train_embed_label_part1"] = round(time.perf_counter() - t, 1)
         out["train"] = {"steps": config.steps, "input_size": config.input_size, "delta": config.delta,
                         "tau": config.tau, "final_loss": outcome.run.metrics["losses"][-1],
-                        "first_loss": outcome.run.metrics["losses"][0]}
+                        "first_loss": outcome.run.metrics["losses"][0],
+                        "train_seconds": round(outcome.run.metrics["train_seconds"], 1),
+                        "config": asdict(config), "profile": asdict(profile_config)}
+        baseline_delta = default_delta(part1.video.fps)  # the paper's 0.5 s windows
         t = time.perf_counter()
         pipeline.predict_video(store, data, run.id, part2.video.id)
         out["seconds"]["predict_part2"] = round(time.perf_counter() - t, 1)
@@ -88,6 +132,10 @@ def main() -> int:
             [a.frame for a in anchors1], [codes.index(a.label) for a in anchors1], config.delta, part1.video.frame_count
         )
         frames1 = pipeline.video_cache(data, part1.video).model_frames
+        # Nearest reference-class mean embedding: what S~ measures, as a labelling rule (not the paper's).
+        ref1 = reference_labels(anchors1, part1.video.frame_count, codes)
+        class_means = np.stack([z1[ref1 == c].mean(axis=0) if (ref1 == c).any() else np.zeros(z1.shape[1])
+                                for c in range(len(codes))])
         for name, ingested in (("part1", part1), ("part2", part2)):
             video = ingested.video
             truth = read_truth(demo_dir / f"{name}.truth.csv", codes)
@@ -99,10 +147,12 @@ def main() -> int:
             frames = pipeline.video_cache(data, video).model_frames
             report = evaluate(pred, ref, len(codes), truth=truth, codes=codes, anchor_frames=[a.frame for a in anchors])
             report_knn = evaluate(knn, ref, len(codes), truth=truth, codes=codes)
+            class_mean_labels = np.argmax(z @ class_means.T, axis=1)
             part = {
                 "frames": video.frame_count,
                 "truth_accuracy_ds_scp": report["truth_accuracy"],
                 "truth_accuracy_knn_windows": report_knn["truth_accuracy"],
+                "truth_accuracy_class_mean": float((class_mean_labels == truth).mean()),
                 "reference_accuracy": report["strict_accuracy"],
                 "reference_vs_truth": report["reference_vs_truth_accuracy"],
                 "table_one": report["table_one"],
@@ -111,11 +161,15 @@ def main() -> int:
                 "majority_share": float(np.bincount(truth).max() / len(truth)),
             }
             for feature in ("pixels", "hist"):
-                base = nearest_window_baseline(frames1, anchors1, codes, frames, config.delta, feature=feature)
+                base = nearest_window_baseline(frames1, anchors1, codes, frames, baseline_delta, feature=feature)
                 part[f"baseline_{feature}_accuracy"] = float((base == truth).mean())
+                if config.delta != baseline_delta:
+                    base = nearest_window_baseline(frames1, anchors1, codes, frames, config.delta, feature=feature)
+                    part[f"baseline_{feature}_accuracy_train_delta"] = float((base == truth).mean())
             part["s_tilde_margin"] = s_tilde_margin(part["s_tilde"])
             out[name] = part
     out["seconds"]["total"] = round(time.perf_counter() - t0, 1)
+    out["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     p1, p2 = out["part1"], out["part2"]
     best_base = lambda p: max(p["baseline_pixels_accuracy"], p["baseline_hist_accuracy"])  # noqa: E731
     out["targets"] = TARGETS
@@ -136,12 +190,15 @@ def main() -> int:
 
 
 def print_table(out: dict) -> None:
+    if out.get("tag"):
+        print(f"[{out['tag']}]")
     print(f"quality on synthetic drives ({out['minutes']} min each, preset {out['preset']}, "
           f"{out['train']['steps']} steps, loss {out['train']['first_loss']:.3f} -> {out['train']['final_loss']:.3f})")
-    print(f"{'':28}{'part I':>12}{'part II':>12}   target")
+    print(f"{'':30}{'part I':>10}{'part II':>12}   target")
     rows = [
         ("accuracy vs truth, DS/SCP", "truth_accuracy_ds_scp", ">= 97 % / 85 %"),
         ("accuracy vs truth, kNN win", "truth_accuracy_knn_windows", ""),
+        ("accuracy vs truth, class mean", "truth_accuracy_class_mean", ""),
         ("baseline raw pixels", "baseline_pixels_accuracy", "15 pts below"),
         ("baseline colour hist", "baseline_hist_accuracy", "15 pts below"),
         ("reference vs truth", "reference_vs_truth", ""),
@@ -149,12 +206,13 @@ def print_table(out: dict) -> None:
     ]
     for label, key, target in rows:
         a, b = out["part1"][key], out["part2"][key]
-        print(f"{label:28}{a:>12.1%}{b:>12.1%}   {target}")
+        print(f"{label:30}{a:>10.1%}{b:>12.1%}   {target}")
     for name in ("part1", "part2"):
         t = out[name]["table_one"]
         print(f"Table I {name}: TP {t['tp_pct']:.2f} %  AG {t['ag_pct']:.2f} %  FN {t['fn_pct']:.2f} %  ({t['reviewer']})")
     print("S~ part I:", json.dumps(out["part1"]["s_tilde"]), f"margin {out['part1']['s_tilde_margin']:.3f} (target >= 0.2)")
-    print("seconds:", json.dumps(out["seconds"]))
+    print("seconds:", json.dumps(out["seconds"]), "load average (1/5/15 min) at start", out["load_average_start"],
+          "at end", out["load_average_end"])
     print("meets:", json.dumps(out["meets"]))
 
 

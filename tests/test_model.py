@@ -205,3 +205,14 @@ def test_save_embeddings_is_atomic_and_float32(tmp_path):
         save_embeddings(tmp_path / "z.bin", z)
     with pytest.raises(ValueError, match="2-D"):
         save_embeddings(tmp_path / "z.npy", np.zeros(3))
+
+
+def test_he_init_zero_biases_and_fan_in_scaled_weights():
+    torch.manual_seed(0)
+    model = build_encoder(EncoderConfig(input_size=64, head_hidden=64))
+    layers = [m for m in model.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    assert len(layers) == 7
+    for layer in layers:
+        assert torch.count_nonzero(layer.bias) == 0
+        fan_in = layer.weight[0].numel()
+        assert abs(float(layer.weight.std()) / math.sqrt(2.0 / fan_in) - 1) < 0.1  # >= 23k weights each

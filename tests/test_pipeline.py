@@ -40,12 +40,6 @@ def test_training_lowers_the_loss(trained) -> None:
     assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 3 open: with the fast preset the DS/SCP labels do not yet beat the majority class on the "
-    "synthetic drives (measured 47 % vs 53 % majority here; bench/quality.py: 45 % vs 48 % on part I). strict: "
-    "this turns into a failure the day it passes, so the marker cannot outlive the fix.",
-)
 def test_labels_beat_the_majority_class(trained) -> None:
     store, data, part1, _, outcome = trained
     run = outcome.run

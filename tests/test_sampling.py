@@ -11,6 +11,7 @@ from annotator.sampling import (
     anchor_windows,
     default_delta,
     sample_batch,
+    sample_by_category,
     sample_from_plan,
 )
 
@@ -134,3 +135,41 @@ def test_window_bounds_is_the_one_window_definition() -> None:
     assert window_bounds([3], 4, 0) == [(3, 3)]
     with pytest.raises(ValueError, match="delta"):
         window_bounds([0, 5], 10, -1)
+
+
+def test_guard_leaves_out_the_frames_before_the_next_anchor_and_says_so():
+    plan = anchor_windows([0, 10, 20], n_frames=30, delta=100, guard=3)
+    # Windows end 3 frames before the next anchor; the last one only at the video end.
+    assert plan.windows == [Window(0, 0, 6), Window(1, 10, 16), Window(2, 20, 29)]
+    assert plan.notes[0] == ("anchor 0 (frame 0): window clipped to 0..6 (7 of 101 frames) by the next anchor at "
+                             "frame 10 less a guard of 3")
+    assert plan.notes[2] == "anchor 2 (frame 20): window clipped to 20..29 (10 of 101 frames) by the video end (last frame 29)"
+
+
+def test_guard_keeps_at_least_the_anchor_frame_and_leaves_short_windows_alone():
+    plan = anchor_windows([0, 2, 10], n_frames=20, delta=3, guard=5)
+    assert plan.windows == [Window(0, 0, 0), Window(1, 2, 4), Window(2, 10, 13)]
+    with pytest.raises(SamplingError, match="guard must be an integer >= 0"):
+        anchor_windows([0, 2, 10], n_frames=20, delta=3, guard=-1)
+
+
+def test_category_pairing_takes_the_positive_from_another_anchor_of_the_label():
+    # Anchors 0, 10, 20, 30 labelled A, B, A, B; one-frame windows make every draw exact.
+    plan = anchor_windows([0, 10, 20, 30], n_frames=40, delta=0)
+    batch = sample_by_category(plan, [0, 1, 0, 1], batch_queries=4, n_negatives=3, rng=np.random.default_rng(0))
+    assert sorted(batch[:, 0].tolist()) == [0, 10, 20, 30]  # 4 queries, 4 anchors: each once
+    partner = {0: 20, 20: 0, 10: 30, 30: 10}
+    other = {0: {10, 30}, 20: {10, 30}, 10: {0, 20}, 30: {0, 20}}
+    for q, p, *neg in batch.tolist():
+        assert p == partner[q] and set(neg) <= other[q]
+
+
+def test_category_pairing_falls_back_to_the_own_window_and_needs_two_labels():
+    plan = anchor_windows([0, 10, 20], n_frames=30, delta=0)
+    batch = sample_by_category(plan, [0, 1, 0], batch_queries=3, n_negatives=2, rng=np.random.default_rng(1))
+    row = batch[batch[:, 0] == 10][0]
+    assert row.tolist() == [10, 10, row[2], row[3]] and set(row[2:].tolist()) <= {0, 20}
+    with pytest.raises(SamplingError, match="at least two labels"):
+        sample_by_category(plan, [1, 1, 1], 2, 2, np.random.default_rng(0))
+    with pytest.raises(SamplingError, match="one label per window"):
+        sample_by_category(plan, [0, 1], 2, 2, np.random.default_rng(0))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -44,8 +45,11 @@ def test_presets():
     paper, fast = TrainConfig.paper(fps=30), TrainConfig.fast(fps=10)
     assert (paper.input_size, paper.embed_dim, paper.n_negatives, paper.head_hidden, paper.width, paper.delta) \
         == (224, 128, 16, 4096, 1.0, 15)
-    assert (fast.input_size, fast.embed_dim, fast.n_negatives, fast.delta) == (112, 128, 16, 5)
-    assert fast.steps < paper.steps
+    assert (fast.input_size, fast.embed_dim, fast.n_negatives, fast.delta) == (112, 128, 16, 100)
+    # The paper's sampling stays the paper preset's; the fast preset pairs by category, whole segments.
+    assert (paper.pairing, paper.guard, paper.flip) == ("window", 0, 0.0)
+    assert (fast.pairing, fast.guard, fast.flip) == ("category", 6, 0.5)
+    assert fast.steps == 800 and fast.steps < paper.steps
     assert TrainConfig.fast(steps=7).steps == 7
 
 
@@ -156,3 +160,41 @@ def test_load_model_restores_the_trained_encoder(tmp_path):
     look = (np.arange(48) // 12) % 2
     sim = z @ z.T
     assert sim[look[:, None] == look[None, :]].mean() > sim[look[:, None] != look[None, :]].mean()
+
+
+def test_category_pairing_learns_the_looks_and_needs_labels(tmp_path):
+    labelled = [Anchor(f, "AB"[(f // 12) % 2]) for f in ANCHORS]  # frames 0, 24: look A; 12, 36: look B
+    config = replace(TINY, steps=10, pairing="category")
+    result = train(FRAMES, labelled, config, out_dir=tmp_path, device="cpu")
+    assert np.mean(result.losses[-3:]) < 0.5 * result.losses[0]
+    assert read_checkpoint(result.checkpoint_path)["anchor_labels"] == ["A", "B", "A", "B"]
+    with pytest.raises(ValueError, match="needs the anchors' labels"):
+        train(FRAMES, ANCHORS, config, out_dir=tmp_path / "ints", device="cpu")
+    relabelled = [Anchor(a.frame, "B" if a.label == "A" else "A") for a in labelled]
+    with pytest.raises(CheckpointError, match="other labels"):
+        train(FRAMES, relabelled, replace(config, steps=12), out_dir=tmp_path, resume_from=result.checkpoint_path)
+    with pytest.raises(ValueError, match="pairing must be one of"):
+        replace(TINY, pairing="neighbours")
+
+
+def test_augmented_training_resumes_bit_for_bit(tmp_path):
+    config = replace(TINY, steps=4, hue=30, saturation=0.3, grayscale=0.3, blur=0.5, flip=0.5, guard=1)
+    full = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "full", device="cpu")
+    stop_after = iter([False, False, True])
+    part = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "part", should_stop=lambda: next(stop_after), device="cpu")
+    rest = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "rest", resume_from=part.checkpoint_path, device="cpu")
+    assert part.steps == 2 and rest.losses == full.losses
+    with pytest.raises(ValueError, match="flip is a probability"):
+        replace(TINY, flip=2.0)
+
+
+def test_cpu_threads_follow_the_environment(monkeypatch):
+    from annotator.train import CPU_THREADS_ENV, cpu_threads
+
+    monkeypatch.setenv(CPU_THREADS_ENV, "1")
+    assert cpu_threads() == 1
+    monkeypatch.setenv(CPU_THREADS_ENV, "two")
+    with pytest.raises(ValueError, match="SCENEMARK_CPU_THREADS='two': expected a positive integer"):
+        cpu_threads()
+    monkeypatch.delenv(CPU_THREADS_ENV)
+    assert cpu_threads() == (os.cpu_count() or 1)
