@@ -63,7 +63,9 @@ def bench_video(n_frames: int) -> tuple[Path, float | None]:
 def step_seconds(preset: str, frames: np.ndarray, anchors: list[int], steps: int = 4) -> float:
     """Median seconds of a training step (after one warm-up step) for a preset."""
     make = TrainConfig.paper if preset == "paper" else TrainConfig.fast
-    config = make(fps=FPS, steps=steps + 1)
+    # Window pairing for both: the fast preset's category pairing needs labelled anchors, and a step
+    # draws the same number of images of the same size either way.
+    config = make(fps=FPS, steps=steps + 1, pairing="window")
     times: list[float] = []
     last = [time.perf_counter()]
 

@@ -45,8 +45,10 @@ def time_train_steps(config: TrainConfig, frames: np.ndarray, steps: int, device
     torch.manual_seed(0)
     model = build_encoder(config.encoder_config()).to(device).train()
     optimizer = make_optimizer(model, config)
-    anchors = list(range(0, len(frames), max(config.delta + 1, len(frames) // 12)))
-    plan = anchor_windows(anchors, len(frames), config.delta)
+    # Twelve windows over the frames; a step's cost depends on the images drawn, not on δ.
+    spacing = max(2, len(frames) // 12)
+    anchors = list(range(0, len(frames), spacing))
+    plan = anchor_windows(anchors, len(frames), min(config.delta, spacing - 1))
     rng = np.random.default_rng(0)
     times = []
     for i in range(steps + 1):
@@ -108,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)  # a busy shared machine: see the report on oversubscription
     frames = synthetic_frames(max(args.embed_frames, 256))
-    presets = {"paper": TrainConfig.paper(), "fast": TrainConfig.fast()}
+    # The fast preset pairs by category, which needs labelled anchors; a step with the paper's
+    # window pairing draws the same number of images of the same size, so it times the same.
+    presets = {"paper": TrainConfig.paper(), "fast": TrainConfig.fast(pairing="window")}
     presets = {k: v for k, v in presets.items() if not args.preset or k in args.preset}
     report: dict = {"device": str(device), "threads": torch.get_num_threads(), "cpu_count": os.cpu_count(),
                     "load_avg_1min": round(os.getloadavg()[0], 2), "train_step": {}, "embed": {}}
