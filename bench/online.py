@@ -1,0 +1,72 @@
+"""Online prediction speed: frames labelled one at a time as they are decoded, for both presets.
+
+    python bench/online.py [--frames 300] [--train-frames 5400] [--json]
+
+The encoder's weights do not change its speed, so each preset's encoder is freshly initialised;
+its SCPs and training embeddings are random unit vectors of a 3-minute 30 fps training video.
+Decodes the 720p long-GOP bench video (bench/frames.py makes it) and reports sustained frames/s
+and per-frame latency (resize + embed + DS + JS-D + argmin), p50 and p95.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[0] = str(ROOT)  # replace bench/ on the path: bench/profile.py would shadow the stdlib module
+
+from annotator.model import build_encoder  # noqa: E402
+from annotator.online import OnlineLabeler, file_model_frames, label_stream, summarize  # noqa: E402
+from annotator.train import TrainConfig  # noqa: E402
+
+BINS, CATEGORIES = 50, 3
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--train-frames", type=int, default=5400)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    sys.path.insert(0, str(ROOT / "bench"))
+    import frames as bench_frames  # the 720p long-GOP video of bench/frames.py
+
+    video, _ = bench_frames.bench_video(60, 30, 250)  # made once, then reused from bench/out/
+    rng = np.random.default_rng(0)
+    train_z = rng.normal(size=(args.train_frames, 128)).astype(np.float32)
+    train_z /= np.linalg.norm(train_z, axis=1, keepdims=True)
+    profiles = rng.dirichlet(np.ones(BINS), size=CATEGORIES)
+    out = {"video": str(video.name), "frames": args.frames, "train_frames": args.train_frames,
+           "threads": torch.get_num_threads(), "load_avg": round(os.getloadavg()[0], 2), "presets": {}}
+    for name, config in (("fast", TrainConfig.fast()), ("paper", TrainConfig.paper())):
+        torch.manual_seed(0)
+        model = build_encoder(config.encoder_config()).eval()
+        labeler = OnlineLabeler(model, train_z, profiles, BINS)
+        list(label_stream(labeler, itertools.islice(file_model_frames(str(video)), 5)))  # warm-up
+        t = time.perf_counter()
+        results = list(label_stream(labeler, itertools.islice(file_model_frames(str(video)), args.frames)))
+        s = summarize(results, time.perf_counter() - t)
+        out["presets"][name] = {"input": config.input_size, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
+                                "label_ms_p95": round(s.label_ms_p95, 1), "decode_wait_ms_p50": round(s.wait_ms_p50, 2)}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"online labelling of {args.frames} frames of {video.name} against {args.train_frames} training frames "
+              f"({out['threads']} threads, load {out['load_avg']})")
+        for name, r in out["presets"].items():
+            print(f"  {name:5s} {r['input']}px: {r['fps']} frames/s sustained; latency p50 {r['label_ms_p50']} ms, "
+                  f"p95 {r['label_ms_p95']} ms; decode wait p50 {r['decode_wait_ms_p50']} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
