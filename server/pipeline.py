@@ -146,11 +146,22 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             run = store.update_run(run.id, status="cancelled", checkpoint_path=str(result.checkpoint_path))
             return RunOutcome(run, None, result.notes)
 
+        def stopped() -> RunOutcome | None:
+            # A cancel that arrives after training still stops the run between stages.
+            if hooks.should_stop is not None and hooks.should_stop():
+                cancelled = store.update_run(run.id, status="cancelled", checkpoint_path=str(result.checkpoint_path))
+                return RunOutcome(cancelled, None, result.notes + ["cancelled after training"])
+            return None
+
+        if (out := stopped()) is not None:
+            return out
         hooks.say("embedding")
         model = load_model(result.checkpoint_path, device=device)
         z = embed_frames(model, cache.model_frames, progress=hooks.embed_progress, device=device)
         z_path = save_embeddings(embeddings_path(data, run.id, video.id), z)
 
+        if (out := stopped()) is not None:
+            return out
         hooks.say("profiling")
         ref = reference_labels(snapshot.anchors, cache.n_frames, codes)
         ds = ds_histograms(z, z, bins=profile.bins)

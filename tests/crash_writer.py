@@ -1,8 +1,8 @@
 """Child process of tests/test_crash.py: a burst of page actions, each acknowledged after it returns.
 
 Runs the annotator in-process (a real viser server, one session driven through the same methods the
-page's handlers call) over an existing store and prints ``ack <op> <frame> <value>`` after every
-action returns, i.e. after its commit. The parent SIGKILLs this process at a random point.
+page's handlers call; verdicts through the review hub the FN/AG buttons use) over an existing
+store and prints ``ack <op> <frame> <value>`` after every action returns, i.e. after its commit. The parent SIGKILLs this process at a random point.
 
     python tests/crash_writer.py DB VIDEO_ID SEED
 """
@@ -48,7 +48,8 @@ def main() -> None:
             print(f"ack typical {frame} {code}", flush=True)
         else:
             verdict = rng.choice(("FN", "AG"))
-            store.set_verdict(run_id, video.id, frame, frame, verdict, f"note {i}", "browser")
+            # The review panel's own verdict path (what its FN/AG buttons call once a span is chosen).
+            app.review.set_verdict(run_id, video.id, (frame, frame), verdict, f"note {i}")
             print(f"ack verdict {frame} {verdict}", flush=True)
 
 

@@ -92,3 +92,24 @@ def test_run_with_too_few_anchors_is_marked_failed(trained) -> None:
         pipeline.execute_run(store, data, run.id)
     failed = store.get_run(run.id)
     assert failed.status == "failed" and "at least 3" in failed.error
+
+
+def test_a_cancel_after_training_stops_the_run_before_it_is_labelled(tmp_path) -> None:
+    from annotator.anchors import Anchor
+    from server.ingest import ingest
+    from tests.test_cli import make_video
+
+    data = DataDir(tmp_path / "scenemark.db")
+    with open_store(data.db) as store:
+        video = ingest(store, data, make_video(tmp_path / "clip.mp4")).video
+        store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(12, "TR"), Anchor(25, "AT")], None, "test")
+        config = pipeline.train_config_for("fast", video.fps, steps=2)
+        run = pipeline.create_training_run(store, video, "fast", config, pipeline.ProfileConfig())
+        finished = []
+        hooks = pipeline.RunHooks(
+            train_progress=lambda step, total, loss, eta: finished.append(step == total),
+            should_stop=lambda: bool(finished) and finished[-1],  # pressed Cancel as training ended
+        )
+        outcome = pipeline.execute_run(store, data, run.id, hooks)
+        assert outcome.run.status == "cancelled" and outcome.labels is None
+        assert store.predictions(run.id, video.id) is None
