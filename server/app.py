@@ -31,7 +31,7 @@ import threading
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -43,16 +43,13 @@ from annotator.categories import Category
 from annotator.framecache import FrameCache
 from annotator.interchange import (
     AnchorFileError,
-    AnchorImport,
     AnchorSet,
     FileProblem,
     VideoInfo,
     anchor_set_to_json,
     anchors_to_csv,
-    decode_text,
-    parse_anchor_csv,
-    parse_anchor_json,
 )
+from annotator.formats import FILE_SUFFIX, FormatImport, export_anchors, parse_format
 from store import Run, Store, Video
 
 from .ingest import import_anchors
@@ -70,6 +67,9 @@ POLL_INTERVAL_S = 0.5
 THUMBNAIL_SIZE = (160, 90)
 PLAYER_PANEL_WIDTH = 680
 READY_TEXT = "scenemark ready"
+# The Other tool dropdown: what the driver reads -> the annotator.formats name.
+OTHER_TOOL_FORMATS = {"Label Studio (TimelineLabels JSON)": "labelstudio", "CVAT (tags JSON)": "cvat",
+                      "VIA 3 (temporal segments CSV)": "via"}
 
 SEEK_OPTIONS = ("Start", "-10", "-1", "+1", "+10", "End")
 SEEK_DELTAS = {"-10": -10, "-1": -1, "+1": 1, "+10": 10}
@@ -106,27 +106,21 @@ def color_hex(rgb: tuple[int, int, int]) -> str:
 
 
 def parse_uploaded_anchor_file(
-    name: str, content: bytes, *, n_frames: int, known_labels: list[str], fingerprint: str | None
-) -> AnchorImport:
+    name: str, content: bytes, *, n_frames: int, fps: float, known_categories: Sequence[Category], fingerprint: str | None
+) -> FormatImport:
     """Validate an uploaded anchor file exactly as ``scenemark anchors import`` does.
 
-    Same readers and the same dispatch as ``parse_anchor_file`` (``.json`` as JSON, ``.csv`` as
-    CSV, else by content), with the upload's name as the source; files over MAX_UPLOAD_BYTES are
-    refused with an AnchorFileError before they are parsed.
+    The same readers and the same format detection (scenemark JSON or CSV, Label Studio, CVAT,
+    VIA 3), with the upload's name as the source; files over MAX_UPLOAD_BYTES are refused with an
+    AnchorFileError before they are parsed.
     """
     source = name or "upload"
     if len(content) > MAX_UPLOAD_BYTES:
         message = f"the file is {len(content)} bytes; expected an anchor file of at most {MAX_UPLOAD_BYTES} bytes (5 MB)"
         raise AnchorFileError([FileProblem(source, "", message)])
-    suffix = Path(source).suffix.lower()
-    if suffix == ".json":
-        parser = parse_anchor_json
-    elif suffix == ".csv":
-        parser = parse_anchor_csv
-    else:
-        text, _ = decode_text(content, source=source)
-        parser = parse_anchor_json if text.lstrip()[:1] in ("{", "[") else parse_anchor_csv
-    return parser(content, source=source, n_frames=n_frames, known_labels=known_labels, fingerprint=fingerprint)
+    return parse_format(
+        content, source=source, n_frames=n_frames, fps=fps, known_categories=known_categories, fingerprint=fingerprint
+    )
 
 
 @dataclass(frozen=True)
@@ -495,8 +489,12 @@ class ClientSession:
     def _build_transfer_panel(self) -> None:
         self._button("Download JSON", self.download_json, icon=viser.Icon.DOWNLOAD)
         self._button("Download CSV", self.download_csv, icon=viser.Icon.DOWNLOAD)
+        self.handles["other_tool"] = self.gui.add_dropdown("Other tool", tuple(OTHER_TOOL_FORMATS))
+        self._button("Download for the other tool", self.download_for_tool, icon=viser.Icon.DOWNLOAD,
+                     hint="Label Studio TimelineLabels, CVAT tags or VIA 3 CSV (docs/formats.md)")
         upload = self.gui.add_upload_button(
-            "Upload anchors", icon=viser.Icon.UPLOAD, mime_type="*/*", hint="scenemark JSON or CSV frame,label; replaces all anchors"
+            "Upload anchors", icon=viser.Icon.UPLOAD, mime_type="*/*",
+            hint="scenemark JSON or CSV, Label Studio, CVAT or VIA 3 (detected); replaces all anchors",
         )
         upload.on_upload(lambda _: self._attempt(lambda: self.upload(upload.value.name, upload.value.content)))
         self.handles["upload"] = upload
@@ -875,12 +873,20 @@ class ClientSession:
     def upload(self, name: str, content: bytes) -> None:
         """Replace the anchors by an uploaded file's, validated as ``scenemark anchors import`` does."""
         app = self.app
-        imported = parse_uploaded_anchor_file(
-            name, content, n_frames=app.video.frame_count,
-            known_labels=[c.code for c in app.store.categories()], fingerprint=app.video.fingerprint,
+        read = parse_uploaded_anchor_file(
+            name, content, n_frames=app.video.frame_count, fps=app.video.fps,
+            known_categories=app.store.categories(), fingerprint=app.video.fingerprint,
         )
-        count = import_anchors(app.store, app.video, imported, author=app.author)
-        self._commit(f"imported {count} anchors from {name}")
+        count = import_anchors(app.store, app.video, read.imported, author=app.author)
+        notes = "".join(f"; {note}" for note in read.notes)
+        self._commit(f"imported {count} anchors from {name} ({read.format}){notes}")
+
+    def download_for_tool(self) -> None:
+        """Send the anchors in the format chosen in Other tool (Label Studio, CVAT or VIA 3)."""
+        fmt = OTHER_TOOL_FORMATS[self.handles["other_tool"].value]
+        name = f"{Path(self.app.video.name).stem}.anchors{FILE_SUFFIX[fmt]}"
+        self._deliver(name, export_anchors(self.app.anchor_set(), fmt).encode("utf-8"))
+        self._set_status(f"sent {name}")
 
 
 @dataclass

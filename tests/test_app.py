@@ -359,7 +359,7 @@ def test_downloads_are_the_cli_exports(page, app) -> None:
 def test_upload_replaces_anchors_as_one_undo_step(page, app) -> None:
     drop_at(page, 3, "SR")
     upload(page, "new.csv", b"frame,label\n0,TR\n25,AT\n")
-    assert anchors(app) == [(0, "TR"), (25, "AT")] and page.status == "imported 2 anchors from new.csv"
+    assert anchors(app) == [(0, "TR"), (25, "AT")] and page.status == "imported 2 anchors from new.csv (scenemark-csv)"
     assert page.handles["anchor"].options == ("0 · TR", "25 · AT")
     press(page, "Undo")
     assert anchors(app) == [(3, "SR")]
@@ -526,3 +526,19 @@ def test_render_loop_playback_skips_frames_instead_of_stretching_time() -> None:
     loop.stop()
     assert shown == [0, 2, 5, 7, 10, 12, 15, 17, 19]
     assert (loop.stats.shown, loop.stats.skipped, loop.playing) == (9, 11, False)
+
+
+@pytest.mark.parametrize("tool", ["Label Studio (TimelineLabels JSON)", "CVAT (tags JSON)", "VIA 3 (temporal segments CSV)"])
+def test_other_tools_formats_download_and_upload_back(app, page, tool) -> None:
+    drop_at(page, 0, "SR")
+    drop_at(page, 20, "TR")
+    drop_at(page, 41, "AT")
+    page.handles["other_tool"].value = tool
+    page.handles["Download for the other tool"].value = True
+    name, content = page.last_download
+    assert name.startswith("clip.anchors.") and content
+    want = app.store.anchors(app.video.id)
+    press(page, "Undo")  # change the anchors, then bring them back from the file
+    upload(page, name, content)
+    assert app.store.anchors(app.video.id) == want
+    assert "imported 3 anchors" in page.status
