@@ -26,3 +26,15 @@ def write_atomically(path: str | os.PathLike, write: Callable[[BinaryIO], object
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether some process has id ``pid`` (one owned by another user counts): the test for a
+    temp file's writer being gone, so that its leftovers may be removed."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

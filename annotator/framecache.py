@@ -46,6 +46,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from .atomic import pid_alive
 from .video import DecodeStats, FrameSource, Size, VideoError, downscale, fingerprint, fit_within
 
 CACHE_FORMAT_VERSION = 1
@@ -255,16 +256,6 @@ def _npy_header(n_frames: int, side: int) -> bytes:
     return b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text.encode("latin1")
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _remove_stale_partials(root: Path, fp: str) -> None:
     """Delete partial builds (and replaced caches) of ``fp`` left by processes that no longer run."""
     for leftover in [*root.glob(f".{fp}.partial-*"), *root.glob(f".{fp}.old-*")]:
@@ -272,7 +263,7 @@ def _remove_stale_partials(root: Path, fp: str) -> None:
             pid = int(leftover.name.rsplit(".", 1)[1].split("-")[1])
         except (IndexError, ValueError):
             continue
-        if not _pid_alive(pid):
+        if not pid_alive(pid):
             shutil.rmtree(leftover, ignore_errors=True)
 
 

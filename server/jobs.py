@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Callable
 
+from annotator.atomic import pid_alive
 from annotator.train import TrainConfig
 from store import Job, Run, Store, StoreError, open_store
 
@@ -124,13 +125,7 @@ def process_start_ticks(pid: int) -> int | None:
 def worker_alive(pid: int, process_start: int | None) -> bool:
     """Whether ``pid`` still is the worker that started at ``process_start`` (not gone, zombie or reused)."""
     if not Path("/proc/self/stat").exists():  # no procfs: only "does some process have this pid"
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return False
-        except PermissionError:
-            return True
-        return True
+        return pid_alive(pid)
     fields = _proc_stat(pid)
     if fields is None or fields[0] in ("Z", "X"):
         return False
