@@ -955,9 +955,11 @@ class AnnotatorApp:
 
             app.jobs = jobs if jobs is not None else JobManager(data, store=store, reconcile_every_s=10.0)
             app.review = review.install(app, app.jobs, train_overrides)
+        from .live_view import LiveView  # a stored video played "as a camera", labelled online
         from .trajectory_view import TrajectoryView  # the 3D view: the drive's track, coloured
 
         app.panel_builders.append(TrajectoryView.attach)
+        app.panel_builders.append(LiveView.attach)
         if per_client:
             server.on_client_connect(lambda client: app.open_session(client.gui, client))
             # async: viser runs it on its event loop, not its thread pool (which is already shut

@@ -1,0 +1,45 @@
+"""A stored video played "as a camera": the live label of each shown frame, from its pixels, equals
+the offline prediction of that frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from annotator.anchors import Anchor
+from server import pipeline
+from server.app import AnnotatorApp
+from server.ingest import ingest
+from server.paths import DataDir
+from store import open_store
+from tests.test_cli import make_video
+
+
+def test_live_labels_follow_playback_and_equal_the_offline_ones(tmp_path) -> None:
+    data = DataDir(tmp_path / "scenemark.db")
+    store = open_store(data.db)
+    result = ingest(store, data, make_video(tmp_path / "clip.mp4"))
+    video = result.video
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(12, "TR"), Anchor(25, "AT")], None, "test")
+    run = pipeline.create_training_run(store, video, "fast", pipeline.train_config_for("fast", video.fps, steps=2),
+                                       pipeline.ProfileConfig())
+    pipeline.execute_run(store, data, run.id)
+    offline = np.asarray(store.predictions(run.id, video.id).labels)
+    app = AnnotatorApp.start(store, data, video, result.cache, port=0, per_client=False)
+    try:
+        session = app.open_session(app.server.gui, None)
+        live = session.panels["live"]
+        assert live.run_id == run.id
+        live.on_frame(3)  # off: nothing happens
+        assert live.last_ms is None
+        live.handles["toggle"].value = True
+        for frame in (3, 20, 33):
+            session.seek(frame)
+            assert session.wait_shown() and session.wait_listeners()
+            assert f"Live label of frame {frame}: **{offline[frame]}**" in live.handles["status"].content
+        assert live.last_ms is not None and live.last_ms > 0
+        session.set_review_run(None)
+        live.on_frame(5)
+        assert "No model yet" in live.handles["status"].content
+    finally:
+        app.close()
+        store.close()
