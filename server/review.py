@@ -50,6 +50,9 @@ NO_RUN_OPTION = "(no model yet)"
 PICK_RUN_OPTION = "(choose a run)"
 NO_SPAN_OPTION = "(no mismatches)"
 NO_MODEL_TEXT = "No model yet: mark at least 3 anchors, then press **Train**."
+# The Predictions as dropdown: what the driver reads -> the annotator.formats name.
+PREDICTION_EXPORTS = {"CSV, one row a frame (with JS-D)": "csv", "Label Studio (TimelineLabels JSON)": "labelstudio",
+                      "CVAT (tags JSON)": "cvat", "VIA 3 (temporal segments CSV)": "via"}
 SEPARATOR_ROWS = 3
 SEPARATOR_RGB = (30, 30, 30)
 VERDICT_BAND_ROWS = 6  # bottom rows of the prediction strip mark mismatch spans
@@ -604,6 +607,9 @@ class ReviewPanel:
             self.handles["verdict"] = tag
             self.handles["table_one"] = gui.add_markdown("")
             self.handles["scores"] = gui.add_markdown("")
+            self.handles["predictions_format"] = gui.add_dropdown("Predictions as", tuple(PREDICTION_EXPORTS))
+            s._button("Download predictions", lambda: self.download_predictions(), icon=viser.Icon.DOWNLOAD,
+                      hint="the reviewed run's label of every frame of this video")
         with gui.add_folder("Current frame"):
             self.handles["frame_text"] = gui.add_markdown(NO_MODEL_TEXT)
             self.handles["ds_plot"] = gui.add_uplot(
@@ -832,6 +838,28 @@ class ReviewPanel:
         with self.session._lock, self._write():
             self.handles["note"].value = ""
         self.session._set_status(f"mismatch {span[0]}–{span[1]} of run {run.id} is {stored.verdict}")
+
+    def download_predictions(self) -> None:
+        """Send the reviewed run's per-frame labels of this video in the chosen format."""
+        from annotator.formats import FILE_SUFFIX, export_predictions
+        from annotator.interchange import VideoInfo
+
+        run = self._require_data().run
+        app = self.session.app
+        pred = app.store.predictions(run.id, self.video_id)
+        if pred is None:
+            raise ReviewError(f"run {run.id} has no predictions for this video: press Label this video first")
+        fmt = PREDICTION_EXPORTS[self.handles["predictions_format"].value]
+        video = app.store.get_video(self.video_id)
+        text = export_predictions(
+            fmt, frames=pred.frames, labels=list(pred.labels), codes=list(pred.codes), divergences=pred.divergences,
+            video=VideoInfo(video.name, video.frame_count, video.fps, video.fingerprint),
+            categories=app.store.categories(), run_id=run.id,
+        )
+        stem = video.name.rsplit(".", 1)[0]
+        name = f"{stem}.run{run.id}.predictions{FILE_SUFFIX[fmt]}"
+        self.session._deliver(name, text.encode("utf-8"))
+        self.session._set_status(f"sent {name}")
 
     def clear(self) -> None:
         """Remove the selected mismatch's verdict."""

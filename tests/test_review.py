@@ -381,3 +381,25 @@ def test_train_cancel_switch_restart_and_label_another_video(env, tmp_path) -> N
         assert store.list_runs(video_id=other.id) == []  # its anchors never trained anything
     finally:
         app.close()
+
+
+def test_predictions_download_in_every_format(env) -> None:
+    store, data, video = env
+    run, _ = fake_run(store, data, video)
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        panel = page.panels["review"]
+        for option, fmt in rv.PREDICTION_EXPORTS.items():
+            panel.handles["predictions_format"].value = option
+            page.handles["Download predictions"].value = True
+            name, content = page.last_download
+            assert name.endswith(f".run{run.id}.predictions" + {"csv": ".csv", "labelstudio": ".labelstudio.json",
+                                                                  "cvat": ".cvat.json", "via": ".via.csv"}[fmt])
+            text = content.decode("utf-8")
+            if fmt == "csv":
+                lines = text.splitlines()
+                assert lines[0].startswith("frame,label,divergence_") and len(lines) == video.frame_count + 1
+                assert [line.split(",")[1] for line in lines[1:]] == list(store.predictions(run.id, video.id).labels)
+    finally:
+        app.close()
