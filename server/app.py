@@ -314,7 +314,8 @@ class ClientSession:
 
     def __post_init__(self) -> None:
         cache = self.app.cache
-        self.timeline = TimelineRenderer(cache.n_frames, TIMELINE_WIDTH)
+        self.clips = self.app.store.clips(self.app.video.id)  # a joined video's clips: cuts drawn on the strip
+        self.timeline = TimelineRenderer(cache.n_frames, TIMELINE_WIDTH, cuts=tuple(c.start_frame for c in self.clips[1:]))
         self.loop = RenderLoop(self._show, cache.n_frames, cache.fps, on_stop=self._playback_ended)
         self.frame_notifier = FrameNotifier(self.frame_listeners)
 
@@ -413,7 +414,9 @@ class ClientSession:
         self.frame_notifier.start()
         self.loop.start()
         self.seek(0)
-        self._set_status(f"{READY_TEXT}: {self.app.video.name}, {self.n_frames} frames at {self.app.cache.fps:g} fps")
+        joined = (f"; joined from {len(self.clips)} clips, cuts at frames "
+                  + ", ".join(str(c.start_frame) for c in self.clips[1:]) if len(self.clips) > 1 else "")
+        self._set_status(f"{READY_TEXT}: {self.app.video.name}, {self.n_frames} frames at {self.app.cache.fps:g} fps{joined}")
         return self
 
     def _build_player_panel(self) -> None:

@@ -27,6 +27,7 @@ DEFAULT_WIDTH = 1000
 DEFAULT_HEIGHT = 28
 NO_LABEL_RGB = (160, 160, 160)  # frames before the first anchor (and unknown labels)
 TICK_RGB = (20, 20, 20)
+CUT_RGB = (255, 255, 255)  # a joined video's clip boundary, dashed
 FLAG_RGB = (255, 255, 255)
 FLAG_HALF_WIDTH = 2  # the flag mark spans columns x-2..x+2
 FLAG_HEIGHT = 6  # ... and the bottom 6 rows
@@ -68,10 +69,13 @@ def render_static(
     colors: Mapping[str, str],
     width: int = DEFAULT_WIDTH,
     height: int = DEFAULT_HEIGHT,
+    cuts: Sequence[int] = (),
 ) -> np.ndarray:
-    """Segments, anchor ticks and same-label flags as uint8 RGB (height, width, 3); no cursor.
+    """Segments, anchor ticks, same-label flags and clip cuts as uint8 RGB (height, width, 3); no cursor.
 
-    ``colors`` maps a category code to '#rrggbb'; a label missing from it is drawn grey.
+    ``colors`` maps a category code to '#rrggbb'; a label missing from it is drawn grey. ``cuts``
+    are the first frames of the second and later clips of a joined video: a dashed white line
+    over the full height, so a cut without an anchor is easy to see.
     """
     _check_geometry(n_frames, width, height)
     ordered = sorted_anchors(anchors)
@@ -94,6 +98,12 @@ def render_static(
         strip[:, x] = TICK_RGB
         if a.frame in flagged:
             strip[height - FLAG_HEIGHT :, max(0, x - FLAG_HALF_WIDTH) : x + FLAG_HALF_WIDTH + 1] = FLAG_RGB
+    for cut in cuts:
+        if not 0 <= cut < n_frames:
+            raise TimelineError(f"cut at frame {cut}: expected 0..{n_frames - 1}")
+        x = frame_column(cut, n_frames, width)
+        strip[0::4, x] = CUT_RGB  # dashed: every other pair of rows
+        strip[1::4, x] = CUT_RGB
     return strip
 
 
@@ -114,6 +124,7 @@ class TimelineRenderer:
     n_frames: int
     width: int = DEFAULT_WIDTH
     height: int = DEFAULT_HEIGHT
+    cuts: tuple[int, ...] = ()  # clip boundaries of a joined video
     _key: tuple | None = field(default=None, init=False, repr=False)
     _static: np.ndarray | None = field(default=None, init=False, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False, repr=False)
@@ -124,7 +135,7 @@ class TimelineRenderer:
         with self._lock:
             if key == self._key:
                 return False
-            static = render_static(key[0], self.n_frames, dict(key[1]), self.width, self.height)
+            static = render_static(key[0], self.n_frames, dict(key[1]), self.width, self.height, self.cuts)
             self._key, self._static = key, static
             return True
 
@@ -133,6 +144,6 @@ class TimelineRenderer:
         with self._lock:
             if self._static is None:
                 self._key = ((), ())
-                self._static = render_static([], self.n_frames, {}, self.width, self.height)
+                self._static = render_static([], self.n_frames, {}, self.width, self.height, self.cuts)
             static = self._static
         return draw_cursor(static, frame, self.n_frames)

@@ -110,3 +110,23 @@ def test_a_clip_changed_after_the_manifest_was_written_is_refused(tmp_path: Path
     write_barcode_video(b, 6, first=40)  # re-recorded
     with pytest.raises(JoinError, match=r"clip 2 \(b.mp4\) changed on disk since the manifest was written"):
         open_joined(manifest)
+
+
+def test_the_page_marks_the_cuts_of_a_joined_video(tmp_path: Path) -> None:
+    from server.app import AnnotatorApp
+    from server.timeline import CUT_RGB, frame_column
+
+    a = write_barcode_video(tmp_path / "a.mp4", 20)
+    b = write_barcode_video(tmp_path / "b.mp4", 10, first=20)
+    data = DataDir(tmp_path / "data" / "scenemark.db")
+    with open_store(data.db) as store:
+        result = ingest(store, data, write_manifest(tmp_path / "trip.join.json", [a, b]))
+        app = AnnotatorApp.start(store, data, result.video, result.cache, port=0, per_client=False, background_jobs=False)
+        try:
+            page = app.open_session(app.server.gui, None)
+            assert "joined from 2 clips, cuts at frames 20" in page.status
+            strip = page.timeline.render(0)
+            x = frame_column(20, 30, strip.shape[1])
+            assert tuple(strip[0, x]) == CUT_RGB and tuple(strip[2, x]) != CUT_RGB  # dashed
+        finally:
+            app.close()
