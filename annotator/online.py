@@ -20,7 +20,7 @@ import torch
 
 from .framecache import iter_model_frames
 from .model import AlexNetEncoder, resize_frames
-from .profiling import ds_histograms, label_frames
+from .profiling import ds_histograms, label_frames, unit_embeddings
 from .train import autocast_for, resolve_device, resolve_precision
 from .video import VideoError, downscale, open_source
 
@@ -71,7 +71,8 @@ class OnlineLabeler:
         self._device = resolve_device(self.device)
         self._precision = resolve_precision(self._device, self.precision)
         self.model = self.model.to(self._device).eval()
-        self._train = torch.from_numpy(self.train_z)
+        # Checked once here, not on every frame (the check costs as much as a frame's DS).
+        self._train = unit_embeddings(self.train_z)
 
     def label(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B, H, W, 3) uint8 RGB frames at model resolution (or any size) -> (labels (B,), divergences (B, C))."""

@@ -75,8 +75,23 @@ class ProfilingError(ValueError):
 # --------------------------------------------------------------------------------------------
 
 
-def _as_embeddings(z: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+@dataclass(frozen=True, eq=False)
+class UnitEmbeddings:
+    """Embeddings already checked by :func:`unit_embeddings`: passed to ``ds_histograms`` again and
+    again (online labelling, one frame at a time), they are not re-checked on every call."""
+
+    tensor: torch.Tensor
+
+
+def unit_embeddings(z: np.ndarray | torch.Tensor, name: str = "train_z") -> UnitEmbeddings:
+    """Check ``z`` once (2-D, finite, unit rows) and keep it as an (N, D) float32 CPU tensor."""
+    return UnitEmbeddings(_as_embeddings(z, name))
+
+
+def _as_embeddings(z: np.ndarray | torch.Tensor | UnitEmbeddings, name: str) -> torch.Tensor:
     """(N, D) float32 CPU tensor sharing memory with ``z`` where possible; checks unit norms."""
+    if isinstance(z, UnitEmbeddings):
+        return z.tensor
     if not isinstance(z, torch.Tensor):
         a = np.asarray(z)
         # A read-only array (e.g. a memory-mapped embeddings file) is copied: torch may not share it.
@@ -353,8 +368,8 @@ def _ds_counts_torch(q: torch.Tensor, p: torch.Tensor, bins: int, chunk: int | N
 
 
 def ds_histograms(
-    query_z: np.ndarray | torch.Tensor,
-    train_z: np.ndarray | torch.Tensor,
+    query_z: np.ndarray | torch.Tensor | UnitEmbeddings,
+    train_z: np.ndarray | torch.Tensor | UnitEmbeddings,
     bins: int = DEFAULT_BINS,
     chunk: int | None = None,
     device: str | torch.device | None = None,
@@ -377,6 +392,7 @@ def ds_histograms(
     ``matmul_dtype``: "float32" (default, exact) or "bfloat16" (faster on AMX CPUs, but rounds
     the similarities to bf16 and so moves some histogram mass to neighbouring bins; see the
     bench). ``backend``: "auto" (numba on the CPU when installed, else torch), "numba", "torch".
+    Either argument may be :class:`UnitEmbeddings`, checked once beforehand.
     """
     _check_bins(bins)
     if chunk is not None and (not isinstance(chunk, (int, np.integer)) or chunk < 1):

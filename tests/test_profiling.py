@@ -325,3 +325,16 @@ def test_knn_window_labels_votes() -> None:
     assert labels[0] == 1 and share[0] == pytest.approx(0.5)
     with pytest.raises(ProfilingError, match="k: expected"):
         knn_window_labels(queries, train, np.arange(5), np.zeros(5, int), k=6)
+
+
+def test_unit_embeddings_are_checked_once_and_give_the_same_ds() -> None:
+    from annotator.profiling import UnitEmbeddings, unit_embeddings
+
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(40, 8)).astype(np.float32)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    checked = unit_embeddings(z)
+    assert isinstance(checked, UnitEmbeddings)
+    np.testing.assert_array_equal(ds_histograms(z[:5], checked, bins=10), ds_histograms(z[:5], z, bins=10))
+    with pytest.raises(ProfilingError, match="train_z: embeddings must be L2-normalised"):
+        unit_embeddings(z * 2)
