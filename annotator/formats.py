@@ -58,6 +58,7 @@ from .interchange import (
     describe_value,
     parse_anchor_csv,
     parse_anchor_json,
+    read_annotation_file,
     read_csv_rows,
 )
 
@@ -1153,14 +1154,7 @@ def read_format_file(
     """Read ``path`` (at most 64 MiB) and ``parse_format`` it; unreadable files are AnchorFileError too."""
     path = Path(path)
     source = str(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_FORMAT_FILE_BYTES:
-            message = f"the file is {size} bytes; expected an annotation file of at most {MAX_FORMAT_FILE_BYTES} bytes"
-            raise AnchorFileError([FileProblem(source, "", message + " (is it the video?)")])
-        data = path.read_bytes()
-    except OSError as e:
-        raise AnchorFileError([FileProblem(source, "", f"cannot read the file: {e.strerror or e}")]) from None
+    data = read_annotation_file(path, MAX_FORMAT_FILE_BYTES, "an annotation file")
     return parse_format(
         data,
         source=source,

@@ -675,6 +675,20 @@ def parse_anchor_csv(
     return AnchorImport(source, None, [], sorted(anchors, key=lambda a: a.frame), None, [])
 
 
+def read_annotation_file(path: Path, max_bytes: int, what: str) -> bytes:
+    """The bytes of ``path``; AnchorFileError naming it when it is unreadable or over ``max_bytes``
+    (a video passed by mistake is refused before it is read)."""
+    source = str(path)
+    try:
+        size = path.stat().st_size
+        if size > max_bytes:
+            message = f"the file is {size} bytes; expected {what} of at most {max_bytes} bytes (is it the video?)"
+            raise AnchorFileError([FileProblem(source, "", message)])
+        return path.read_bytes()
+    except OSError as e:
+        raise AnchorFileError([FileProblem(source, "", f"cannot read the file: {e.strerror or e}")]) from None
+
+
 def parse_anchor_file(
     path: str | Path,
     *,
@@ -689,14 +703,7 @@ def parse_anchor_file(
     """
     path = Path(path)
     source = str(path)
-    try:
-        size = path.stat().st_size
-        if size > MAX_ANCHOR_FILE_BYTES:
-            message = f"the file is {size} bytes; expected an anchor file of at most {MAX_ANCHOR_FILE_BYTES} bytes"
-            raise AnchorFileError([FileProblem(source, "", message + " (is it the video?)")])
-        data = path.read_bytes()
-    except OSError as e:
-        raise AnchorFileError([FileProblem(source, "", f"cannot read the file: {e.strerror or e}")]) from None
+    data = read_annotation_file(path, MAX_ANCHOR_FILE_BYTES, "an anchor file")
     suffix = path.suffix.lower()
     if suffix == ".json":
         parser = parse_anchor_json
