@@ -113,6 +113,7 @@ class FrameCache:
         self.meta = meta
         self._offsets = offsets
         self._model = model
+        self._times: np.ndarray | None = None  # loaded on first use
         with open(path / DISPLAY_FILE, "rb") as f:
             self._display = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
 
@@ -155,7 +156,7 @@ class FrameCache:
     def times(self) -> np.ndarray:
         """(N,) presentation time of each frame in seconds from the first: the stream's own
         timestamps (variable frame rate honoured), or k / fps for caches and sources without them."""
-        if getattr(self, "_times", None) is None:
+        if self._times is None:
             path = self.path / TIMES_FILE
             times = np.load(path) if path.exists() else None
             if times is None or len(times) != self.n_frames:
@@ -485,7 +486,7 @@ def _write_cache_files(
             os.fsync(f.fileno())
     np.save(directory / INDEX_FILE, np.asarray(offsets, dtype=np.int64))
     _fsync_file(directory / INDEX_FILE)
-    times = np.asarray(getattr(stats, "times", [])[:n], dtype=np.float64)
+    times = np.asarray(stats.times[:n], dtype=np.float64)
     if len(times) == n:
         np.save(directory / TIMES_FILE, times)
         _fsync_file(directory / TIMES_FILE)
