@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import re
-import time
 from pathlib import Path
 
 import pytest
@@ -24,6 +23,7 @@ from server.ingest import ingest
 from server.paths import DataDir
 from store import open_store
 from tests.browser import chromium_page, wait_for_clients
+from tests.waiting import wait_for
 from tests.test_review import ANCHORS, fake_run
 from tests.test_video import write_barcode_video
 
@@ -48,14 +48,7 @@ def served(tmp_path):
 
 def eventually(check, timeout: float = 10.0, what: str = "condition"):
     """Poll ``check`` until it returns a truthy value (the page and the server are asynchronous)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = check()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.05)
+    return wait_for(check, timeout, what, poll_s=0.05)
 
 
 def open_page(page, app) -> None:

@@ -6,7 +6,6 @@ import os
 import re
 import signal
 import socket
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ from server.paths import DataDir
 from server.pipeline import PipelineError
 from server.worker import ProgressWriter, decimate
 from store import JobConflictError, Store, open_store
+from tests import waiting
 
 WAIT_S = 60.0  # a worker imports torch (seconds) and trains a few steps; generous for a shared 2-core machine
 
@@ -48,13 +48,7 @@ def env(tmp_path_factory):
 
 
 def wait_for(predicate, timeout_s: float = WAIT_S, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    return waiting.wait_for(predicate, timeout_s, what)
 
 
 # ------------------------------------------------------------------------------ helpers without processes

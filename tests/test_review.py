@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +25,7 @@ from server.paths import DataDir
 from server.pipeline import embeddings_path, report
 from server.timeline import DEFAULT_HEIGHT, NO_LABEL_RGB
 from store import Run, Store, open_store
+from tests import waiting
 from tests.test_video import write_barcode_video
 
 N = 60  # frames in the clip (30 fps)
@@ -329,13 +329,7 @@ def test_a_restart_shows_a_dead_workers_job_as_failed_and_keeps_the_last_model(e
 
 
 def wait_for(predicate, timeout_s: float = WAIT_S, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    return waiting.wait_for(predicate, timeout_s, what)
 
 
 def test_train_cancel_switch_restart_and_label_another_video(env, tmp_path) -> None:
