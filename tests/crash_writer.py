@@ -12,8 +12,10 @@ from __future__ import annotations
 import random
 import sys
 from pathlib import Path
+from typing import Iterator
 
-sys.path[0] = str(Path(__file__).resolve().parents[1])
+if __name__ == "__main__":  # run as a script: make the repository importable (not when the test imports it)
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
 
 from annotator.framecache import open_cache  # noqa: E402
 from server.app import AnnotatorApp  # noqa: E402
@@ -21,6 +23,21 @@ from server.paths import DataDir  # noqa: E402
 from store import open_store  # noqa: E402
 
 CODES = ("SR", "TR", "AT")
+
+
+def actions(seed: int, n_frames: int) -> Iterator[tuple[str, int, str]]:
+    """The burst, (kind, frame, value) after (kind, frame, value): the same sequence for a seed, so
+    the parent can tell which action was in flight when it killed the child."""
+    rng = random.Random(seed)
+    while True:
+        frame = rng.randrange(n_frames)
+        kind = rng.random()
+        if kind < 0.6:
+            yield "anchor", frame, rng.choice(CODES)
+        elif kind < 0.75:
+            yield "typical", frame, rng.choice(CODES)
+        else:
+            yield "verdict", frame, rng.choice(("FN", "AG"))
 
 
 def main() -> None:
@@ -31,27 +48,18 @@ def main() -> None:
     app = AnnotatorApp.start(store, data, video, open_cache(data.cache, video.fingerprint), port=0, per_client=False)
     session = app.open_session(app.server.gui, None)
     run_id = store.list_runs(video.id)[0].id
-    rng = random.Random(seed)
     print("ready", flush=True)
-    for i in range(100_000):
-        frame = rng.randrange(video.frame_count)
-        kind = rng.random()
+    for i, (kind, frame, value) in enumerate(actions(seed, video.frame_count)):
         session.seek(frame)
-        if kind < 0.6:
-            code = rng.choice(CODES)
-            session.drop_anchor(code)
-            print(f"ack anchor {frame} {code}", flush=True)
-        elif kind < 0.75:
-            code = rng.choice(CODES)
-            session.handles["category"].value = code
+        if kind == "anchor":
+            session.drop_anchor(value)
+        elif kind == "typical":
+            session.handles["category"].value = value
             session.set_typical_here()
-            print(f"ack typical {frame} {code}", flush=True)
         else:
-            verdict = rng.choice(("FN", "AG"))
             # The review panel's own verdict path (what its FN/AG buttons call once a span is chosen).
-            app.review.set_verdict(run_id, video.id, (frame, frame), verdict, f"note {i}")
-            print(f"ack verdict {frame} {verdict}", flush=True)
-
+            app.review.set_verdict(run_id, video.id, (frame, frame), value, f"note {i}")
+        print(f"ack {kind} {frame} {value}", flush=True)
 
 if __name__ == "__main__":
     main()

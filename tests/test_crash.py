@@ -16,6 +16,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from itertools import islice
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,7 @@ import pytest
 from server.ingest import ingest
 from server.paths import DataDir
 from store import open_store
+from tests.crash_writer import actions
 from tests.test_video import write_barcode_video
 
 WRITER = Path(__file__).with_name("crash_writer.py")
@@ -102,24 +104,9 @@ def test_every_acknowledged_write_survives_sigkill(tmp_path):
         if found != expected:
             # The one action in flight may have committed without its ack reaching us: replay the
             # child's next action (same seed, same sequence) and accept that state only.
-            in_flight = next_action(point, len(acked), video.frame_count)
+            in_flight = next(islice(actions(point, video.frame_count), len(acked), None))
             want = apply(expected, in_flight)
             diff = {k: {f: (want[k].get(f), found[k].get(f)) for f in set(want[k]) | set(found[k]) if want[k].get(f) != found[k].get(f)} for k in want}
             assert found == want, f"kill point {point}: acknowledged writes missing or extra: {diff}, in flight {in_flight}"
             expected = found
     print(f"{KILL_POINTS} kill points, {total_acked} acknowledged writes, all found")
-
-
-def next_action(seed: int, index: int, n_frames: int) -> tuple[str, int, str]:
-    """The child's ``index``-th action (0-based), recomputed from its seed exactly as it draws them."""
-    rng = random.Random(seed)
-    for i in range(index + 1):
-        frame = rng.randrange(n_frames)
-        kind = rng.random()
-        if kind < 0.6:
-            op = ("anchor", frame, rng.choice(("SR", "TR", "AT")))
-        elif kind < 0.75:
-            op = ("typical", frame, rng.choice(("SR", "TR", "AT")))
-        else:
-            op = ("verdict", frame, rng.choice(("FN", "AG")))
-    return op
