@@ -86,8 +86,9 @@ def test_same_frame_different_labels_last_commit_wins(two) -> None:
         assert len(anchors) == 1  # never two anchors on a frame
         history = [h for h in app.store.history(app.video.id) if h.action in ("add", "relabel")][-2:]
         assert [h.action for h in history] == ["add", "relabel"]
-        # The label is the one of the later commit: the relabel's.
-        assert anchors[0].label in ("SR", "TR")
+        # The label is the one of the later commit: the relabel's, which set the other browser's label.
+        assert {history[0].label_after, history[1].label_after} == {"SR", "TR"}
+        assert anchors[0].label == history[1].label_after
     assert converged(app, a, b)
 
 
