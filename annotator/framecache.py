@@ -21,9 +21,11 @@ streams: a fixed-size .npy header with a placeholder shape, then frames appended
 rewritten in place with the true count. No over-allocation to guess, no truncation, no second
 copy of the data.
 
-Model frames are made from the display frames (one small resize on the worker thread) when the
-display frame covers the model size, as it does for the defaults (640x360 and 224); otherwise
-the decoder scales them from the source.
+The decoding thread only scales the decoder's Y/U/V planes to display size. A worker thread
+JPEG-encodes those planes directly (no RGB round trip) and makes the model frame from them (one
+small resize and one colour conversion at model size) when the display frame covers the model
+size, as it does for the defaults (640x360 and 224); otherwise the decoder scales model frames
+from the source.
 """
 
 from __future__ import annotations
@@ -45,9 +47,19 @@ from typing import Callable
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from .atomic import pid_alive
-from .video import DecodeStats, FrameSource, Size, VideoError, downscale, fingerprint, fit_within
+from .video import (
+    I420,
+    DecodeStats,
+    FrameSource,
+    Size,
+    VideoError,
+    fingerprint,
+    fit_within,
+    rgb_from_i420,
+)
 
 CACHE_FORMAT_VERSION = 1
 DEFAULT_DISPLAY_BOX: Size = (640, 360)
@@ -71,7 +83,17 @@ _WORKER_QUEUE = 16
 # (loaded, medians of 9 interleaved pairs): build / plain decode 0.46 without, 0.62 with this
 # and the model frame made in the worker.
 _WORKER_NICE = 5
+# Write-behind: after every this many bytes a flusher thread fdatasyncs the files, so the kernel
+# writes them out while the decode goes on and the closing fsync has little left to wait for
+# (at 720p that fsync took ~4 % of the build's wall time when it found all ~400 MB dirty).
+_WRITEBACK_BYTES = 32 << 20
+_datasync = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
 _FINGERPRINT_RE = re.compile(r"[0-9a-f]{32}")
+# JFIF's YCbCr is full range (0-255); video's and I420's is limited (Y 16-235, Cb/Cr 16-240).
+# These tables expand decoded planes to full range so they go into the JPEG as they are, with
+# no detour through RGB (BT.601 is JFIF's matrix too, so only the range differs).
+_Y_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255 / 219), 0, 255).astype(np.uint8)
+_C_TO_FULL = np.clip(np.round((np.arange(256) - 128) * 255 / 224 + 128), 0, 255).astype(np.uint8)
 
 ProgressCallback = Callable[[int, "int | None"], None]
 """Called as ``progress(frames_done, total_estimate)``; the estimate may be None or wrong, and
@@ -375,11 +397,18 @@ def _write_meta(directory: Path, meta: CacheMeta) -> None:
     os.rename(tmp, directory / META_FILE)
 
 
-def _encode_jpeg(rgb: np.ndarray, params: list[int]) -> bytes:
-    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
-    if not ok:
-        raise VideoError(f"a {rgb.shape[1]}x{rgb.shape[0]} frame could not be JPEG-encoded")
-    return jpeg.tobytes()
+def _encode_jpeg(planes: I420, quality: int) -> bytes:
+    """JPEG bytes (4:2:0) of a frame's I420 planes, with libjpeg-turbo via simplejpeg.
+
+    The planes go in as they are, range-expanded (measured on 640x360: 0.7 ms, against 1.0 ms
+    for the RGB frame through OpenCV's imencode, which needs the RGB conversion first, a BGR
+    copy, and then its own RGB -> YCbCr pass).
+    """
+    y, u, v = (cv2.LUT(p, lut) for p, lut in zip(planes, (_Y_TO_FULL, _C_TO_FULL, _C_TO_FULL)))
+    try:
+        return simplejpeg.encode_jpeg_yuv_planes(y, u, v, quality=quality)
+    except (ValueError, RuntimeError) as e:
+        raise VideoError(f"a {y.shape[1]}x{y.shape[0]} frame could not be JPEG-encoded ({e})") from e
 
 
 def _lower_worker_priority() -> None:
@@ -408,6 +437,12 @@ def _model_from_display(display: Size, model_size: int) -> bool:
     return model_size <= min(display)
 
 
+def _model_frame(display: I420, model_size: int) -> np.ndarray:
+    """The model frame (S, S, 3) RGB made from a display frame's planes: scaled as planes,
+    converted once at the small size."""
+    return rgb_from_i420(display, (model_size, model_size))
+
+
 def iter_model_frames(
     source: FrameSource, display_size: Size = DEFAULT_DISPLAY_BOX, model_size: int = DEFAULT_MODEL_SIZE
 ):
@@ -418,21 +453,21 @@ def iter_model_frames(
     """
     display = fit_within((source.width, source.height), display_size)
     if _model_from_display(display, model_size):
-        for (display_rgb,) in source.iter_resized([display]):
-            yield np.ascontiguousarray(downscale(display_rgb, (model_size, model_size)))
+        for (planes,) in source.iter_resized([display], formats=["i420"]):
+            yield _model_frame(planes, model_size)
     else:
         for _, model_rgb in source.iter_resized([display, (model_size, model_size)]):
             yield model_rgb
 
 
 def _frame_job(
-    display_rgb: np.ndarray, model_rgb: np.ndarray | None, model_size: int, params: list[int]
+    display: I420, model_rgb: np.ndarray | None, model_size: int, quality: int
 ) -> tuple[bytes, np.ndarray]:
     """The worker's part of one frame: its JPEG bytes and its model frame (made from the
     display frame when the decoder did not make one)."""
     if model_rgb is None:
-        model_rgb = downscale(display_rgb, (model_size, model_size))
-    return _encode_jpeg(display_rgb, params), np.ascontiguousarray(model_rgb)
+        model_rgb = _model_frame(display, model_size)
+    return _encode_jpeg(display, quality), np.ascontiguousarray(model_rgb)
 
 
 def _write_cache_files(
@@ -448,36 +483,55 @@ def _write_cache_files(
     total_hint = source.frame_count_hint
     offsets = [0]
     stats = DecodeStats()
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+    quality = int(jpeg_quality)
     display_path, model_path = directory / DISPLAY_FILE, directory / MODEL_FILE
     from_display = _model_from_display(display, model_size)
     sizes = [display] if from_display else [display, (model_size, model_size)]
-    # This thread only decodes and scales to display size; a worker thread (OpenCV releases
-    # the GIL), at a lower priority, makes the model frame and the JPEG. Results are written
-    # here in frame order, at most _WORKER_QUEUE frames behind the decode.
-    pending: deque[Future[tuple[bytes, np.ndarray]]] = deque()
+    # Display frames come as the decoder's planes (fit_within keeps display sides even).
+    formats = ["i420"] if from_display else ["i420", "rgb"]
+    # This thread only decodes and scales to display size; it is the pace-setting chain with the
+    # decoder's frame threads, so it does nothing else. A worker thread (OpenCV and simplejpeg
+    # release the GIL), at a lower priority, makes the model frame and the JPEG and writes both.
+    # One worker runs the jobs in submission order, so the files grow in frame order; this
+    # thread waits on the oldest job only to stay at most _WORKER_QUEUE frames ahead of it.
+    pending: deque[Future[None]] = deque()
+    unsynced = [0]  # bytes written since the last write-behind sync was started
+    syncing: list[Future[None]] = []
 
-    def write_oldest() -> None:
-        jpeg, model_rgb = pending.popleft().result()
+    def sync_both() -> None:
+        for f in (display_out, model_out):
+            _datasync(f.fileno())
+
+    def encode_and_write(display_frame: I420, model_rgb: np.ndarray | None) -> None:
+        jpeg, model_rgb = _frame_job(display_frame, model_rgb, model_size, quality)
         display_out.write(jpeg)
         offsets.append(offsets[-1] + len(jpeg))
         model_out.write(model_rgb.data)
+        unsynced[0] += len(jpeg) + model_rgb.nbytes
+        if unsynced[0] >= _WRITEBACK_BYTES and not (syncing and not syncing[-1].done()):
+            display_out.flush()
+            model_out.flush()
+            syncing.append(flusher.submit(sync_both))
+            unsynced[0] = 0
 
     with (
         open(display_path, "wb") as display_out,
         open(model_path, "wb") as model_out,
+        ThreadPoolExecutor(max_workers=1, thread_name_prefix="cache-sync") as flusher,
         ThreadPoolExecutor(max_workers=1, thread_name_prefix="cache", initializer=_lower_worker_priority) as worker,
     ):
         model_out.write(_npy_header(0, model_size))
-        for scaled in source.iter_resized(sizes, stats):
+        for scaled in source.iter_resized(sizes, stats, formats):
             model_rgb = None if from_display else scaled[1]
-            pending.append(worker.submit(_frame_job, scaled[0], model_rgb, model_size, params))
+            pending.append(worker.submit(encode_and_write, scaled[0], model_rgb))
             if len(pending) > _WORKER_QUEUE:
-                write_oldest()
+                pending.popleft().result()  # re-raises the worker's error, if any
             if progress is not None:
                 progress(stats.frames, max(total_hint, stats.frames) if total_hint else None)
         while pending:
-            write_oldest()
+            pending.popleft().result()
+        for done in syncing:
+            done.result()  # a failed write-behind (e.g. a full disk) fails the build here
         n = stats.frames
         model_out.seek(0)
         model_out.write(_npy_header(n, model_size))

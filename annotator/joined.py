@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .video import DecodeStats, FrameSource, Size, VideoError, fingerprint, open_source
+from .video import I420, DecodeStats, FrameFormat, FrameSource, Size, VideoError, fingerprint, open_source
 
 JOIN_FORMAT = "scenemark.join"
 JOIN_SUFFIX = ".join.json"
@@ -136,15 +136,18 @@ class JoinedSource:
         for (frame,) in self.iter_resized([(self.width, self.height)]):
             yield frame
 
-    def iter_resized(self, sizes: Sequence[Size], stats: DecodeStats | None = None) -> Iterator[tuple[np.ndarray, ...]]:
-        """One tuple per frame at each size in ``sizes``, clip after clip; ``cuts`` records each clip."""
+    def iter_resized(
+        self, sizes: Sequence[Size], stats: DecodeStats | None = None, formats: Sequence[FrameFormat] | None = None
+    ) -> Iterator[tuple[np.ndarray | I420, ...]]:
+        """One tuple per frame at each size in ``sizes`` (as ``formats`` says, see
+        ``FrameSource.iter_resized``), clip after clip; ``cuts`` records each clip."""
         stats = stats if stats is not None else DecodeStats()
         self.cuts = []
         start = 0
         offset = 0.0  # each clip's clock starts one frame after the previous clip's last frame
         for index, clip in enumerate(self.clips):
             clip_stats = DecodeStats()
-            for item in clip.iter_resized(sizes, clip_stats):
+            for item in clip.iter_resized(sizes, clip_stats, formats):
                 stats.frames += 1
                 stats.times.append(offset + clip_stats.times[-1])
                 yield item

@@ -21,7 +21,7 @@ import re
 import stat
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Literal, Sequence
+from typing import Iterator, Literal, NamedTuple, Sequence
 
 import av
 import av.error
@@ -52,6 +52,23 @@ _FINGERPRINT_VERSION = b"scenemark-fingerprint-v1"
 # (FFmpeg treats "unspecified" as BT.601 too); anything else goes through swscale.
 _BT601_COLORSPACES = {2, 5, 6}  # AVCOL_SPC_UNSPECIFIED, BT470BG, SMPTE170M
 _JPEG_COLOR_RANGE = 2  # AVCOL_RANGE_JPEG: full-range YUV
+
+
+class I420(NamedTuple):
+    """A frame as BT.601 limited-range 4:2:0 planes: ``y`` (H, W), ``u`` and ``v`` (H/2, W/2), uint8.
+
+    What ``FrameSource.iter_resized`` yields for a size asked for as ``"i420"``: the decoder's own
+    planes scaled, before any colour conversion, so a consumer that wants YUV (a JPEG encoder)
+    skips the round trip through RGB. :func:`rgb_from_i420` turns it into RGB at any size.
+    """
+
+    y: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+
+FrameFormat = Literal["rgb", "i420"]
+"""How ``iter_resized`` delivers one size: an RGB (H, W, 3) array or an :class:`I420`."""
 
 
 class VideoError(ValueError):
@@ -125,6 +142,18 @@ def downscale(image: np.ndarray, size: Size) -> np.ndarray:
     return cv2.resize(step, (w, h), interpolation=cv2.INTER_AREA)
 
 
+def _check_formats(formats: Sequence[str] | None, sizes: Sequence[Size]) -> list[str]:
+    formats = ["rgb"] * len(sizes) if formats is None else list(formats)
+    if len(formats) != len(sizes):
+        raise ValueError(f"one format per size expected, got {len(formats)} formats for {len(sizes)} sizes")
+    for f, (w, h) in zip(formats, sizes):
+        if f not in ("rgb", "i420"):
+            raise ValueError(f"frame format must be 'rgb' or 'i420', got {f!r}")
+        if f == "i420" and (w % 2 or h % 2):
+            raise ValueError(f"an i420 frame needs an even width and height (4:2:0), got {w}x{h}")
+    return formats
+
+
 def _plane_view(plane) -> np.ndarray:
     """A zero-copy (height, width) view of one 8-bit plane of a decoded frame."""
     rows = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)
@@ -137,18 +166,56 @@ def _i420_to_rgb(y: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(packed, cv2.COLOR_YUV2RGB_I420)
 
 
+def _scale_i420(planes: I420, size: Size) -> I420:
+    """``planes`` scaled to ``size``, which must be even."""
+    w, h = size
+    y, u, v = planes
+    return I420(downscale(y, (w, h)), downscale(u, (w // 2, h // 2)), downscale(v, (w // 2, h // 2)))
+
+
+def i420_from_rgb(rgb: np.ndarray) -> I420:
+    """RGB (H, W, 3) uint8 with even sides as BT.601 limited-range I420 (OpenCV's conversion,
+    the inverse of the one :func:`rgb_from_i420` uses)."""
+    h, w = rgb.shape[:2]
+    packed = cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420)
+    chroma = packed[h:].reshape(2, h // 2, w // 2)  # U rows, then V rows, each w/2 wide
+    return I420(packed[:h], chroma[0], chroma[1])
+
+
+def rgb_from_i420(planes: I420, size: Size) -> np.ndarray:
+    """The frame ``planes`` hold, as RGB uint8 (H, W, 3) at ``size`` (width, height).
+
+    Planes are scaled first and converted once at the small size (cheaper than the other way
+    round); an odd side is converted one pixel larger and cropped, as 4:2:0 needs even sides.
+    """
+    w, h = size
+    ew, eh = w + w % 2, h + h % 2
+    if planes.y.shape != (eh, ew):
+        planes = _scale_i420(planes, (ew, eh))
+    rgb = _i420_to_rgb(*planes)
+    return rgb if (ew, eh) == (w, h) else np.ascontiguousarray(rgb[:h, :w])
+
+
+def _rotate(item: np.ndarray | I420, turns: int) -> np.ndarray | I420:
+    if isinstance(item, I420):
+        return I420(*(np.ascontiguousarray(np.rot90(p, turns)) for p in item))
+    return np.ascontiguousarray(np.rot90(item, turns))
+
+
 class _FrameScaler:
-    """Turns decoded video frames into RGB arrays at the requested sizes.
+    """Turns decoded video frames into RGB arrays or I420 planes at the requested sizes.
 
     Fast path (4:2:0, BT.601 or unspecified colour space, limited range, even frame size):
     scale the Y, U, V planes with ``downscale`` -- largest output first, each from the previous
-    output's planes when those still cover it, which is cheaper than from the full frame -- and
-    convert colour once per output at its small size. Other frames go through swscale (PyAV
-    ``reformat``), which honours their colour space and range.
+    output's planes when those still cover it, which is cheaper than from the full frame -- and,
+    for RGB outputs, convert colour once at the small size. Other frames go through swscale
+    (PyAV ``reformat``) to RGB, which honours their colour space and range; their I420 outputs
+    are converted from that RGB.
     """
 
-    def __init__(self, sizes: Sequence[Size]):
+    def __init__(self, sizes: Sequence[Size], formats: Sequence[str]):
         self.sizes = list(sizes)
+        self.formats = list(formats)
         self._reformatters = [VideoReformatter() for _ in self.sizes]
         self._order = sorted(range(len(self.sizes)), key=lambda i: -self.sizes[i][0] * self.sizes[i][1])
 
@@ -162,29 +229,27 @@ class _FrameScaler:
             and frame.color_range != _JPEG_COLOR_RANGE
         )
 
-    def __call__(self, frame: av.VideoFrame) -> tuple[np.ndarray, ...]:
+    def __call__(self, frame: av.VideoFrame) -> tuple[np.ndarray | I420, ...]:
         return self._fast(frame) if self._fast_path_ok(frame) else self._swscale(frame)
 
-    def _fast(self, frame: av.VideoFrame) -> tuple[np.ndarray, ...]:
-        out: list[np.ndarray] = [np.empty(0, np.uint8)] * len(self.sizes)
-        full = tuple(_plane_view(p) for p in frame.planes)
+    def _fast(self, frame: av.VideoFrame) -> tuple[np.ndarray | I420, ...]:
+        out: list[np.ndarray | I420] = [np.empty(0, np.uint8)] * len(self.sizes)
+        full = I420(*(_plane_view(p) for p in frame.planes))
         planes = full
         for i in self._order:
             w, h = self.sizes[i]
-            # Odd sides cannot be 4:2:0: convert one pixel larger and crop it off.
+            # Odd sides cannot be 4:2:0: scale one pixel larger (rgb_from_i420 crops it off).
             ew, eh = w + w % 2, h + h % 2
-            y = planes[0]
-            if y.shape[1] < ew or y.shape[0] < eh:
+            if planes.y.shape[1] < ew or planes.y.shape[0] < eh:
                 planes = full  # the previous output is smaller on one axis: start again from the frame
-            y, u, v = planes
-            planes = downscale(y, (ew, eh)), downscale(u, (ew // 2, eh // 2)), downscale(v, (ew // 2, eh // 2))
-            rgb = _i420_to_rgb(*planes)
-            out[i] = rgb if (ew, eh) == (w, h) else np.ascontiguousarray(rgb[:h, :w])
+            planes = _scale_i420(planes, (ew, eh))
+            out[i] = planes if self.formats[i] == "i420" else rgb_from_i420(planes, (w, h))
         return tuple(out)
 
-    def _swscale(self, frame: av.VideoFrame) -> tuple[np.ndarray, ...]:
-        return tuple(
-            reformatter.reformat(
+    def _swscale(self, frame: av.VideoFrame) -> tuple[np.ndarray | I420, ...]:
+        out = []
+        for reformatter, (w, h), fmt in zip(self._reformatters, self.sizes, self.formats):
+            rgb = reformatter.reformat(
                 frame,
                 w,
                 h,
@@ -193,8 +258,8 @@ class _FrameScaler:
                 src_color_range=frame.color_range,
                 dst_color_range=_JPEG_COLOR_RANGE,
             ).to_ndarray()
-            for reformatter, (w, h) in zip(self._reformatters, self.sizes)
-        )
+            out.append(i420_from_rgb(rgb) if fmt == "i420" else rgb)
+        return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -226,28 +291,34 @@ class FrameSource:
             yield frame
 
     def iter_resized(
-        self, sizes: Sequence[Size], stats: DecodeStats | None = None
-    ) -> Iterator[tuple[np.ndarray, ...]]:
-        """One tuple per frame, in order: the frame as RGB uint8 at each (width, height) in ``sizes``.
+        self, sizes: Sequence[Size], stats: DecodeStats | None = None, formats: Sequence[FrameFormat] | None = None
+    ) -> Iterator[tuple[np.ndarray | I420, ...]]:
+        """One tuple per frame, in order: the frame at each (width, height) in ``sizes``.
 
-        A single sequential decode serves every size (no seeking). Packets the decoder rejects
-        are skipped and counted in ``stats``, as FFmpeg and OpenCV skip them; a decode that yields
+        Each size comes as RGB uint8 (H, W, 3), or as :class:`I420` planes where ``formats``
+        (one per size, default all ``"rgb"``) says ``"i420"`` (even sizes only). A single
+        sequential decode serves every size (no seeking). Packets the decoder rejects are
+        skipped and counted in ``stats``, as FFmpeg and OpenCV skip them; a decode that yields
         no frame at all raises VideoError.
         """
         sizes = _check_sizes(sizes)
+        formats = _check_formats(formats, sizes)
         stats = stats if stats is not None else DecodeStats()
-        frames = self._iter_images(sizes, stats) if self.kind == "images" else self._iter_video(sizes, stats)
+        if self.kind == "images":
+            frames = self._iter_images(sizes, formats, stats)
+        else:
+            frames = self._iter_video(sizes, formats, stats)
         for item in frames:
             stats.frames += 1
             yield item
         if stats.frames == 0:
             raise VideoError(f"{self.path}: no decodable frames; {_expected_input()}")
 
-    def _iter_video(self, sizes: list[Size], stats: DecodeStats) -> Iterator[tuple[np.ndarray, ...]]:
+    def _iter_video(self, sizes: list[Size], formats: list[str], stats: DecodeStats) -> Iterator[tuple[np.ndarray | I420, ...]]:
         # A rotated stream (phones record portrait as landscape plus a display matrix) is scaled in
         # its stored orientation, then turned as a player shows it: width and height swap at 90/270.
         turns = (self.rotation // 90) % 4
-        scaler = _FrameScaler([(h, w) for w, h in sizes] if turns % 2 else sizes)
+        scaler = _FrameScaler([(h, w) for w, h in sizes] if turns % 2 else sizes, formats)
         try:
             container = av.open(str(self.path))
         except (av.error.FFmpegError, OSError) as e:
@@ -285,9 +356,9 @@ class FrameSource:
                         first_time = t if first_time is None else first_time
                         stats.times.append(t - first_time)
                     scaled = scaler(frame)
-                    yield tuple(np.ascontiguousarray(np.rot90(f, turns)) for f in scaled) if turns else scaled
+                    yield tuple(_rotate(f, turns) for f in scaled) if turns else scaled
 
-    def _iter_images(self, sizes: list[Size], stats: DecodeStats) -> Iterator[tuple[np.ndarray, ...]]:
+    def _iter_images(self, sizes: list[Size], formats: list[str], stats: DecodeStats) -> Iterator[tuple[np.ndarray | I420, ...]]:
         for index, path in enumerate(self.image_files):
             rgb = _read_image(path)
             if rgb.shape[:2] != (self.height, self.width):
@@ -296,7 +367,8 @@ class FrameSource:
                     f"{self.width}x{self.height} like the folder's first image"
                 )
             stats.times.append(index / self.fps)
-            yield tuple(downscale(rgb, size) for size in sizes)
+            scaled = (downscale(rgb, size) for size in sizes)
+            yield tuple(i420_from_rgb(f) if fmt == "i420" else f for f, fmt in zip(scaled, formats))
 
 
 def _read_image(path: Path) -> np.ndarray:

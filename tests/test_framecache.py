@@ -23,7 +23,7 @@ from annotator.framecache import (
     build_cache,
     open_cache,
 )
-from annotator.video import FrameSource, VideoError, downscale, fingerprint, open_source
+from annotator.video import FrameSource, VideoError, downscale, fingerprint, open_source, rgb_from_i420
 from tests.test_video import (
     H,
     W,
@@ -92,11 +92,28 @@ def test_model_npy_is_a_plain_npy_file(built):
 def test_model_frames_come_from_the_display_frames_when_those_cover_them(built, long_gop_video):
     assert framecache._model_from_display((640, 360), 224)
     assert framecache._model_from_display((W, H), 64) and not framecache._model_from_display((W, H), 224)
-    # built: display 320x192, model 64, so each model frame is the display frame scaled down
-    for k, (display_rgb,) in enumerate(open_source(long_gop_video).iter_resized([(W, H)])):
-        np.testing.assert_array_equal(built.model_frames[k], downscale(display_rgb, (64, 64)))
+    # built: display 320x192, model 64, so each model frame is the display frame's planes scaled
+    # down and converted; iter_model_frames (online labelling) gives the same pixels.
+    online = framecache.iter_model_frames(open_source(long_gop_video), (W, H), 64)
+    for k, (planes,) in enumerate(open_source(long_gop_video).iter_resized([(W, H)], formats=["i420"])):
+        np.testing.assert_array_equal(built.model_frames[k], rgb_from_i420(planes, (64, 64)))
+        np.testing.assert_array_equal(built.model_frames[k], next(online))
+        # ... and barely differs from scaling the display RGB instead
+        rgb_way = downscale(rgb_from_i420(planes, (W, H)), (64, 64)).astype(int)
+        assert np.abs(built.model_frames[k] - rgb_way).mean() < 2.0
         if k == 3:
             break
+
+
+def test_display_jpeg_from_planes_matches_a_jpeg_of_the_rgb_frame(built, long_gop_video):
+    # The planes are range-expanded into the JPEG: its colours are those of the RGB frame.
+    (display_rgb,) = next(open_source(long_gop_video).iter_resized([(W, H)]))
+    shown = built.display_frame(0).astype(int)
+    via_rgb = cv2.imdecode(cv2.imencode(".jpg", cv2.cvtColor(display_rgb, cv2.COLOR_RGB2BGR))[1], cv2.IMREAD_COLOR)
+    via_rgb = cv2.cvtColor(via_rgb, cv2.COLOR_BGR2RGB).astype(int)
+    assert abs(shown.mean() - display_rgb.mean()) < 1.0  # no washed-out limited range
+    assert np.abs(shown - display_rgb).mean() <= np.abs(via_rgb - display_rgb).mean() + 1.0
+
 
 
 def test_model_frames_larger_than_the_display_come_from_the_source(long_gop_video, tmp_path):
@@ -110,9 +127,9 @@ def test_the_worker_thread_runs_at_a_lower_priority(long_gop_video, tmp_path, mo
     seen = []
     encode = framecache._encode_jpeg
 
-    def recording(rgb, params):
+    def recording(image, quality):
         seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
-        return encode(rgb, params)
+        return encode(image, quality)
 
     monkeypatch.setattr(framecache, "_encode_jpeg", recording)
     build_cache(open_source(long_gop_video), tmp_path, model_size=16)
@@ -433,3 +450,19 @@ def test_image_folder_times_follow_the_given_fps(tmp_path: Path) -> None:
         cv2.imwrite(str(folder / f"{k:03d}.png"), np.full((36, 64, 3), k * 40, np.uint8))
     cache = build_cache(open_source(folder, fps=4), tmp_path / "cache")
     np.testing.assert_allclose(cache.times, [0, 0.25, 0.5, 0.75])
+
+
+def test_write_behind_syncs_while_building_and_a_failed_sync_fails_the_build(long_gop_video, tmp_path, monkeypatch):
+    synced = []
+    monkeypatch.setattr(framecache, "_WRITEBACK_BYTES", 64 << 10)
+    monkeypatch.setattr(framecache, "_datasync", lambda fd: synced.append(fd))
+    cache = build_cache(open_source(long_gop_video), tmp_path / "ok", model_size=64)
+    assert cache.n_frames == N and len(synced) >= 2  # started during the decode, not only at the end
+
+    def full_disk(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(framecache, "_datasync", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        build_cache(open_source(long_gop_video), tmp_path / "full", model_size=64)
+    assert not list((tmp_path / "full").iterdir())  # the partial folder is gone, nothing opens

@@ -14,13 +14,16 @@ import pytest
 
 from annotator.video import (
     DEFAULT_FPS,
+    I420,
     DecodeStats,
     VideoError,
     downscale,
     fingerprint,
     fit_within,
+    i420_from_rgb,
     list_images,
     open_source,
+    rgb_from_i420,
 )
 from annotator.videowrite import write_h264
 
@@ -217,6 +220,45 @@ def test_other_pixel_formats_go_through_swscale(tmp_path):
     frames = [small for _, small in open_source(path).iter_resized([(W, H), (64, 64)])]
     assert [read_barcode(f) for f in frames[:12]] == list(range(12))
     assert np.abs(frames[12].astype(int) - (40, 170, 220)).max() <= 4
+
+
+def test_i420_output_is_the_decoders_planes_and_converts_like_the_rgb_output(long_gop_video):
+    sizes = [(320, 192), (64, 64)]
+    for k, ((planes, rgb_small), (rgb_display, rgb_small_too)) in enumerate(
+        zip(
+            open_source(long_gop_video).iter_resized(sizes, formats=["i420", "rgb"]),
+            open_source(long_gop_video).iter_resized(sizes),
+        )
+    ):
+        assert isinstance(planes, I420)
+        assert (planes.y.shape, planes.u.shape, planes.v.shape) == ((192, 320), (96, 160), (96, 160))
+        assert 16 <= planes.y.min() and planes.y.max() <= 235  # limited range, as decoded
+        np.testing.assert_array_equal(rgb_from_i420(planes, (320, 192)), rgb_display)
+        np.testing.assert_array_equal(rgb_small, rgb_small_too)
+        assert read_barcode(rgb_from_i420(planes, (101, 57))) == k  # odd sizes convert and crop
+        if k == 4:
+            break
+
+
+def test_i420_of_non_fast_path_frames_and_images_round_trips_through_rgb(tmp_path):
+    flat = np.zeros((H, W, 3), np.uint8)
+    flat[:] = (40, 170, 220)
+    planes = i420_from_rgb(flat)
+    assert (planes.y.shape, planes.u.shape) == ((H, W), (H // 2, W // 2))
+    assert np.abs(rgb_from_i420(planes, (W, H)).astype(int) - flat).max() <= 2
+    write_image(tmp_path / "0.png", 7)
+    ((planes,),) = list(open_source(tmp_path).iter_resized([(W, H)], formats=["i420"]))
+    assert read_barcode(rgb_from_i420(planes, (W, H))) == 7
+
+
+def test_i420_needs_even_sizes_and_known_formats(long_gop_video):
+    source = open_source(long_gop_video)
+    with pytest.raises(ValueError, match="even width and height"):
+        next(source.iter_resized([(101, 57)], formats=["i420"]))
+    with pytest.raises(ValueError, match="'rgb' or 'i420'"):
+        next(source.iter_resized([(64, 64)], formats=["bgr"]))
+    with pytest.raises(ValueError, match="one format per size"):
+        next(source.iter_resized([(64, 64)], formats=["rgb", "rgb"]))
 
 
 def write_image(path: Path, k: int, size: tuple[int, int] = (W, H)) -> None:
