@@ -11,6 +11,12 @@ torch.compile (inductor, frozen weights), measured on this 2-core CPU with one t
 it). So ``compile=None`` (auto) compiles only on the CPU, at >= 160 px, for >= 10,000 frames
 (where the saving exceeds the compile time), and falls back to eager if compiling fails (e.g. no
 C++ compiler).
+
+``mirror_average`` embeds each frame and its left-right mirror and takes the normalised sum
+(test-time augmentation). For an encoder trained with mirrors (the fast preset flips half its
+images) both views are in-distribution, and the average removes what the side of the road
+contributes; on the demo drives it raised nearest-centroid accuracy on the new drive by 0.7-2
+points (docs/method.md section 5). It doubles the encoder work.
 """
 
 from __future__ import annotations
@@ -52,12 +58,13 @@ def embed_frames(
     *,
     precision: str = "auto",
     compile: bool | None = None,
+    mirror_average: bool = False,
 ) -> np.ndarray:
     """(N, H, W, 3) uint8 frames -> (N, D) float32 unit vectors, ``batch_size`` frames at a time.
 
     ``precision``: "auto" (bf16 where fast), "bf16" or "fp32". ``compile``: True/False, or None
     for the measured policy in the module docstring. A compiled model sees a padded last batch,
-    so it compiles once.
+    so it compiles once. ``mirror_average``: see the module docstring.
     """
     if not isinstance(frames, np.ndarray) or frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         shape = getattr(frames, "shape", None)
@@ -94,10 +101,18 @@ def embed_frames(
                 log.warning("torch.compile failed (%s); embedding without it", exc)
                 forward, compile = model, False
                 z = forward(x)
+            if mirror_average:
+                z = mirror_averaged(z, forward(x.flip(-1)))
             out[start : start + count] = z[:count].float().cpu().numpy()
             if progress is not None:
                 progress(start + count, n)
     return out
+
+
+def mirror_averaged(z: torch.Tensor, z_mirror: torch.Tensor) -> torch.Tensor:
+    """The unit-length sum of a frame's embedding and its mirror image's, in float32."""
+    total = z.float() + z_mirror.float()
+    return total / total.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
 def save_embeddings(path: str | os.PathLike, z: np.ndarray) -> Path:

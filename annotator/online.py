@@ -1,7 +1,10 @@
 """Online prediction: label frames as they arrive from a file or a camera (the paper's §III-D.3).
 
-A frame is embedded, its DS is taken against the *training* video's embeddings and it gets
-argmin_c JS(ds(q), scp(c)), one frame at a time, with the latency of each step measured. Frames are
+A frame is embedded and scored under the run's rule -- the paper's JS(ds(q), scp(c)) with DS
+against the *training* video's embeddings, or the distance to each class centroid -- one frame
+at a time, with the latency of each step measured. A run that smooths its scores over a window
+of w frames labels frame t once frame t + w // 2 has arrived (exactly the offline labels, half a
+window late). Frames are
 reduced to the model's cache resolution exactly as the frame cache does it
 (:func:`annotator.framecache.iter_model_frames` for files; :func:`annotator.video.downscale` for
 cameras), so a stored video labelled
@@ -18,9 +21,10 @@ import cv2
 import numpy as np
 import torch
 
+from .embed import mirror_averaged
 from .framecache import iter_model_frames
 from .model import AlexNetEncoder, resize_frames
-from .profiling import ds_histograms, label_frames, unit_embeddings
+from .profiling import RULES, StreamSmoother, frame_scores, unit_embeddings
 from .train import autocast_for, resolve_device, resolve_precision
 from .video import VideoError, downscale, open_source
 
@@ -48,7 +52,8 @@ class OnlineLabel:
 
 @dataclass
 class OnlineLabeler:
-    """Labels single frames with a trained encoder, the training video's embeddings and its SCPs."""
+    """Labels single frames with a trained encoder, the training video's embeddings and its SCPs
+    (rule "ds_scp"), or its class centroids (rule "centroid")."""
 
     model: AlexNetEncoder
     train_z: np.ndarray
@@ -56,8 +61,15 @@ class OnlineLabeler:
     bins: int
     device: str | torch.device | None = None
     precision: str = "auto"
+    rule: str = "ds_scp"
+    centroids: np.ndarray | None = None
+    mirror_average: bool = False  # embed as embed_frames(..., mirror_average=True) did offline
 
     def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise OnlineError(f"rule {self.rule!r}: expected one of {', '.join(RULES)}")
+        if self.rule == "centroid" and (self.centroids is None or np.ndim(self.centroids) != 2):
+            raise OnlineError("the centroid rule needs the run's (C, D) class centroids")
         self.train_z = np.ascontiguousarray(self.train_z, dtype=np.float32)
         self.profiles = np.asarray(self.profiles, dtype=np.float64)
         if self.train_z.ndim != 2 or self.train_z.shape[0] == 0:
@@ -79,9 +91,14 @@ class OnlineLabeler:
         chunk = resize_frames(np.ascontiguousarray(frames), self.model.config.input_size)
         with torch.inference_mode(), autocast_for(self._device, self._precision):
             x = self.model.preprocess(torch.from_numpy(chunk).to(self._device))
-            z = self.model(x).float().cpu()
-        ds = ds_histograms(z, self._train, bins=self.bins)
-        return label_frames(ds, self.profiles)
+            z = self.model(x)
+            if self.mirror_average:
+                z = mirror_averaged(z, self.model(x.flip(-1)))
+            z = z.float().cpu()
+        scores = frame_scores(
+            self.rule, z, train_z=self._train, profiles=self.profiles, bins=self.bins, centroids=self.centroids
+        )
+        return np.argmin(scores, axis=1).astype(np.int64), scores
 
 
 def file_model_frames(path: str, fps: float | None = None) -> Iterator[np.ndarray]:
@@ -123,22 +140,40 @@ def model_frames_of(source: str, fps: float | None = None) -> Iterator[np.ndarra
         raise OnlineError(str(exc)) from exc
 
 
-def label_stream(labeler: OnlineLabeler, frames: Iterable[np.ndarray]) -> Iterator[OnlineLabel]:
-    """Label each frame as it arrives, yielding as soon as its label is known (never batching ahead)."""
+def label_stream(labeler: OnlineLabeler, frames: Iterable[np.ndarray], window: int = 1) -> Iterator[OnlineLabel]:
+    """Label each frame as it arrives, yielding as soon as its label is known (never batching ahead).
+
+    With ``window`` > 1 (odd) the scores are smoothed as the offline pipeline smooths them, so
+    frame t is yielded when frame t + window // 2 has been labelled (the last ones when the
+    stream ends); each result keeps its own frame's wait and label times.
+    """
     clock = time.perf_counter
+    smoother = StreamSmoother(window)
+    timings: list[tuple[float, float]] = []  # (wait_ms, label_ms) of frames not yielded yet
+    emitted = 0
+
+    def result(scores: np.ndarray) -> OnlineLabel:
+        nonlocal emitted
+        wait_ms, label_ms = timings.pop(0)
+        out = OnlineLabel(emitted, int(np.argmin(scores)), scores, wait_ms, label_ms)
+        emitted += 1
+        return out
+
     iterator = iter(frames)
-    index = 0
     while True:
         t0 = clock()
         try:
             frame = next(iterator)
         except StopIteration:
-            return
+            break
         t1 = clock()
-        labels, divergences = labeler.label(frame[None])
-        t2 = clock()
-        yield OnlineLabel(index, int(labels[0]), divergences[0], (t1 - t0) * 1e3, (t2 - t1) * 1e3)
-        index += 1
+        _, scores = labeler.label(frame[None])
+        timings.append(((t1 - t0) * 1e3, (clock() - t1) * 1e3))
+        smoothed = smoother.push(scores[0])
+        if smoothed is not None:
+            yield result(smoothed)
+    for smoothed in smoother.finish():
+        yield result(smoothed)
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,10 @@ _MIN_TILE_ROWS = 64
 _NORM_TOLERANCE = 1e-2
 _JS_CHUNK_ELEMENTS = 2**22  # N x C x bins terms per js_divergence_matrix chunk
 
+# How frames get their label: "ds_scp" is the paper's argmin_c JS(ds(q), scp(c)); "centroid"
+# (beyond the paper) is the nearest reference-class mean embedding. Both give per-category
+# scores where lower is closer, optionally smoothed over time before the argmin.
+RULES = ("ds_scp", "centroid")
 MATMUL_DTYPES = ("float32", "bfloat16")
 BACKENDS = ("auto", "numba", "torch")
 
@@ -744,3 +748,162 @@ def knn_window_labels(
         labels[s : s + chunk] = best.numpy()
         share[s : s + chunk] = (votes.gather(1, best[:, None])[:, 0] / k).numpy()
     return labels, share
+
+
+# --------------------------------------------------------------------------------------------
+# Beyond the paper: the nearest-centroid rule and temporal smoothing
+# --------------------------------------------------------------------------------------------
+
+
+def class_centroids(
+    z: np.ndarray | torch.Tensor,
+    labels: np.ndarray,
+    n_categories: int,
+    fallback_frames: Mapping[int, int | None] | None = None,
+) -> np.ndarray:
+    """The unit-length mean embedding of each reference group: (C, D) float64.
+
+    The direction S~'s diagonal measures (S~(c, c) = |mean_c|^2). Labels < 0 are ignored. A
+    category without reference frames (e.g. one with a typical frame but no anchor yet) takes
+    the embedding of its ``fallback_frames`` entry; without one it is an error.
+    """
+    e = _as_embeddings(z, "z").numpy().astype(np.float64)
+    lab = np.asarray(labels)
+    if lab.shape != (e.shape[0],):
+        raise ProfilingError(f"labels: expected one label per embedding ({e.shape[0]}), got shape {lab.shape}")
+    keep = (lab >= 0) & (lab < n_categories)
+    counts = np.bincount(lab[keep], minlength=n_categories)
+    sums = np.zeros((n_categories, e.shape[1]))
+    np.add.at(sums, lab[keep], e[keep])
+    missing = []
+    for c in np.flatnonzero(counts == 0):
+        frame = (fallback_frames or {}).get(int(c))
+        if frame is None or not 0 <= frame < e.shape[0]:
+            missing.append(int(c))
+        else:
+            sums[c] = e[frame]
+    if missing:
+        raise ProfilingError(f"categories {missing} have no reference frames and no typical frame: no centroid to label by")
+    norms = np.linalg.norm(sums, axis=1, keepdims=True)
+    if (norms < 1e-12).any():
+        raise ProfilingError("a category's embeddings cancel out (zero mean): its centroid has no direction")
+    return sums / norms
+
+
+def centroid_distances(z: np.ndarray | torch.Tensor, centroids: np.ndarray) -> np.ndarray:
+    """(1 - cos(z_q, centroid_c)) / 2 for every query and category: (N, C) float64 in [0, 1].
+
+    Like a JS divergence, 0 is a perfect match and smaller is closer, so both rules store and
+    show their per-category scores the same way.
+    """
+    e = _as_embeddings(z, "z").numpy().astype(np.float64)
+    m = np.asarray(centroids, dtype=np.float64)
+    if m.ndim != 2 or m.shape[1] != e.shape[1]:
+        raise ProfilingError(f"centroids: expected (C, {e.shape[1]}), got shape {m.shape}")
+    return np.clip((1.0 - e @ m.T) / 2.0, 0.0, 1.0)
+
+
+def frame_scores(
+    rule: str,
+    z: np.ndarray | torch.Tensor,
+    *,
+    train_z: np.ndarray | torch.Tensor | UnitEmbeddings | None = None,
+    profiles: np.ndarray | None = None,
+    bins: int = DEFAULT_BINS,
+    centroids: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per-frame, per-category scores (N, C), lower = closer, under ``rule`` (see RULES).
+
+    ``ds_scp`` needs ``train_z``, ``profiles`` (the SCPs) and ``bins``: JS(ds(q), scp(c)).
+    ``centroid`` needs ``centroids``: (1 - cos(z_q, centroid_c)) / 2.
+    """
+    if rule == "centroid":
+        if centroids is None:
+            raise ProfilingError("the centroid rule needs the run's class centroids")
+        return centroid_distances(z, centroids)
+    if rule == "ds_scp":
+        if train_z is None or profiles is None:
+            raise ProfilingError("the ds_scp rule needs the training embeddings and the SCPs")
+        return js_divergence_matrix(ds_histograms(z, train_z, bins=bins), np.asarray(profiles))
+    raise ProfilingError(f"rule {rule!r}: expected one of {', '.join(RULES)}")
+
+
+def smooth_over_time(scores: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving average of per-frame scores (N, C) over ``window`` frames (odd; 1 = none).
+
+    The ends repeat the first and last frame, so every output averages exactly ``window``
+    values. The window's rows are added in order (not through a running cumulative sum), so
+    :class:`StreamSmoother`, which sees one frame at a time, gets bit-identical results.
+    """
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 2:
+        raise ProfilingError(f"scores: expected (N, C), got shape {s.shape}")
+    _check_window(window)
+    if window == 1 or s.shape[0] == 0:
+        return s.copy()
+    half = window // 2
+    padded = np.concatenate([np.repeat(s[:1], half, 0), s, np.repeat(s[-1:], half, 0)])
+    n = s.shape[0]
+    total = padded[0:n].copy()
+    for k in range(1, window):
+        total += padded[k : k + n]
+    return total / window
+
+
+def _check_window(window: int) -> None:
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1 or window % 2 == 0:
+        raise ProfilingError(f"window: expected an odd number of frames >= 1, got {window!r}")
+
+
+def smoothing_window(seconds: float, fps: float) -> int:
+    """The odd frame count closest to ``seconds`` of video at ``fps`` (1, no smoothing, for 0)."""
+    if not seconds >= 0 or not fps > 0:
+        raise ProfilingError(f"smoothing needs seconds >= 0 and fps > 0, got {seconds!r} s at {fps!r} fps")
+    return 2 * int(round(seconds * fps / 2)) + 1 if seconds > 0 else 1
+
+
+class StreamSmoother:
+    """:func:`smooth_over_time` one frame at a time, for online labelling.
+
+    ``push(scores)`` takes frame t's (C,) scores and returns the smoothed scores of frame
+    t - window // 2 once they are known (None before); ``finish()`` returns the rest, with the
+    last frame repeated as the offline version does. So a label arrives window // 2 frames
+    after its frame, and the labels equal the offline ones exactly.
+    """
+
+    def __init__(self, window: int):
+        _check_window(window)
+        self.window = window
+        self._rows: list[np.ndarray] = []  # the padded stream's last `window` rows
+        self._started = False
+        self._pending = 0  # frames pushed whose smoothed scores are not out yet
+
+    def _emit(self) -> np.ndarray:
+        total = self._rows[0].copy()
+        for row in self._rows[1:]:
+            total += row
+        self._pending -= 1
+        return total / self.window
+
+    def push(self, scores: np.ndarray) -> np.ndarray | None:
+        """Add one frame's scores; the smoothed scores of the frame window // 2 back, if due."""
+        row = np.asarray(scores, dtype=np.float64)
+        if not self._started:
+            self._rows = [row] * (self.window // 2)  # the front padding repeats the first frame
+            self._started = True
+        self._rows.append(row)
+        self._pending += 1
+        if len(self._rows) > self.window:
+            self._rows.pop(0)
+        return self._emit() if len(self._rows) == self.window else None
+
+    def finish(self) -> list[np.ndarray]:
+        """The smoothed scores of the frames still due, in order (the end repeats the last frame)."""
+        out = []
+        while self._pending > 0 and self._rows:
+            self._rows.append(self._rows[-1])
+            if len(self._rows) > self.window:
+                self._rows.pop(0)
+            if len(self._rows) == self.window:
+                out.append(self._emit())
+        return out

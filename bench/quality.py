@@ -1,9 +1,12 @@
 """Quality bar on the synthetic demo drives: generate → ingest → train (fast) → predict parts I and II.
 
-Prints strict accuracy against ground truth, the synthetic Table I (a simulated reviewer tags a
-mismatch AG where the prediction matches the truth, FN otherwise), S̃, seconds taken, the paper's
-DS/SCP rule beside a k-nearest-anchor-window rule on the same embeddings, and a learn-nothing
-baseline (nearest anchor window by downscaled raw pixels and by colour histograms).
+Prints strict accuracy against ground truth of the run's labels (the preset's rule: ``fast``
+labels by the nearest class centroid smoothed over 2 s, ``paper`` by the paper's DS/SCP per
+frame), the synthetic Table I (a simulated reviewer tags a mismatch AG where the prediction
+matches the truth, FN otherwise), S̃, seconds taken; beside them, on the same embeddings, the
+paper's DS/SCP rule per frame and smoothed, the centroid rule per frame, and a
+k-nearest-anchor-window rule; and a learn-nothing baseline (nearest anchor window by downscaled
+raw pixels and by colour histograms).
 
     python bench/quality.py [--minutes 3] [--steps N] [--preset fast] [--json] [--keep DIR]
                             [--delta-seconds S] [--set FIELD=VALUE ...] [--profile FIELD=VALUE ...]
@@ -37,7 +40,7 @@ sys.path[0] = str(ROOT)
 from annotator.anchors import reference_labels  # noqa: E402
 from annotator.baselines import nearest_window_baseline  # noqa: E402
 from annotator.evaluation import evaluate  # noqa: E402
-from annotator.profiling import anchor_window_frames, knn_window_labels  # noqa: E402
+from annotator.profiling import anchor_window_frames, knn_window_labels, smoothing_window  # noqa: E402
 from annotator.sampling import default_delta  # noqa: E402
 from annotator.train import TrainConfig  # noqa: E402
 from server import pipeline  # noqa: E402
@@ -73,6 +76,10 @@ def parse_overrides(pairs: list[str], cls: type, what: str) -> dict:
         kind = str(types[name])
         if raw.lower() in ("none", "null") and "None" in kind:
             out[name] = None
+        elif kind.startswith("bool"):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"{what} {pair!r}: expected true or false")
+            out[name] = raw.lower() in ("true", "1")
         elif kind.startswith("int"):
             out[name] = int(raw)
         elif kind.startswith("float"):
@@ -96,7 +103,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args()
     train_overrides = parse_overrides(args.set, TrainConfig, "--set")
-    profile_config = pipeline.ProfileConfig(**parse_overrides(args.profile, pipeline.ProfileConfig, "--profile"))
+    profile_config = pipeline.profile_config_for(args.preset, **parse_overrides(args.profile, pipeline.ProfileConfig, "--profile"))
 
     tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-quality-")
     data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
@@ -124,7 +131,8 @@ def main() -> int:
         pipeline.predict_video(store, data, run.id, part2.video.id)
         out["seconds"]["predict_part2"] = round(time.perf_counter() - t, 1)
 
-        codes = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz").codes
+        stored = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz")
+        codes = stored.codes
         demo_dir = data.demo
         z1 = np.load(pipeline.embeddings_path(data, run.id, part1.video.id))
         anchors1 = store.anchors(part1.video.id)
@@ -132,10 +140,7 @@ def main() -> int:
             [a.frame for a in anchors1], [codes.index(a.label) for a in anchors1], config.delta, part1.video.frame_count
         )
         frames1 = pipeline.video_cache(data, part1.video).model_frames
-        # Nearest reference-class mean embedding: what S~ measures, as a labelling rule (not the paper's).
-        ref1 = reference_labels(anchors1, part1.video.frame_count, codes)
-        class_means = np.stack([z1[ref1 == c].mean(axis=0) if (ref1 == c).any() else np.zeros(z1.shape[1])
-                                for c in range(len(codes))])
+        window = smoothing_window(pipeline.FAST_SMOOTH_SECONDS, part1.video.fps)
         for name, ingested in (("part1", part1), ("part2", part2)):
             video = ingested.video
             truth = read_truth(demo_dir / f"{name}.truth.csv", codes)
@@ -147,12 +152,21 @@ def main() -> int:
             frames = pipeline.video_cache(data, video).model_frames
             report = evaluate(pred, ref, len(codes), truth=truth, codes=codes, anchor_frames=[a.frame for a in anchors])
             report_knn = evaluate(knn, ref, len(codes), truth=truth, codes=codes)
-            class_mean_labels = np.argmax(z @ class_means.T, axis=1)
+            # The same embeddings under each rule, per frame and smoothed as the fast preset smooths.
+            rules = {}
+            for rule in ("ds_scp", "centroid"):
+                scores = pipeline.StoredProfiles(stored.profiles, codes, stored.bins, stored.centroids, rule).scores(z, z1)
+                for w in (1, window):
+                    labels, _ = pipeline.labels_from_scores(scores, w)
+                    rules[f"{rule}{'' if w == 1 else '_smoothed'}"] = float((labels == truth).mean())
             part = {
                 "frames": video.frame_count,
-                "truth_accuracy_ds_scp": report["truth_accuracy"],
+                "truth_accuracy": report["truth_accuracy"],  # the run's own labels (its preset's rule)
+                "truth_accuracy_ds_scp": rules["ds_scp"],
+                "truth_accuracy_ds_scp_smoothed": rules["ds_scp_smoothed"],
+                "truth_accuracy_centroid": rules["centroid"],
+                "truth_accuracy_centroid_smoothed": rules["centroid_smoothed"],
                 "truth_accuracy_knn_windows": report_knn["truth_accuracy"],
-                "truth_accuracy_class_mean": float((class_mean_labels == truth).mean()),
                 "reference_accuracy": report["strict_accuracy"],
                 "reference_vs_truth": report["reference_vs_truth_accuracy"],
                 "table_one": report["table_one"],
@@ -173,12 +187,13 @@ def main() -> int:
     p1, p2 = out["part1"], out["part2"]
     best_base = lambda p: max(p["baseline_pixels_accuracy"], p["baseline_hist_accuracy"])  # noqa: E731
     out["targets"] = TARGETS
+    out["rule"] = {"rule": profile_config.rule, "smooth_seconds": profile_config.smooth_seconds}
     out["meets"] = {
-        "part1_accuracy": p1["truth_accuracy_ds_scp"] >= TARGETS["part1_accuracy"],
-        "part2_accuracy": p2["truth_accuracy_ds_scp"] >= TARGETS["part2_accuracy"],
+        "part1_accuracy": p1["truth_accuracy"] >= TARGETS["part1_accuracy"],
+        "part2_accuracy": p2["truth_accuracy"] >= TARGETS["part2_accuracy"],
         "s_tilde_margin": p1["s_tilde_margin"] >= TARGETS["s_tilde_margin"],
-        "baseline_gap_part1": p1["truth_accuracy_ds_scp"] - best_base(p1) >= TARGETS["baseline_gap"],
-        "baseline_gap_part2": p2["truth_accuracy_ds_scp"] - best_base(p2) >= TARGETS["baseline_gap"],
+        "baseline_gap_part1": p1["truth_accuracy"] - best_base(p1) >= TARGETS["baseline_gap"],
+        "baseline_gap_part2": p2["truth_accuracy"] - best_base(p2) >= TARGETS["baseline_gap"],
     }
     if args.json:
         print(json.dumps(out, indent=2))
@@ -194,11 +209,16 @@ def print_table(out: dict) -> None:
         print(f"[{out['tag']}]")
     print(f"quality on synthetic drives ({out['minutes']} min each, preset {out['preset']}, "
           f"{out['train']['steps']} steps, loss {out['train']['first_loss']:.3f} -> {out['train']['final_loss']:.3f})")
-    print(f"{'':30}{'part I':>10}{'part II':>12}   target")
+    print(f"{'':36}{'part I':>10}{'part II':>12}   target")
+    rule = out["rule"]
+    smoothed = f", {rule['smooth_seconds']:g} s" if rule["smooth_seconds"] else ""
     rows = [
-        ("accuracy vs truth, DS/SCP", "truth_accuracy_ds_scp", ">= 97 % / 85 %"),
-        ("accuracy vs truth, kNN win", "truth_accuracy_knn_windows", ""),
-        ("accuracy vs truth, class mean", "truth_accuracy_class_mean", ""),
+        (f"accuracy vs truth, run ({rule['rule']}{smoothed})", "truth_accuracy", ">= 97 % / 85 %"),
+        ("  DS/SCP (paper), per frame", "truth_accuracy_ds_scp", ""),
+        ("  DS/SCP, smoothed", "truth_accuracy_ds_scp_smoothed", ""),
+        ("  centroid, per frame", "truth_accuracy_centroid", ""),
+        ("  centroid, smoothed", "truth_accuracy_centroid_smoothed", ""),
+        ("  kNN anchor windows", "truth_accuracy_knn_windows", ""),
         ("baseline raw pixels", "baseline_pixels_accuracy", "15 pts below"),
         ("baseline colour hist", "baseline_hist_accuracy", "15 pts below"),
         ("reference vs truth", "reference_vs_truth", ""),
@@ -206,7 +226,7 @@ def print_table(out: dict) -> None:
     ]
     for label, key, target in rows:
         a, b = out["part1"][key], out["part2"][key]
-        print(f"{label:30}{a:>10.1%}{b:>12.1%}   {target}")
+        print(f"{label:36}{a:>10.1%}{b:>12.1%}   {target}")
     for name in ("part1", "part2"):
         t = out[name]["table_one"]
         print(f"Table I {name}: TP {t['tp_pct']:.2f} %  AG {t['ag_pct']:.2f} %  FN {t['fn_pct']:.2f} %  ({t['reviewer']})")

@@ -339,8 +339,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     with store:
         video = video_ref(store, args.video)
         config = pipeline.train_config_for(args.preset, video.fps, steps=args.steps, seed=args.seed)
-        run = pipeline.create_training_run(store, video, args.preset, config, pipeline.ProfileConfig())
-        print(f"run {run.id}: training {args.preset} preset on video {video.id} ({video.name}), {config.steps} steps", file=sys.stderr)
+        profile = pipeline.profile_config_for(args.preset, rule=args.rule, smooth_seconds=args.smooth)
+        run = pipeline.create_training_run(store, video, args.preset, config, profile)
+        print(f"run {run.id}: training {args.preset} preset on video {video.id} ({video.name}), {config.steps} steps, "
+              f"labelling by {profile.rule}" + (f" smoothed over {profile.smooth_seconds:g} s" if profile.smooth_seconds else ""),
+              file=sys.stderr)
         bar = tqdm(total=config.steps, desc=f"run {run.id} training", unit="step", dynamic_ncols=True, file=sys.stderr)
 
         def on_step(step: int, total: int, loss: float, eta_s: float) -> None:
@@ -391,17 +394,25 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
 
     from . import pipeline
 
+    from annotator.profiling import smoothing_window
+    from annotator.video import open_source
+
     store, data = open_data(args)
     with store:
-        labeler, codes = pipeline.online_labeler(store, data, args.run)
+        labeler, codes, smooth_seconds = pipeline.online_labeler(store, data, args.run)
+        training_fps = store.get_video(store.get_run(args.run).video_id).fps
     frames = model_frames_of(args.video, fps=args.fps)
+    # The run's smoothing window in this source's frames (a camera's rate is unknown: --fps,
+    # else the training video's); labels then come window // 2 frames late.
+    fps = args.fps or (training_fps if str(args.video).strip().isdigit() else open_source(args.video).fps)
+    window = smoothing_window(smooth_seconds, fps)
     if args.max_frames is not None:
         import itertools
 
         frames = itertools.islice(frames, args.max_frames)
     results = []
     start = time.perf_counter()
-    for r in label_stream(labeler, frames):
+    for r in label_stream(labeler, frames, window):
         results.append(r)
         if args.json:
             print(json.dumps({"frame": r.frame, "label": codes[r.label], "latency_ms": round(r.label_ms, 2),
@@ -548,6 +559,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=["fast", "paper"], default="fast")
     p.add_argument("--steps", type=int, help="training steps (default: the preset's)")
     p.add_argument("--seed", type=int)
+    p.add_argument("--rule", choices=["ds_scp", "centroid"],
+                   help="labelling rule: the paper's DS/SCP JS-D, or the nearest class centroid (default: the preset's)")
+    p.add_argument("--smooth", type=float, metavar="SECONDS",
+                   help="average the per-category scores over a centred window this long; 0 = per frame (default: the preset's)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("predict", parents=[db], help="label every frame of a video with a finished run")

@@ -31,7 +31,7 @@ from annotator.train import TrainConfig
 from store import Job, Run, Store, StoreError, open_store
 
 from .paths import DataDir
-from .pipeline import PipelineError, ProfileConfig, train_config_for, video_cache
+from .pipeline import PipelineError, ProfileConfig, profile_config_for, train_config_for, video_cache
 
 log = logging.getLogger(__name__)
 
@@ -206,7 +206,8 @@ class JobManager:
                     f"video {video.id} ({video.name}) has {len(anchors)} anchors; training needs at least {MIN_ANCHORS}"
                 )
             video_cache(self.data, video)  # PipelineError naming the ingest command when it is missing
-            settings = {"train": asdict(config), "profile": asdict(profile or ProfileConfig())}  # as create_training_run
+            profile = profile or profile_config_for(preset)
+            settings = {"train": asdict(config), "profile": asdict(profile)}  # as create_training_run
             job = self.store.create_training_job(video.id, preset, settings, now=self._clock())
             self._launch(job, [str(job.run_id)])
             return self.store.get_run(job.run_id)

@@ -21,10 +21,10 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def live_markdown(frame: int, codes: list[str], label: int, divergences: np.ndarray, ms: float) -> str:
-    """The panel text for one live-labelled frame."""
+def live_markdown(frame: int, codes: list[str], label: int, divergences: np.ndarray, ms: float, score: str = "JS-D") -> str:
+    """The panel text for one live-labelled frame (``score`` names the rule's per-category score)."""
     js = " · ".join(f"{c} {d:.3f}" for c, d in zip(codes, divergences))
-    return f"Live label of frame {frame}: **{codes[label]}** ({ms:.1f} ms) · JS-D {js}"
+    return f"Live label of frame {frame}: **{codes[label]}** ({ms:.1f} ms) · {score} {js}"
 
 
 @dataclass
@@ -77,7 +77,8 @@ class LiveView:
         from server.pipeline import online_labeler
 
         app = self.session.app
-        self.labeler, self.codes = online_labeler(app.store, app.data, self.run_id)
+        # Frames come in any order as the user scrubs: each is labelled on its own (no smoothing).
+        self.labeler, self.codes, _ = online_labeler(app.store, app.data, self.run_id)
         return True
 
     def on_frame(self, frame: int) -> None:
@@ -92,8 +93,9 @@ class LiveView:
                 t = time.perf_counter()
                 labels, divergences = self.labeler.label(pixels)
                 self.last_ms = (time.perf_counter() - t) * 1e3
+                score = "JS-D" if self.labeler.rule == "ds_scp" else "centroid distance"
                 self.handles["status"].content = live_markdown(
-                    frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms
+                    frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms, score
                 )
             except Exception as exc:  # shown in the panel; playback goes on
                 log.exception("live labelling failed")

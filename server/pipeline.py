@@ -6,7 +6,8 @@ Everything a later prediction needs lives in the run folder:
 
     runs/run-NNNN/checkpoint.pt           encoder (atomic, written every epoch)
     runs/run-NNNN/embeddings-vVVV.npy     z of every frame of video VVV (training video first)
-    runs/run-NNNN/profiles.npz            scp(c) rows, typical frames, codes, bins, sigma
+    runs/run-NNNN/profiles.npz            scp(c) rows, class centroids, typical frames, codes,
+                                          bins, sigma, labelling rule, smoothing seconds
 """
 
 from __future__ import annotations
@@ -27,11 +28,16 @@ from annotator.profiling import (
     DEFAULT_BINS,
     DEFAULT_MIN_MEMBERS,
     DEFAULT_SIGMA,
+    RULES,
     Profiles,
     build_profiles,
     category_similarity_matrix,
+    class_centroids,
     ds_histograms,
-    label_frames,
+    frame_scores,
+    js_divergence_matrix,
+    smooth_over_time,
+    smoothing_window,
 )
 from annotator.train import TrainConfig, config_from_dict, train
 from store import Run, Store, Video
@@ -47,13 +53,37 @@ class PipelineError(ValueError):
     """A run or prediction that cannot be made as asked (no cache, too few anchors …)."""
 
 
+# The fast preset's labelling (beyond the paper, docs/method.md section 5): nearest class
+# centroid, scores averaged over a centred 2 s window before the argmin.
+FAST_RULE = "centroid"
+FAST_SMOOTH_SECONDS = 2.0
+FAST_MIRROR_AVERAGE = True  # the fast preset trains with mirrors: embed both views (annotator.embed)
+
+
 @dataclass(frozen=True)
 class ProfileConfig:
-    """How DS/SCP labelling is done (paper §III-D); stored with every run."""
+    """How frames are labelled (paper §III-D, and the options beyond it); stored with every run.
+
+    ``bins``, ``sigma``, ``min_members``: DS and Algorithm 1 (the SCPs are built for every run).
+    ``rule``: "ds_scp" (the paper's argmin JS) or "centroid" (nearest class-mean embedding).
+    ``smooth_seconds``: per-category scores are averaged over a centred window this long before
+    the argmin (0 = per frame, the paper's); online labels then arrive half a window late.
+    ``mirror_average``: every frame is embedded with its mirror image (annotator.embed), for
+    this run's training video and every video it labels, offline and online.
+    """
 
     bins: int = DEFAULT_BINS
     sigma: float = DEFAULT_SIGMA
     min_members: int = DEFAULT_MIN_MEMBERS
+    rule: str = "ds_scp"
+    smooth_seconds: float = 0.0
+    mirror_average: bool = False
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise PipelineError(f"labelling rule {self.rule!r}: expected one of {', '.join(RULES)}")
+        if not 0 <= self.smooth_seconds <= 60:
+            raise PipelineError(f"smooth_seconds: expected 0 to 60 seconds, got {self.smooth_seconds!r}")
 
 
 @dataclass
@@ -93,6 +123,17 @@ def train_config_for(preset: str, fps: float, **overrides) -> TrainConfig:
         raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
     make = TrainConfig.paper if preset == "paper" else TrainConfig.fast
     return make(fps=fps, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def profile_config_for(preset: str, **overrides) -> ProfileConfig:
+    """The preset's labelling: the paper's DS/SCP per frame for ``paper``; for ``fast`` the
+    nearest class centroid smoothed over FAST_SMOOTH_SECONDS, on mirror-averaged embeddings.
+    Overrides that are None are ignored."""
+    if preset not in PRESETS:
+        raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
+    base = {"rule": FAST_RULE, "smooth_seconds": FAST_SMOOTH_SECONDS, "mirror_average": FAST_MIRROR_AVERAGE}
+    base = base if preset == "fast" else {}
+    return ProfileConfig(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
 
 
 def run_codes(store: Store, anchors, typical: dict[str, int]) -> list[str]:
@@ -157,7 +198,9 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             return out
         hooks.say("embedding")
         model = load_model(result.checkpoint_path, device=device)
-        z = embed_frames(model, cache.model_frames, progress=hooks.embed_progress, device=device)
+        z = embed_frames(
+            model, cache.model_frames, progress=hooks.embed_progress, device=device, mirror_average=profile.mirror_average
+        )
         z_path = save_embeddings(embeddings_path(data, run.id, video.id), z)
 
         if (out := stopped()) is not None:
@@ -167,8 +210,13 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         ds = ds_histograms(z, z, bins=profile.bins)
         typical = {i: snapshot.typical_frames.get(code) for i, code in enumerate(codes)}
         profiles = build_profiles(ds, typical, ref, sigma=profile.sigma, min_members=profile.min_members)
-        save_profiles(out_dir / "profiles.npz", profiles, codes, profile)
-        labels, divergences = label_frames(ds, profiles)
+        centroids = class_centroids(z, ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
+        save_profiles(out_dir / "profiles.npz", profiles, centroids, codes, profile)
+        if profile.rule == "ds_scp":
+            scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
+        else:
+            scores = frame_scores(profile.rule, z, centroids=centroids)
+        labels, divergences = labels_from_scores(scores, smoothing_window(profile.smooth_seconds, video.fps))
 
         hooks.say("storing")
         store.put_predictions(run.id, video.id, labels, divergences, codes=codes)
@@ -192,32 +240,53 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         raise
 
 
-def save_profiles(path: Path, profiles: Profiles, codes: list[str], config: ProfileConfig) -> None:
+def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig) -> None:
     """profiles.npz, written through a temp file so a reader never sees half of it."""
     write_atomically(
         path,
         lambda f: np.savez(
             f,
             profiles=profiles.profiles,
+            centroids=centroids,
             typical_frames=np.asarray(profiles.typical_frames),
             auto_chosen=np.asarray(profiles.auto_chosen),
             codes=np.asarray(codes),
             bins=config.bins,
             sigma=config.sigma,
+            rule=config.rule,
+            smooth_seconds=config.smooth_seconds,
         ),
     )
 
 
 @dataclass(frozen=True)
 class StoredProfiles:
+    """What a finished run labels with: SCPs, class centroids, codes and the labelling settings."""
+
     profiles: np.ndarray
     codes: list[str]
     bins: int
+    centroids: np.ndarray | None = None  # None in runs made before the centroid rule existed
+    rule: str = "ds_scp"
+    smooth_seconds: float = 0.0
+
+    def scores(self, z: np.ndarray, z_train: np.ndarray) -> np.ndarray:
+        """Per-frame scores (N, C) of embeddings ``z`` under this run's rule, before smoothing."""
+        return frame_scores(self.rule, z, train_z=z_train, profiles=self.profiles, bins=self.bins, centroids=self.centroids)
 
 
 def load_profiles(path: Path) -> StoredProfiles:
     with np.load(path) as f:
-        return StoredProfiles(f["profiles"], [str(c) for c in f["codes"]], int(f["bins"]))
+        extra = {}
+        if "rule" in f:
+            extra = {"centroids": f["centroids"], "rule": str(f["rule"]), "smooth_seconds": float(f["smooth_seconds"])}
+        return StoredProfiles(f["profiles"], [str(c) for c in f["codes"]], int(f["bins"]), **extra)
+
+
+def labels_from_scores(scores: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """argmin over categories of the scores smoothed over ``window`` frames: (labels, smoothed scores)."""
+    smoothed = smooth_over_time(scores, window)
+    return np.argmin(smoothed, axis=1).astype(np.int64), smoothed
 
 
 def finished_run(store: Store, run_id: int) -> Run:
@@ -236,8 +305,8 @@ def predict_video(
     stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
     z_train = np.load(embeddings_path(data, run.id, run.video_id), mmap_mode="r")
     z = video_embeddings(store, data, run, video, progress=progress, device=device)
-    ds = ds_histograms(z, np.asarray(z_train), bins=stored.bins)
-    labels, divergences = label_frames(ds, stored.profiles)
+    scores = stored.scores(z, np.asarray(z_train))
+    labels, divergences = labels_from_scores(scores, smoothing_window(stored.smooth_seconds, video.fps))
     store.put_predictions(run.id, video.id, labels, divergences, codes=stored.codes)
     return labels
 
@@ -251,7 +320,8 @@ def video_embeddings(
         return np.load(path)
     cache = video_cache(data, video)
     model = load_model(run.checkpoint_path, device=device)
-    z = embed_frames(model, cache.model_frames, progress=progress, device=device)
+    mirror = ProfileConfig(**run.config["profile"]).mirror_average
+    z = embed_frames(model, cache.model_frames, progress=progress, device=device, mirror_average=mirror)
     save_embeddings(path, z)
     return z
 
@@ -290,11 +360,17 @@ def dumps(obj: dict) -> str:
 
 
 def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None = None):
-    """An OnlineLabeler for a finished run (its encoder, training embeddings and SCPs) and its codes."""
+    """An OnlineLabeler for a finished run (its encoder, training embeddings, SCPs, centroids and
+    rule), its codes, and the run's smoothing in seconds (turn it into frames with the source's fps)."""
     from annotator.online import OnlineLabeler
 
     run = finished_run(store, run_id)
     stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
     z_train = np.load(embeddings_path(data, run.id, run.video_id))
     model = load_model(run.checkpoint_path, device=device)
-    return OnlineLabeler(model, z_train, stored.profiles, stored.bins, device=device), stored.codes
+    mirror = ProfileConfig(**run.config["profile"]).mirror_average
+    labeler = OnlineLabeler(
+        model, z_train, stored.profiles, stored.bins, device=device, rule=stored.rule, centroids=stored.centroids,
+        mirror_average=mirror,
+    )
+    return labeler, stored.codes, stored.smooth_seconds

@@ -51,7 +51,7 @@ PICK_RUN_OPTION = "(choose a run)"
 NO_SPAN_OPTION = "(no mismatches)"
 NO_MODEL_TEXT = "No model yet: mark at least 3 anchors, then press **Train**."
 # The Predictions as dropdown: what the driver reads -> the annotator.formats name.
-PREDICTION_EXPORTS = {"CSV, one row a frame (with JS-D)": "csv", "Label Studio (TimelineLabels JSON)": "labelstudio",
+PREDICTION_EXPORTS = {"CSV, one row a frame (with scores)": "csv", "Label Studio (TimelineLabels JSON)": "labelstudio",
                       "CVAT (tags JSON)": "cvat", "VIA 3 (temporal segments CSV)": "via"}
 SEPARATOR_ROWS = 3
 SEPARATOR_RGB = (30, 30, 30)
@@ -243,14 +243,21 @@ def ds_plot_data(ds: np.ndarray, profiles: np.ndarray) -> tuple[np.ndarray, ...]
     return (centres, np.asarray(ds, np.float64).reshape(bins), *(np.asarray(p, np.float64) for p in profiles))
 
 
+def score_heading(rule: str, smooth_seconds: float) -> tuple[str, str]:
+    """Column headings of the current frame's scores under a run's labelling rule."""
+    what = ("SCP", "JS-D") if rule == "ds_scp" else ("centroid", "distance")
+    return what if smooth_seconds <= 0 else (what[0], f"{what[1]}, mean over {smooth_seconds:g} s")
+
+
 def frame_markdown(frame: int, codes: Sequence[str], names: Mapping[str, str], pred: int, ref: int,
-                   divergences: np.ndarray) -> str:
-    """The current frame's predicted and reference label and its JS-D to each SCP (lowest wins)."""
+                   divergences: np.ndarray, heading: tuple[str, str] = ("SCP", "JS-D")) -> str:
+    """The current frame's predicted and reference label and its score for each category
+    (JS-D to each SCP, or distance to each class centroid; lowest wins)."""
     ref_text = "none (before the first anchor)" if ref < 0 else f"{codes[ref]} {names.get(codes[ref], '')}"
     lines = [
         f"**Frame {frame}:** predicted **{codes[pred]}** {names.get(codes[pred], '')} · reference {ref_text}",
         "",
-        "| SCP | JS-D |",
+        f"| {heading[0]} | {heading[1]} |",
         "|---|---|",
     ]
     lines += [
@@ -871,7 +878,7 @@ class ReviewPanel:
     # ------------------------------------------------------------------ the current frame
 
     def show_frame(self, frame: int) -> None:
-        """Predicted label, JS-D to each SCP and the DS plot of ``frame`` (a frame listener)."""
+        """Predicted label, its score for each category and the DS plot of ``frame`` (a frame listener)."""
         data = self.data
         if data is None or not 0 <= frame < len(data.pred):
             return
@@ -879,7 +886,10 @@ class ReviewPanel:
         if index is not None and index != self.selected:
             self._select(index, seek=False)  # inside a mismatch: that is the one F/G/C act on
         names = {c.code: c.name for c in self.session.snapshot.categories}
-        text = frame_markdown(frame, data.codes, names, int(data.pred[frame]), int(data.ref[frame]), data.divergences[frame])
+        heading = score_heading(data.profiles.rule, data.profiles.smooth_seconds) if data.profiles is not None else ("SCP", "JS-D")
+        text = frame_markdown(
+            frame, data.codes, names, int(data.pred[frame]), int(data.ref[frame]), data.divergences[frame], heading
+        )
         ds = frame_ds(data, frame)
         with self.session._lock, self._write():
             self.handles["frame_text"].content = text

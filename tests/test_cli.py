@@ -218,18 +218,38 @@ def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> No
     run_id = int(capsys.readouterr().out.split()[-1])
     assert run("predict", str(run_id), "1", "--db", str(db)) == 0
     capsys.readouterr()
-    assert run("predict", str(run_id), str(video), "--online", "--json", "--max-frames", "6", "--db", str(db)) == 0
+    assert run("predict", str(run_id), str(video), "--online", "--json", "--db", str(db)) == 0
     captured = capsys.readouterr()
     rows = [json.loads(line) for line in captured.out.splitlines()]
-    assert [r["frame"] for r in rows] == list(range(6))
+    assert [r["frame"] for r in rows] == list(range(40))
     assert all(r["label"] in ("SR", "TR", "AT") and r["latency_ms"] > 0 for r in rows)
-    assert "6 frames online at" in captured.err
-    # Online labels are the offline ones (same decode path, same model, DS against the training frames).
+    assert "40 frames online at" in captured.err
+    # Online labels are the offline ones (same decode path, same model, same rule and smoothing).
     with open_store(db) as store:
-        offline = list(store.predictions(run_id, 1).labels[:6])
+        offline = list(store.predictions(run_id, 1).labels)
     assert [r["label"] for r in rows] == offline
+    assert run("predict", str(run_id), str(video), "--online", "--json", "--max-frames", "6", "--db", str(db)) == 0
+    assert len(capsys.readouterr().out.splitlines()) == 6
     assert run("predict", str(run_id), str(tmp / "missing.mp4"), "--online", "--db", str(db)) == 1
     assert "missing.mp4" in capsys.readouterr().err
+
+
+def test_train_takes_the_labelling_rule_and_smoothing(env, capsys) -> None:
+    video, db, tmp = env
+    run("ingest", str(video), "--db", str(db))
+    (tmp / "a.csv").write_text("frame,label\n0,SR\n12,TR\n25,AT\n")
+    run("anchors", "import", "1", str(tmp / "a.csv"), "--db", str(db))
+    assert run("train", "1", "--steps", "2", "--db", str(db)) == 0
+    assert run("train", "1", "--steps", "2", "--rule", "ds_scp", "--smooth", "0", "--db", str(db)) == 0
+    err = capsys.readouterr().err
+    assert "labelling by centroid smoothed over 2 s" in err and "labelling by ds_scp," not in err
+    with open_store(db) as store:
+        fast, paper_rule = (store.get_run(i).config["profile"] for i in (1, 2))
+    assert (fast["rule"], fast["smooth_seconds"], fast["mirror_average"]) == ("centroid", 2.0, True)
+    assert (paper_rule["rule"], paper_rule["smooth_seconds"]) == ("ds_scp", 0.0)
+    with pytest.raises(SystemExit):  # argparse refuses it, naming the choices
+        run("train", "1", "--rule", "knn", "--db", str(db))
+    assert "invalid choice: 'knn'" in capsys.readouterr().err
 
 
 def test_trajectory_estimate_by_visual_odometry_keeps_an_imported_track(env, capsys) -> None:

@@ -162,6 +162,22 @@ def test_embed_frames_matches_the_model_in_any_batch_size():
     assert np.abs(embed_frames(model, frames, batch_size=100, device="cpu", precision="fp32") - z).max() < 1e-6
 
 
+def test_mirror_averaged_embeddings_are_the_unit_sum_of_both_views():
+    model = _tiny_model()
+    frames = np.random.default_rng(2).integers(0, 256, (4, 64, 64, 3), dtype=np.uint8)
+    plain = embed_frames(model, frames, device="cpu", precision="fp32")
+    mirrored = embed_frames(model, np.ascontiguousarray(frames[:, :, ::-1]), device="cpu", precision="fp32")
+    both = embed_frames(model, frames, batch_size=3, device="cpu", precision="fp32", mirror_average=True)
+    expected = (plain + mirrored) / np.linalg.norm(plain + mirrored, axis=1, keepdims=True)
+    assert np.abs(both - expected).max() < 1e-5
+    # A frame and its mirror image get the same embedding; a symmetric frame its plain one.
+    again = embed_frames(model, np.ascontiguousarray(frames[:, :, ::-1]), device="cpu", precision="fp32", mirror_average=True)
+    assert np.abs(both - again).max() < 1e-5
+    symmetric = np.concatenate([frames[:, :, :32], frames[:, :, :32][:, :, ::-1]], axis=2)
+    assert np.abs(embed_frames(model, symmetric, device="cpu", precision="fp32", mirror_average=True)
+                  - embed_frames(model, symmetric, device="cpu", precision="fp32")).max() < 1e-5
+
+
 def test_embed_frames_from_a_read_only_memmap_at_another_size(tmp_path):
     model = _tiny_model()
     frames = np.random.default_rng(1).integers(0, 256, (5, 128, 128, 3), dtype=np.uint8)

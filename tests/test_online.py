@@ -77,6 +77,32 @@ def test_online_labels_equal_offline_labels(clip: Path, model) -> None:
     assert all(r.label_ms > 0 and r.wait_ms >= 0 for r in results)
 
 
+def test_smoothed_centroid_labels_online_equal_offline_half_a_window_late(clip: Path, model) -> None:
+    from annotator.profiling import centroid_distances, smooth_over_time
+
+    frames = np.stack(list(file_model_frames(str(clip))))
+    z = embed_frames(model, frames, precision="fp32", mirror_average=True)
+    centroids = z[[0, 12, 23]].astype(np.float64)
+    offline = smooth_over_time(centroid_distances(z, centroids), 5)
+    labeler = OnlineLabeler(model, z, np.full((3, BINS), 1 / BINS), BINS, precision="fp32", rule="centroid",
+                            centroids=centroids, mirror_average=True)
+    seen = []
+
+    def frames_seen():
+        for k, f in enumerate(file_model_frames(str(clip))):
+            seen.append(k)
+            yield f
+
+    results = []
+    for r in label_stream(labeler, frames_seen(), window=5):
+        assert r.frame == len(results) and seen[-1] == min(r.frame + 2, 23)  # two frames late, then the tail
+        results.append(r)
+    assert [r.label for r in results] == np.argmin(offline, axis=1).tolist()
+    np.testing.assert_allclose(np.stack([r.divergences for r in results]), offline, atol=1e-6)
+    with pytest.raises(OnlineError, match="centroid rule needs"):
+        OnlineLabeler(model, z, np.full((3, BINS), 1 / BINS), BINS, rule="centroid")
+
+
 def test_summary_of_latencies() -> None:
     results = [OnlineLabel(i, 0, np.zeros(1), wait_ms=1.0, label_ms=float(i + 1)) for i in range(20)]
     s = summarize(results, seconds=2.0)

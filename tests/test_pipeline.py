@@ -22,7 +22,7 @@ def trained(tmp_path_factory):
     store = open_store(data.db)
     part1, part2 = prepare_demo(store, data, minutes=0.75, seed=3)
     config = pipeline.train_config_for("fast", part1.video.fps, steps=150)
-    run = pipeline.create_training_run(store, part1.video, "fast", config, pipeline.ProfileConfig())
+    run = pipeline.create_training_run(store, part1.video, "fast", config, pipeline.profile_config_for("fast"))
     outcome = pipeline.execute_run(store, data, run.id)
     yield store, data, part1, part2, outcome
     store.close()
@@ -54,6 +54,54 @@ def test_labels_beat_the_majority_class(trained) -> None:
     stored = store.predictions(run.id, part1.video.id)
     assert np.array_equal(stored.label_index, outcome.labels)
     assert Path(run.checkpoint_path).exists() and Path(run.embeddings_path).exists()
+
+
+def test_the_fast_preset_labels_by_smoothed_centroids_and_keeps_the_papers_rule(trained) -> None:
+    from annotator.anchors import reference_labels
+    from annotator.profiling import (
+        centroid_distances,
+        class_centroids,
+        ds_histograms,
+        label_frames,
+        smooth_over_time,
+        smoothing_window,
+    )
+
+    store, data, part1, _, outcome = trained
+    run = outcome.run
+    codes = run.metrics["codes"]
+    stored = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz")
+    assert (stored.rule, stored.smooth_seconds) == ("centroid", pipeline.FAST_SMOOTH_SECONDS)
+    z = np.load(run.embeddings_path)
+    ref = reference_labels(store.anchors(part1.video.id), part1.video.frame_count, codes)
+    np.testing.assert_allclose(stored.centroids, class_centroids(z, ref, len(codes)))
+    window = smoothing_window(pipeline.FAST_SMOOTH_SECONDS, part1.video.fps)
+    assert window == 31  # 2 s at 15 fps
+    expected = np.argmin(smooth_over_time(centroid_distances(z, stored.centroids), window), axis=1)
+    np.testing.assert_array_equal(outcome.labels, expected)
+    # The paper's rule stays available on the same run: its SCPs are stored with the centroids.
+    paper, _ = label_frames(ds_histograms(z, z, bins=stored.bins), stored.profiles)
+    as_paper = pipeline.StoredProfiles(stored.profiles, codes, stored.bins, stored.centroids, "ds_scp")
+    np.testing.assert_array_equal(paper, pipeline.labels_from_scores(as_paper.scores(z, z), 1)[0])
+    truth = truth_of(data, "part1", codes)
+    assert (paper == truth).mean() > np.bincount(truth).max() / len(truth)
+
+
+def test_profile_config_for_presets_and_bad_rules() -> None:
+    assert pipeline.profile_config_for("paper") == pipeline.ProfileConfig()
+    fast = pipeline.profile_config_for("fast")
+    assert (fast.rule, fast.smooth_seconds) == ("centroid", 2.0)
+    assert pipeline.profile_config_for("fast", rule="ds_scp", smooth_seconds=None).rule == "ds_scp"
+    with pytest.raises(pipeline.PipelineError, match="labelling rule 'knn'"):
+        pipeline.ProfileConfig(rule="knn")
+    with pytest.raises(pipeline.PipelineError, match="smooth_seconds"):
+        pipeline.ProfileConfig(smooth_seconds=-1)
+
+
+def test_profiles_saved_before_the_centroid_rule_load_as_the_papers(tmp_path) -> None:
+    np.savez(tmp_path / "profiles.npz", profiles=np.full((2, 4), 0.25), codes=np.asarray(["SR", "AT"]), bins=4, sigma=0.05)
+    stored = pipeline.load_profiles(tmp_path / "profiles.npz")
+    assert (stored.rule, stored.smooth_seconds, stored.centroids) == ("ds_scp", 0.0, None)
 
 
 def test_predict_new_video_and_report_from_stored_verdicts(trained) -> None:

@@ -338,3 +338,51 @@ def test_unit_embeddings_are_checked_once_and_give_the_same_ds() -> None:
     np.testing.assert_array_equal(ds_histograms(z[:5], checked, bins=10), ds_histograms(z[:5], z, bins=10))
     with pytest.raises(ProfilingError, match="train_z: embeddings must be L2-normalised"):
         unit_embeddings(z * 2)
+
+
+# --- nearest centroid and temporal smoothing (beyond the paper) ---------------------------------
+
+
+def test_class_centroids_are_unit_group_means():
+    z = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.6, 0.8]], dtype=np.float32)
+    m = profiling.class_centroids(z, np.array([0, 0, 1, -1]), 2)
+    np.testing.assert_allclose(m, [[math.sqrt(0.5), math.sqrt(0.5)], [-1.0, 0.0]])
+    with pytest.raises(profiling.ProfilingError, match=r"categories \[2\] have no reference frames"):
+        profiling.class_centroids(z, np.array([0, 0, 1, 1]), 3)
+    with pytest.raises(profiling.ProfilingError, match="cancel out"):
+        profiling.class_centroids(z[[0, 2]], np.array([0, 0]), 1)
+
+
+def test_centroid_distances_are_half_one_minus_cosine():
+    z = np.array([[1.0, 0.0], [0.0, 1.0]], dtype=np.float32)
+    d = profiling.centroid_distances(z, np.array([[1.0, 0.0], [-1.0, 0.0]]))
+    np.testing.assert_allclose(d, [[0.0, 1.0], [0.5, 0.5]])
+    with pytest.raises(profiling.ProfilingError, match=r"centroids: expected \(C, 2\)"):
+        profiling.centroid_distances(z, np.ones((2, 3)))
+
+
+def test_smooth_over_time_is_a_centred_mean_with_repeated_ends():
+    s = np.array([[0.0], [3.0], [6.0], [9.0]])
+    np.testing.assert_allclose(profiling.smooth_over_time(s, 3), [[1.0], [3.0], [6.0], [8.0]])
+    np.testing.assert_allclose(profiling.smooth_over_time(s, 1), s)
+    for bad in (0, 2, 1.5):
+        with pytest.raises(profiling.ProfilingError, match="odd number of frames"):
+            profiling.smooth_over_time(s, bad)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 40])
+@pytest.mark.parametrize("window", [1, 3, 7])
+def test_stream_smoother_equals_offline_smoothing_bit_for_bit(n, window):
+    scores = np.random.default_rng(n * 10 + window).random((n, 3))
+    smoother = profiling.StreamSmoother(window)
+    out = [r for r in (smoother.push(s) for s in scores) if r is not None] + smoother.finish()
+    assert len(out) == n
+    np.testing.assert_array_equal(np.stack(out), profiling.smooth_over_time(scores, window))
+
+
+def test_smoothing_window_is_the_nearest_odd_frame_count():
+    assert profiling.smoothing_window(0, 30) == 1
+    assert profiling.smoothing_window(2.0, 15) == 31 and profiling.smoothing_window(1.0, 30) == 31
+    assert profiling.smoothing_window(0.5, 10) == 5
+    with pytest.raises(profiling.ProfilingError, match="fps > 0"):
+        profiling.smoothing_window(1.0, 0)
