@@ -47,6 +47,7 @@ CHECKPOINT_FORMAT = "scenemark.encoder-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 PRECISIONS = ("auto", "bf16", "fp32")
+LR_SCHEDULES = ("constant", "cosine")
 CPU_THREADS_ENV = "SCENEMARK_CPU_THREADS"
 FAST_WINDOW_SECONDS = 10.0  # longer than any segment: the fast preset's windows run to the next anchor
 
@@ -70,6 +71,7 @@ class TrainConfig:
     n_negatives: int = DEFAULT_NEGATIVES
     tau: float = DEFAULT_TAU
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # or "cosine": lr * (1 + cos(pi * step / steps)) / 2, down to 0 at the end
     weight_decay: float = 0.0
     steps: int = 2000
     seed: int = 0
@@ -101,6 +103,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.tau must be > 0, got {self.tau!r}")
         if not self.lr > 0 or self.weight_decay < 0:
             raise ValueError(f"TrainConfig.lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.pairing not in PAIRINGS:
             raise ValueError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
         if self.precision not in PRECISIONS:
@@ -281,6 +285,13 @@ def train_step(
     return float(loss.item())
 
 
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """The learning rate of step ``step`` (0-based) under ``config.lr_schedule``."""
+    if config.lr_schedule == "cosine":
+        return config.lr * 0.5 * (1.0 + math.cos(math.pi * step / config.steps))
+    return config.lr
+
+
 def make_optimizer(model: AlexNetEncoder, config: TrainConfig) -> torch.optim.Adam:
     """Adam with the fused kernel (performance.md: it cut the CPU optimiser step from 225 to 45 ms at 224 px)."""
     return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
@@ -405,6 +416,8 @@ def train(
         if should_stop is not None and should_stop():
             cancelled = True
             break
+        for group in optimizer.param_groups:  # from the step alone, so a resumed run continues exactly
+            group["lr"] = learning_rate(config, step)
         losses.append(train_step(model, optimizer, frames, plan, config, np_rng, device, window_labels))
         step += 1
         if progress is not None:

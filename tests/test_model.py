@@ -231,4 +231,4 @@ def test_he_init_zero_biases_and_fan_in_scaled_weights():
     for layer in layers:
         assert torch.count_nonzero(layer.bias) == 0
         fan_in = layer.weight[0].numel()
-        assert abs(float(layer.weight.std()) / math.sqrt(2.0 / fan_in) - 1) < 0.1  # >= 23k weights each
+        assert abs(float(layer.weight.detach().std()) / math.sqrt(2.0 / fan_in) - 1) < 0.1  # >= 23k weights each

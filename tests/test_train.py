@@ -16,6 +16,7 @@ from annotator.train import (
     CHECKPOINT_NAME,
     CheckpointError,
     TrainConfig,
+    learning_rate,
     read_checkpoint,
     save_checkpoint,
     train,
@@ -198,3 +199,11 @@ def test_cpu_threads_follow_the_environment(monkeypatch):
         cpu_threads()
     monkeypatch.delenv(CPU_THREADS_ENV)
     assert cpu_threads() == (os.cpu_count() or 1)
+
+
+def test_cosine_learning_rate_falls_from_lr_to_zero_and_constant_stays():
+    config = TrainConfig(lr=1e-3, steps=4, lr_schedule="cosine")
+    assert [round(learning_rate(config, k), 12) for k in range(5)] == [1e-3, 8.53553391e-4, 5e-4, 1.46446609e-4, 0.0]
+    assert learning_rate(TrainConfig(lr=1e-3, steps=4), 3) == 1e-3
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        TrainConfig(lr_schedule="step")
