@@ -209,11 +209,16 @@ def test_predictions_export_needs_predictions_then_writes_csv(env, capsys) -> No
     assert ranges == [(1, 20), (21, 40)]  # Label Studio frames are 1-based, inclusive
 
 
-def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> None:
+def ingest_with_three_anchors(env) -> None:
     video, db, tmp = env
     run("ingest", str(video), "--db", str(db))
     (tmp / "a.csv").write_text("frame,label\n0,SR\n12,TR\n25,AT\n")
     run("anchors", "import", "1", str(tmp / "a.csv"), "--db", str(db))
+
+
+def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
     assert run("train", "1", "--steps", "2", "--db", str(db)) == 0
     run_id = int(capsys.readouterr().out.split()[-1])
     assert run("predict", str(run_id), "1", "--db", str(db)) == 0
@@ -236,9 +241,7 @@ def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> No
 
 def test_train_takes_the_labelling_rule_and_smoothing(env, capsys) -> None:
     video, db, tmp = env
-    run("ingest", str(video), "--db", str(db))
-    (tmp / "a.csv").write_text("frame,label\n0,SR\n12,TR\n25,AT\n")
-    run("anchors", "import", "1", str(tmp / "a.csv"), "--db", str(db))
+    ingest_with_three_anchors(env)
     assert run("train", "1", "--steps", "2", "--db", str(db)) == 0
     assert run("train", "1", "--steps", "2", "--rule", "ds_scp", "--smooth", "0", "--db", str(db)) == 0
     err = capsys.readouterr().err
