@@ -139,11 +139,15 @@ class TrainConfig:
         strict accuracy against the truth went from 45 % / 36 % (parts I / II, the paper's 0.5 s
         windows, 400 steps) to 84-87 % / 64-66 % at 400 steps and 85-91 % / 61-68 % at 800 (two seeds
         each; 800 separates S~ better); the paper's pairing on the same windows got 58 % / 45 %.
-        lr stays 1e-4: 3e-4 ended 200 steps on the MetaDrive drive at loss 0.36, 1e-4 at 0.08, and
+        lr peaks at 1e-4: 3e-4 ended 200 steps on the MetaDrive drive at loss 0.36, 1e-4 at 0.08, and
         5e-4 on the demo drive collapsed every embedding onto one point (loss stuck at log(1 + n)).
+        It follows a cosine down to 0 over the run: with the fast labelling (server.pipeline), two
+        training seeds went from 96.4 / 78.5 % and 94.4 / 75.7 % at a constant 1e-4 to 97.4 / 84.4 %
+        and 97.6 / 87.7 % (docs/method.md section 5b).
         """
         base = cls(input_size=112, head_hidden=512, steps=800, delta=default_delta(fps, FAST_WINDOW_SECONDS),
-                   guard=default_delta(fps, DEFAULT_GUARD_SECONDS), pairing="category", flip=0.5)
+                   guard=default_delta(fps, DEFAULT_GUARD_SECONDS), pairing="category", flip=0.5,
+                   lr_schedule="cosine")
         return replace(base, **overrides)
 
 

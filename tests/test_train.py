@@ -205,5 +205,6 @@ def test_cosine_learning_rate_falls_from_lr_to_zero_and_constant_stays():
     config = TrainConfig(lr=1e-3, steps=4, lr_schedule="cosine")
     assert [round(learning_rate(config, k), 12) for k in range(5)] == [1e-3, 8.53553391e-4, 5e-4, 1.46446609e-4, 0.0]
     assert learning_rate(TrainConfig(lr=1e-3, steps=4), 3) == 1e-3
+    assert (TrainConfig.fast().lr_schedule, TrainConfig.paper().lr_schedule) == ("cosine", "constant")
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         TrainConfig(lr_schedule="step")
