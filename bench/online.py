@@ -3,9 +3,12 @@
     python bench/online.py [--frames 300] [--train-frames 5400] [--json]
 
 The encoder's weights do not change its speed, so each preset's encoder is freshly initialised;
-its SCPs and training embeddings are random unit vectors of a 3-minute 30 fps training video.
-Decodes the 720p long-GOP bench video (bench/frames.py makes it) and reports sustained frames/s
-and per-frame latency (resize + embed + DS + JS-D + argmin), p50 and p95.
+its SCPs, class centroids and training embeddings are random (unit vectors of a 3-minute 30 fps
+training video). Each preset labels as its runs do (server.pipeline.profile_config_for): ``paper``
+by DS/SCP per frame; ``fast`` by the nearest centroid on mirror-averaged embeddings (two encoder
+passes a frame), smoothed over 2 s, so its labels come a second late. Decodes the 720p long-GOP
+bench video (bench/frames.py makes it) and reports sustained frames/s and per-frame latency (resize
++ embed + scores + argmin), p50 and p95.
 """
 
 from __future__ import annotations
@@ -26,7 +29,9 @@ sys.path[0] = str(ROOT)  # replace bench/ on the path: bench/profile.py would sh
 
 from annotator.model import build_encoder  # noqa: E402
 from annotator.online import OnlineLabeler, file_model_frames, label_stream, summarize  # noqa: E402
+from annotator.profiling import smoothing_window  # noqa: E402
 from annotator.train import TrainConfig  # noqa: E402
+from server.pipeline import profile_config_for  # noqa: E402
 
 BINS, CATEGORIES = 50, 3
 
@@ -45,17 +50,23 @@ def main() -> int:
     train_z = rng.normal(size=(args.train_frames, 128)).astype(np.float32)
     train_z /= np.linalg.norm(train_z, axis=1, keepdims=True)
     profiles = rng.dirichlet(np.ones(BINS), size=CATEGORIES)
+    centroids = rng.normal(size=(CATEGORIES, 128))
+    centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
     out = {"video": str(video.name), "frames": args.frames, "train_frames": args.train_frames,
            "threads": torch.get_num_threads(), "load_avg": round(os.getloadavg()[0], 2), "presets": {}}
     for name, config in (("fast", TrainConfig.fast()), ("paper", TrainConfig.paper())):
         torch.manual_seed(0)
         model = build_encoder(config.encoder_config()).eval()
-        labeler = OnlineLabeler(model, train_z, profiles, BINS)
+        profile = profile_config_for(name)
+        labeler = OnlineLabeler(model, train_z, profiles, BINS, rule=profile.rule, centroids=centroids,
+                                mirror_average=profile.mirror_average)
+        window = smoothing_window(profile.smooth_seconds, 30.0)
         list(label_stream(labeler, itertools.islice(file_model_frames(str(video)), 5)))  # warm-up
         t = time.perf_counter()
-        results = list(label_stream(labeler, itertools.islice(file_model_frames(str(video)), args.frames)))
+        results = list(label_stream(labeler, itertools.islice(file_model_frames(str(video)), args.frames), window))
         s = summarize(results, time.perf_counter() - t)
-        out["presets"][name] = {"input": config.input_size, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
+        out["presets"][name] = {"input": config.input_size, "rule": profile.rule, "mirror_average": profile.mirror_average,
+                                "smoothing_frames": window, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
                                 "label_ms_p95": round(s.label_ms_p95, 1), "decode_wait_ms_p50": round(s.wait_ms_p50, 2)}
     if args.json:
         print(json.dumps(out, indent=2))
@@ -63,8 +74,9 @@ def main() -> int:
         print(f"online labelling of {args.frames} frames of {video.name} against {args.train_frames} training frames "
               f"({out['threads']} threads, load {out['load_avg']})")
         for name, r in out["presets"].items():
-            print(f"  {name:5s} {r['input']}px: {r['fps']} frames/s sustained; latency p50 {r['label_ms_p50']} ms, "
-                  f"p95 {r['label_ms_p95']} ms; decode wait p50 {r['decode_wait_ms_p50']} ms")
+            print(f"  {name:5s} {r['input']}px, {r['rule']}{' mirror-averaged' if r['mirror_average'] else ''}: "
+                  f"{r['fps']} frames/s sustained; latency p50 {r['label_ms_p50']} ms, p95 {r['label_ms_p95']} ms; "
+                  f"decode wait p50 {r['decode_wait_ms_p50']} ms; labels {r['smoothing_frames'] // 2} frames late")
     return 0
 
 
