@@ -143,7 +143,7 @@ class TrainConfig:
         5e-4 on the demo drive collapsed every embedding onto one point (loss stuck at log(1 + n)).
         It follows a cosine down to 0 over the run: with the fast labelling (server.pipeline), two
         training seeds went from 96.4 / 78.5 % and 94.4 / 75.7 % at a constant 1e-4 to 97.4 / 84.4 %
-        and 97.6 / 87.7 % (docs/method.md section 5b).
+        and 97.6 / 87.7 % (a third seed: 97.9 / 85.5 %; docs/method.md section 5b).
         """
         base = cls(input_size=112, head_hidden=512, steps=800, delta=default_delta(fps, FAST_WINDOW_SECONDS),
                    guard=default_delta(fps, DEFAULT_GUARD_SECONDS), pairing="category", flip=0.5,
