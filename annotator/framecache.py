@@ -508,7 +508,7 @@ def _write_cache_files(
         offsets.append(offsets[-1] + len(jpeg))
         model_out.write(model_rgb.data)
         unsynced[0] += len(jpeg) + model_rgb.nbytes
-        if unsynced[0] >= _WRITEBACK_BYTES and not (syncing and not syncing[-1].done()):
+        if unsynced[0] >= _WRITEBACK_BYTES and (not syncing or syncing[-1].done()):  # one sync at a time
             display_out.flush()
             model_out.flush()
             syncing.append(flusher.submit(sync_both))

@@ -14,6 +14,7 @@ online gets the labels the offline pipeline gives it.
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
@@ -149,12 +150,12 @@ def label_stream(labeler: OnlineLabeler, frames: Iterable[np.ndarray], window: i
     """
     clock = time.perf_counter
     smoother = StreamSmoother(window)
-    timings: list[tuple[float, float]] = []  # (wait_ms, label_ms) of frames not yielded yet
+    timings: deque[tuple[float, float]] = deque()  # (wait_ms, label_ms) of frames not yielded yet
     emitted = 0
 
     def result(scores: np.ndarray) -> OnlineLabel:
         nonlocal emitted
-        wait_ms, label_ms = timings.pop(0)
+        wait_ms, label_ms = timings.popleft()
         out = OnlineLabel(emitted, int(np.argmin(scores)), scores, wait_ms, label_ms)
         emitted += 1
         return out

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import queue
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -850,6 +851,12 @@ def smooth_over_time(scores: np.ndarray, window: int) -> np.ndarray:
     return total / window
 
 
+def labels_from_scores(scores: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """argmin over categories of the scores smoothed over ``window`` frames: (labels, smoothed scores)."""
+    smoothed = smooth_over_time(scores, window)
+    return np.argmin(smoothed, axis=1).astype(np.int64), smoothed
+
+
 def _check_window(window: int) -> None:
     if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1 or window % 2 == 0:
         raise ProfilingError(f"window: expected an odd number of frames >= 1, got {window!r}")
@@ -874,13 +881,13 @@ class StreamSmoother:
     def __init__(self, window: int):
         _check_window(window)
         self.window = window
-        self._rows: list[np.ndarray] = []  # the padded stream's last `window` rows
-        self._started = False
+        self._rows: deque[np.ndarray] = deque(maxlen=window)  # the padded stream's last `window` rows
         self._pending = 0  # frames pushed whose smoothed scores are not out yet
 
     def _emit(self) -> np.ndarray:
-        total = self._rows[0].copy()
-        for row in self._rows[1:]:
+        rows = iter(self._rows)
+        total = next(rows).copy()
+        for row in rows:
             total += row
         self._pending -= 1
         return total / self.window
@@ -888,22 +895,17 @@ class StreamSmoother:
     def push(self, scores: np.ndarray) -> np.ndarray | None:
         """Add one frame's scores; the smoothed scores of the frame window // 2 back, if due."""
         row = np.asarray(scores, dtype=np.float64)
-        if not self._started:
-            self._rows = [row] * (self.window // 2)  # the front padding repeats the first frame
-            self._started = True
+        if not self._rows:
+            self._rows.extend([row] * (self.window // 2))  # the front padding repeats the first frame
         self._rows.append(row)
         self._pending += 1
-        if len(self._rows) > self.window:
-            self._rows.pop(0)
         return self._emit() if len(self._rows) == self.window else None
 
     def finish(self) -> list[np.ndarray]:
         """The smoothed scores of the frames still due, in order (the end repeats the last frame)."""
         out = []
-        while self._pending > 0 and self._rows:
+        while self._pending > 0:
             self._rows.append(self._rows[-1])
-            if len(self._rows) > self.window:
-                self._rows.pop(0)
             if len(self._rows) == self.window:
                 out.append(self._emit())
         return out

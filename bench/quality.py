@@ -28,7 +28,7 @@ import sys
 import tempfile
 import os
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +40,7 @@ sys.path[0] = str(ROOT)
 from annotator.anchors import reference_labels  # noqa: E402
 from annotator.baselines import nearest_window_baseline  # noqa: E402
 from annotator.evaluation import evaluate  # noqa: E402
-from annotator.profiling import anchor_window_frames, knn_window_labels, smoothing_window  # noqa: E402
+from annotator.profiling import anchor_window_frames, knn_window_labels, labels_from_scores, smoothing_window  # noqa: E402
 from annotator.sampling import default_delta  # noqa: E402
 from annotator.train import TrainConfig  # noqa: E402
 from server import pipeline  # noqa: E402
@@ -155,9 +155,9 @@ def main() -> int:
             # The same embeddings under each rule, per frame and smoothed as the fast preset smooths.
             rules = {}
             for rule in ("ds_scp", "centroid"):
-                scores = pipeline.StoredProfiles(stored.profiles, codes, stored.bins, stored.centroids, rule).scores(z, z1)
+                scores = replace(stored, rule=rule).scores(z, z1)
                 for w in (1, window):
-                    labels, _ = pipeline.labels_from_scores(scores, w)
+                    labels, _ = labels_from_scores(scores, w)
                     rules[f"{rule}{'' if w == 1 else '_smoothed'}"] = float((labels == truth).mean())
             part = {
                 "frames": video.frame_count,

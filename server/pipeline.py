@@ -36,7 +36,7 @@ from annotator.profiling import (
     ds_histograms,
     frame_scores,
     js_divergence_matrix,
-    smooth_over_time,
+    labels_from_scores,
     smoothing_window,
 )
 from annotator.train import TrainConfig, config_from_dict, train
@@ -131,8 +131,8 @@ def profile_config_for(preset: str, **overrides) -> ProfileConfig:
     Overrides that are None are ignored."""
     if preset not in PRESETS:
         raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
-    base = {"rule": FAST_RULE, "smooth_seconds": FAST_SMOOTH_SECONDS, "mirror_average": FAST_MIRROR_AVERAGE}
-    base = base if preset == "fast" else {}
+    fast = {"rule": FAST_RULE, "smooth_seconds": FAST_SMOOTH_SECONDS, "mirror_average": FAST_MIRROR_AVERAGE}
+    base = fast if preset == "fast" else {}
     return ProfileConfig(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
 
 
@@ -255,6 +255,7 @@ def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: 
             sigma=config.sigma,
             rule=config.rule,
             smooth_seconds=config.smooth_seconds,
+            mirror_average=config.mirror_average,
         ),
     )
 
@@ -269,6 +270,7 @@ class StoredProfiles:
     centroids: np.ndarray | None = None  # None in runs made before the centroid rule existed
     rule: str = "ds_scp"
     smooth_seconds: float = 0.0
+    mirror_average: bool = False  # how this run embeds every video (annotator.embed)
 
     def scores(self, z: np.ndarray, z_train: np.ndarray) -> np.ndarray:
         """Per-frame scores (N, C) of embeddings ``z`` under this run's rule, before smoothing."""
@@ -279,14 +281,9 @@ def load_profiles(path: Path) -> StoredProfiles:
     with np.load(path) as f:
         extra = {}
         if "rule" in f:
-            extra = {"centroids": f["centroids"], "rule": str(f["rule"]), "smooth_seconds": float(f["smooth_seconds"])}
+            extra = {"centroids": f["centroids"], "rule": str(f["rule"]), "smooth_seconds": float(f["smooth_seconds"]),
+                     "mirror_average": bool(f["mirror_average"])}
         return StoredProfiles(f["profiles"], [str(c) for c in f["codes"]], int(f["bins"]), **extra)
-
-
-def labels_from_scores(scores: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
-    """argmin over categories of the scores smoothed over ``window`` frames: (labels, smoothed scores)."""
-    smoothed = smooth_over_time(scores, window)
-    return np.argmin(smoothed, axis=1).astype(np.int64), smoothed
 
 
 def finished_run(store: Store, run_id: int) -> Run:
@@ -320,7 +317,7 @@ def video_embeddings(
         return np.load(path)
     cache = video_cache(data, video)
     model = load_model(run.checkpoint_path, device=device)
-    mirror = ProfileConfig(**run.config["profile"]).mirror_average
+    mirror = load_profiles(data.run_dir(run.id) / "profiles.npz").mirror_average
     z = embed_frames(model, cache.model_frames, progress=progress, device=device, mirror_average=mirror)
     save_embeddings(path, z)
     return z
@@ -368,9 +365,8 @@ def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None 
     stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
     z_train = np.load(embeddings_path(data, run.id, run.video_id))
     model = load_model(run.checkpoint_path, device=device)
-    mirror = ProfileConfig(**run.config["profile"]).mirror_average
     labeler = OnlineLabeler(
         model, z_train, stored.profiles, stored.bins, device=device, rule=stored.rule, centroids=stored.centroids,
-        mirror_average=mirror,
+        mirror_average=stored.mirror_average,
     )
     return labeler, stored.codes, stored.smooth_seconds

@@ -72,6 +72,7 @@ def test_the_fast_preset_labels_by_smoothed_centroids_and_keeps_the_papers_rule(
     codes = run.metrics["codes"]
     stored = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz")
     assert (stored.rule, stored.smooth_seconds) == ("centroid", pipeline.FAST_SMOOTH_SECONDS)
+    assert stored.mirror_average  # predict and online labelling read it from here
     z = np.load(run.embeddings_path)
     ref = reference_labels(store.anchors(part1.video.id), part1.video.frame_count, codes)
     np.testing.assert_allclose(stored.centroids, class_centroids(z, ref, len(codes)))
