@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from .atomic import write_atomically
-from .model import AlexNetEncoder, build_encoder, resize_frames
+from .model import FrameEncoder, build_encoder, resize_frames
 from .train import autocast_for, config_from_dict, read_checkpoint, resolve_device, resolve_precision
 
 log = logging.getLogger(__name__)
@@ -40,7 +40,7 @@ COMPILE_MIN_FRAMES = 10_000  # below this the cold compile costs more than it sa
 COMPILE_MIN_INPUT = 160  # at 112 px compiled inference was only 1.2x faster
 
 
-def load_model(checkpoint_path: str | os.PathLike, device: str | torch.device | None = None) -> AlexNetEncoder:
+def load_model(checkpoint_path: str | os.PathLike, device: str | torch.device | None = None) -> FrameEncoder:
     """The encoder stored in a training checkpoint, in eval mode, on ``device`` (default: auto)."""
     ckpt = read_checkpoint(checkpoint_path)
     config = config_from_dict(ckpt["config"])
@@ -50,7 +50,7 @@ def load_model(checkpoint_path: str | os.PathLike, device: str | torch.device | 
 
 
 def embed_frames(
-    model: AlexNetEncoder,
+    model: FrameEncoder,
     frames: np.ndarray,
     batch_size: int = 64,
     device: str | torch.device | None = None,
@@ -82,7 +82,7 @@ def embed_frames(
     if compile:
         # freezing: weights become constants, so inductor folds and prepacks them (the 2x here).
         forward = torch.compile(model, options={"freezing": True})
-    out = np.empty((n, model.config.embed_dim), dtype=np.float32)
+    out = np.empty((n, model.config.output_dim), dtype=np.float32)
     with torch.inference_mode(), autocast_for(device, precision):
         for start in range(0, n, batch_size):
             # One batch off the memmap, resized on the CPU exactly as in training (crop off).

@@ -14,8 +14,9 @@ step (0.63 s vs 0.30 s a step, measured under load).
 
 from __future__ import annotations
 
+import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Mapping
 
 import cv2
@@ -42,6 +43,7 @@ class EncoderConfig:
     embed_dim: int = 128
     width: float = 1.0  # multiplies every conv's channels (1.0 = AlexNet)
     head_hidden: int = 4096  # 0 = a single Linear from the pooled features to D
+    members: int = 1  # > 1: an EncoderEnsemble of this many independently initialised encoders
 
     def __post_init__(self) -> None:
         if int(self.input_size) != self.input_size or self.input_size < MIN_INPUT_SIZE:
@@ -52,58 +54,31 @@ class EncoderConfig:
             raise ValueError(f"width must be in (0, 4], got {self.width!r}")
         if int(self.head_hidden) != self.head_hidden or self.head_hidden < 0:
             raise ValueError(f"head_hidden must be an integer >= 0, got {self.head_hidden!r}")
+        if int(self.members) != self.members or self.members < 1:
+            raise ValueError(f"members must be an integer >= 1, got {self.members!r}")
+
+    @property
+    def output_dim(self) -> int:
+        """Length of the embedding the encoder outputs: D, or members x D for an ensemble."""
+        return self.members * self.embed_dim
 
 
 def _channels(width: float) -> tuple[int, int, int, int, int]:
     return tuple(max(8, int(round(c * width))) for c in (64, 192, 384, 256, 256))  # type: ignore[return-value]
 
 
-class AlexNetEncoder(nn.Module):
-    """f_theta: RGB image -> L2-normalised z in R^D.
+class FrameEncoder(nn.Module):
+    """What every encoder shares: uint8 frames in, ImageNet normalisation, ``embed``.
 
-    ``forward`` takes a normalised float batch (B, 3, H, W); ``preprocess`` turns uint8 frames
-    (B, H, W, 3) into that (ImageNet mean/std, resized to ``input_size`` if needed); ``embed`` does
-    both.
+    Subclasses define ``forward`` ((B, 3, S, S) normalised float -> (B, output_dim) unit vectors)
+    and ``member_embeddings`` (the same batch -> (members, B, D), what the loss trains).
     """
 
-    def __init__(self, config: EncoderConfig = EncoderConfig()) -> None:
+    def __init__(self, config: EncoderConfig) -> None:
         super().__init__()
         self.config = config
-        c1, c2, c3, c4, c5 = _channels(config.width)
-        # Indices match torchvision's alexnet.features so its state-dict keys map one to one.
-        self.features = nn.Sequential(
-            nn.Conv2d(3, c1, kernel_size=11, stride=4, padding=2),
-            nn.ReLU(inplace=True),
-            nn.MaxPool2d(kernel_size=3, stride=2),
-            nn.Conv2d(c1, c2, kernel_size=5, padding=2),
-            nn.ReLU(inplace=True),
-            nn.MaxPool2d(kernel_size=3, stride=2),
-            nn.Conv2d(c2, c3, kernel_size=3, padding=1),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(c3, c4, kernel_size=3, padding=1),
-            nn.ReLU(inplace=True),
-            nn.Conv2d(c4, c5, kernel_size=3, padding=1),
-            nn.ReLU(inplace=True),
-            nn.MaxPool2d(kernel_size=3, stride=2),
-        )
-        self.avgpool = nn.AdaptiveAvgPool2d((6, 6))
-        pooled = c5 * 6 * 6
-        if config.head_hidden:
-            self.head = nn.Sequential(
-                nn.Linear(pooled, config.head_hidden), nn.ReLU(inplace=True),
-                nn.Linear(config.head_hidden, config.embed_dim),
-            )
-        else:
-            self.head = nn.Sequential(nn.Linear(pooled, config.embed_dim))
-        init_weights(self)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) normalised float -> (B, D) unit vectors."""
-        h = self.avgpool(self.features(x))
-        z = self.head(torch.flatten(h, 1))
-        return F.normalize(z.float(), dim=1)  # fp32 normalisation even under autocast
 
     def normalize_uint8(
         self, x: torch.Tensor, gain: torch.Tensor | None = None, offset: torch.Tensor | None = None
@@ -137,8 +112,85 @@ class AlexNetEncoder(nn.Module):
         return self.normalize_uint8(x).contiguous(memory_format=torch.channels_last)
 
     def embed(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 (B, H, W, 3) frames -> (B, D) unit vectors."""
+        """uint8 (B, H, W, 3) frames -> (B, config.output_dim) unit vectors."""
         return self(self.preprocess(frames))
+
+
+class AlexNetEncoder(FrameEncoder):
+    """f_theta: RGB image -> L2-normalised z in R^D.
+
+    ``forward`` takes a normalised float batch (B, 3, H, W); ``preprocess`` turns uint8 frames
+    (B, H, W, 3) into that (ImageNet mean/std, resized to ``input_size`` if needed); ``embed`` does
+    both.
+    """
+
+    def __init__(self, config: EncoderConfig = EncoderConfig()) -> None:
+        if config.members != 1:
+            raise ValueError(f"AlexNetEncoder is one encoder (members=1), got members={config.members}: use build_encoder")
+        super().__init__(config)
+        c1, c2, c3, c4, c5 = _channels(config.width)
+        # Indices match torchvision's alexnet.features so its state-dict keys map one to one.
+        self.features = nn.Sequential(
+            nn.Conv2d(3, c1, kernel_size=11, stride=4, padding=2),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(kernel_size=3, stride=2),
+            nn.Conv2d(c1, c2, kernel_size=5, padding=2),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(kernel_size=3, stride=2),
+            nn.Conv2d(c2, c3, kernel_size=3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c3, c4, kernel_size=3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c4, c5, kernel_size=3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(kernel_size=3, stride=2),
+        )
+        self.avgpool = nn.AdaptiveAvgPool2d((6, 6))
+        pooled = c5 * 6 * 6
+        if config.head_hidden:
+            self.head = nn.Sequential(
+                nn.Linear(pooled, config.head_hidden), nn.ReLU(inplace=True),
+                nn.Linear(config.head_hidden, config.embed_dim),
+            )
+        else:
+            self.head = nn.Sequential(nn.Linear(pooled, config.embed_dim))
+        init_weights(self)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) normalised float -> (B, D) unit vectors."""
+        h = self.avgpool(self.features(x))
+        z = self.head(torch.flatten(h, 1))
+        return F.normalize(z.float(), dim=1)  # fp32 normalisation even under autocast
+
+    def member_embeddings(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (1, B, D): one member, so the training loop treats every encoder alike."""
+        return self(x)[None]
+
+
+class EncoderEnsemble(FrameEncoder):
+    """``config.members`` AlexNet encoders, initialised one after another from the same seed.
+
+    Beyond the paper (the fast preset, docs/method.md section 3): each member is trained with its
+    own loss on the same batches, and the ensemble's embedding is the members' embeddings side by
+    side divided by sqrt(members), a unit vector of members x D whose dot product is the *mean* of
+    the members' similarities. Everything downstream (DS, SCPs, centroids, S~) takes it unchanged.
+    Independently initialised members make different mistakes on an unseen drive; averaging their
+    similarities cancels part of that (a deep ensemble, Lakshminarayanan et al. 2017).
+    """
+
+    def __init__(self, config: EncoderConfig) -> None:
+        super().__init__(config)
+        member = replace(config, members=1)
+        self.members = nn.ModuleList(AlexNetEncoder(member) for _ in range(config.members))
+
+    def member_embeddings(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> (members, B, D), each member's unit vectors."""
+        return torch.stack([member(x) for member in self.members])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) normalised float -> (B, members x D) unit vectors."""
+        z = self.member_embeddings(x)  # (k, B, D)
+        return torch.cat(list(z), dim=1) / math.sqrt(len(self.members))
 
 
 def init_weights(model: nn.Module) -> None:
@@ -172,9 +224,11 @@ def resize_frames(frames: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
-def build_encoder(config: EncoderConfig = EncoderConfig()) -> AlexNetEncoder:
-    """A freshly initialised encoder in channels_last memory format."""
-    return AlexNetEncoder(config).to(memory_format=torch.channels_last)
+def build_encoder(config: EncoderConfig = EncoderConfig()) -> FrameEncoder:
+    """A freshly initialised encoder (an :class:`EncoderEnsemble` when ``config.members`` > 1) in
+    channels_last memory format."""
+    model = AlexNetEncoder(config) if config.members == 1 else EncoderEnsemble(config)
+    return model.to(memory_format=torch.channels_last)
 
 
 # torchvision alexnet key -> ours. fc6 (classifier.1) only fits when head_hidden == 4096 at width 1.
@@ -183,13 +237,14 @@ _TORCHVISION_KEYS.update({f"classifier.1.{p}": f"head.0.{p}" for p in ("weight",
 
 
 def load_pretrained(
-    model: AlexNetEncoder, source: str | os.PathLike | Mapping[str, torch.Tensor]
+    model: FrameEncoder, source: str | os.PathLike | Mapping[str, torch.Tensor]
 ) -> list[str]:
     """Copy torchvision-style alexnet weights (a local file or a state dict) into ``model``.
 
     All five conv stages (``features.{0,3,6,8,10}``) must be present and match in shape (so
     ``width`` must be 1.0); fc6 (``classifier.1``) is copied too when the head's first layer has its
-    shape. Returns our parameter names that were loaded. Nothing is downloaded.
+    shape. Every member of an :class:`EncoderEnsemble` gets the same weights (their heads still
+    differ). Returns our parameter names that were loaded. Nothing is downloaded.
     """
     if isinstance(source, Mapping):
         state = dict(source)
@@ -200,6 +255,8 @@ def load_pretrained(
         if not isinstance(state, Mapping):
             raise ValueError(f"{str(source)!r} holds a {type(state).__name__}, expected a state dict")
     state = {k.removeprefix("module."): v for k, v in state.items()}
+    if isinstance(model, EncoderEnsemble):
+        return [f"members.{i}.{name}" for i, member in enumerate(model.members) for name in load_pretrained(member, state)]
     ours = model.state_dict()
     loaded: dict[str, torch.Tensor] = {}
     for theirs, mine in _TORCHVISION_KEYS.items():
@@ -241,3 +298,34 @@ def info_nce_loss(
     neg = torch.einsum("bd,bnd->bn", q, n)  # (B, n)
     logits = torch.cat([pos, neg], dim=1) / tau
     return (torch.logsumexp(logits, dim=1) - logits[:, 0]).mean()
+
+
+def batch_info_nce_loss(
+    z_query: torch.Tensor, z_positive: torch.Tensor, labels: torch.Tensor, tau: float = DEFAULT_TAU
+) -> torch.Tensor:
+    """Eq. (1) with the negatives taken from the batch (beyond the paper), symmetric over each pair.
+
+    The 2B images are the B queries and their B positives. Each image i is scored against its
+    partner (the positive) and against every image of the batch whose label differs from its own
+    (the negatives); images of the same label other than the partner are left out of the sum, as
+    they are neither. Mean over all 2B images of -log(e^{s(i,i+)/tau} / (e^{s(i,i+)/tau} + sum_neg e^{s(i,j)/tau})).
+    Shapes: query (B, D), positive (B, D), labels (B,) integers; in fp32 with logsumexp.
+    """
+    if tau <= 0:
+        raise ValueError(f"tau must be > 0, got {tau!r}")
+    if z_query.ndim != 2 or z_positive.shape != z_query.shape or labels.shape != z_query.shape[:1]:
+        raise ValueError(
+            f"expected query (B, D), positive (B, D), labels (B,); got {tuple(z_query.shape)}, "
+            f"{tuple(z_positive.shape)}, {tuple(labels.shape)}"
+        )
+    b = z_query.shape[0]
+    z = torch.cat([z_query, z_positive]).float()  # (2B, D)
+    lab = torch.cat([labels, labels])
+    sim = z @ z.T / tau
+    partner = torch.cat([torch.arange(b, 2 * b), torch.arange(b)]).to(z.device)
+    negative = lab[:, None] != lab[None, :]
+    keep = negative.clone()
+    keep[torch.arange(2 * b), partner] = True
+    logits = sim.masked_fill(~keep, float("-inf"))
+    pos = sim[torch.arange(2 * b), partner]
+    return (torch.logsumexp(logits, dim=1) - pos).mean()

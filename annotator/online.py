@@ -24,7 +24,7 @@ import torch
 
 from .embed import mirror_averaged
 from .framecache import iter_model_frames
-from .model import AlexNetEncoder, resize_frames
+from .model import FrameEncoder, resize_frames
 from .profiling import RULES, StreamSmoother, frame_scores, unit_embeddings
 from .train import autocast_for, resolve_device, resolve_precision
 from .video import VideoError, downscale, open_source
@@ -56,7 +56,7 @@ class OnlineLabeler:
     """Labels single frames with a trained encoder, the training video's embeddings and its SCPs
     (rule "ds_scp"), or its class centroids (rule "centroid")."""
 
-    model: AlexNetEncoder
+    model: FrameEncoder
     train_z: np.ndarray
     profiles: np.ndarray
     bins: int
@@ -75,9 +75,9 @@ class OnlineLabeler:
         self.profiles = np.asarray(self.profiles, dtype=np.float64)
         if self.train_z.ndim != 2 or self.train_z.shape[0] == 0:
             raise OnlineError(f"train_z: expected (N, D) embeddings of the training video, got {self.train_z.shape}")
-        if self.train_z.shape[1] != self.model.config.embed_dim:
+        if self.train_z.shape[1] != self.model.config.output_dim:
             raise OnlineError(
-                f"train_z has dimension {self.train_z.shape[1]} but the encoder embeds to {self.model.config.embed_dim}"
+                f"train_z has dimension {self.train_z.shape[1]} but the encoder embeds to {self.model.config.output_dim}"
             )
         if self.profiles.ndim != 2 or self.profiles.shape[1] != self.bins:
             raise OnlineError(f"profiles: expected (C, {self.bins}) SCPs, got {self.profiles.shape}")

@@ -194,6 +194,34 @@ def sample_batch(
 PAIRINGS = ("window", "category")
 
 
+def sample_pairs_by_category(
+    plan: WindowPlan, window_labels: Sequence[int], batch_pairs: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Beyond the paper: ``batch_pairs`` (query, positive) pairs for in-batch negatives.
+
+    Each pair is drawn as in :func:`sample_by_category` (a uniform anchor, a uniform frame of its
+    window; q+ from the window of another anchor with the same label), with no dedicated negatives:
+    the loss (``annotator.model.batch_info_nce_loss``) takes every image of the batch with another
+    label as a negative. Returns frame indices (B, 2) and each pair's label (B,).
+    """
+    if int(batch_pairs) != batch_pairs or batch_pairs < 2:
+        raise SamplingError(f"batch_pairs must be an integer >= 2, got {batch_pairs!r}")
+    labels = np.asarray(window_labels)
+    windows = plan.windows
+    if labels.shape != (len(windows),):
+        raise SamplingError(f"window_labels: expected one label per window ({len(windows)}), got shape {labels.shape}")
+    if np.unique(labels).size < 2:
+        raise SamplingError("category pairing needs anchors of at least two labels (negatives have another label)")
+    chosen = rng.choice(len(windows), size=int(batch_pairs), replace=batch_pairs > len(windows))
+    out = np.empty((int(batch_pairs), 2), dtype=np.int64)
+    for row, i in enumerate(chosen.tolist()):
+        w = windows[i]
+        same = [windows[j] for j in np.flatnonzero(labels == labels[i]).tolist() if j != i] or [w]
+        out[row, 0] = w.start + int(rng.integers(w.length))
+        out[row, 1] = _draw_from_ranges(same, 1, rng)[0]
+    return out, labels[chosen]
+
+
 def sample_by_category(
     plan: WindowPlan, window_labels: Sequence[int], batch_queries: int, n_negatives: int, rng: np.random.Generator
 ) -> np.ndarray:

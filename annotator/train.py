@@ -3,7 +3,10 @@
 One step: sample B queries with a positive and n negatives each from the anchor windows
 (``annotator.sampling``), load those frames from the (memmapped) frame cache, resize to the
 preset's input, augment, encode, InfoNCE (eq. 1), Adam. Labels never enter the loss; with
-``pairing="category"`` (beyond the paper, the fast preset) they choose which windows pair.
+``pairing="category"`` (beyond the paper, the fast preset) they choose which windows pair. An
+ensemble (``members`` > 1, the fast preset) encodes the same batch with every member and averages
+the members' losses; ``negatives="batch"`` (an option, off in both presets) draws (query, q+) pairs
+only and takes the batch's other-label images as negatives.
 
 Augmentation (each image independently):
 - random resized crop covering 85-100 % of the area, square (the cached frames are already
@@ -36,10 +39,10 @@ import torch
 from .anchors import Anchor
 from .atomic import write_atomically
 from .augment import Augmentation, augment_images
-from .model import (DEFAULT_TAU, AlexNetEncoder, EncoderConfig, build_encoder, info_nce_loss, load_pretrained,
-                    resize_frames)
-from .sampling import (DEFAULT_GUARD_SECONDS, DEFAULT_NEGATIVES, PAIRINGS, WindowPlan, anchor_windows, default_delta, sample_by_category,
-                       sample_from_plan)
+from .model import (DEFAULT_TAU, EncoderConfig, FrameEncoder, batch_info_nce_loss, build_encoder, info_nce_loss,
+                    load_pretrained, resize_frames)
+from .sampling import (DEFAULT_GUARD_SECONDS, DEFAULT_NEGATIVES, PAIRINGS, WindowPlan, anchor_windows, default_delta,
+                       sample_by_category, sample_from_plan, sample_pairs_by_category)
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +51,7 @@ CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 PRECISIONS = ("auto", "bf16", "fp32")
 LR_SCHEDULES = ("constant", "cosine")
+NEGATIVES = ("own", "batch")
 CPU_THREADS_ENV = "SCENEMARK_CPU_THREADS"
 FAST_WINDOW_SECONDS = 10.0  # longer than any segment: the fast preset's windows run to the next anchor
 
@@ -66,6 +70,7 @@ class TrainConfig:
     embed_dim: int = 128
     width: float = 1.0
     head_hidden: int = 4096
+    members: int = 1  # > 1: an ensemble of independently initialised encoders (model.EncoderEnsemble)
     delta: int = 15  # window [k_i, k_i + delta] in frames; presets derive it from fps
     batch_queries: int = 8
     n_negatives: int = DEFAULT_NEGATIVES
@@ -89,6 +94,9 @@ class TrainConfig:
     # "window": the paper's pairs (q+ from the own window, negatives from the neighbours');
     # "category" (beyond the paper): q+ from another anchor of the same label, negatives from other labels.
     pairing: str = "window"
+    # "own": each query its n_negatives dedicated negatives (eq. 1); "batch" (beyond the paper, needs
+    # category pairing): batch_queries (query, q+) pairs, every image of another label a negative.
+    negatives: str = "own"
     pretrained_path: str | None = None  # torchvision alexnet state dict (features.*), local file
 
     def __post_init__(self) -> None:
@@ -107,6 +115,10 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.pairing not in PAIRINGS:
             raise ValueError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
+        if self.negatives not in NEGATIVES:
+            raise ValueError(f"TrainConfig.negatives must be one of {NEGATIVES}, got {self.negatives!r}")
+        if self.negatives == "batch" and self.pairing != "category":
+            raise ValueError('TrainConfig.negatives "batch" needs pairing "category" (negatives are the other labels)')
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0 < self.crop_scale_min <= 1 or not 0 <= self.jitter < 1:
@@ -117,7 +129,7 @@ class TrainConfig:
 
     def encoder_config(self) -> EncoderConfig:
         """The encoder shape this run trains."""
-        return EncoderConfig(self.input_size, self.embed_dim, self.width, self.head_hidden)
+        return EncoderConfig(self.input_size, self.embed_dim, self.width, self.head_hidden, self.members)
 
     def augmentation(self) -> Augmentation:
         """The extra augmentations this run applies after the crop (before brightness/contrast)."""
@@ -238,7 +250,7 @@ def crop_and_resize(frames: np.ndarray, size: int, crop_scale_min: float, rng: n
 
 
 def load_batch(
-    frames: np.ndarray, idx: np.ndarray, model: AlexNetEncoder, config: TrainConfig,
+    frames: np.ndarray, idx: np.ndarray, model: FrameEncoder, config: TrainConfig,
     rng: np.random.Generator, device: torch.device,
 ) -> torch.Tensor:
     """Frames ``idx`` (any shape, flattened) -> augmented, normalised channels_last input on ``device``.
@@ -264,7 +276,7 @@ def load_batch(
 
 
 def train_step(
-    model: AlexNetEncoder, optimizer: torch.optim.Optimizer, frames: np.ndarray, plan: WindowPlan,
+    model: FrameEncoder, optimizer: torch.optim.Optimizer, frames: np.ndarray, plan: WindowPlan,
     config: TrainConfig, rng: np.random.Generator, device: torch.device,
     window_labels: Sequence[int] | None = None,
 ) -> float:
@@ -273,16 +285,25 @@ def train_step(
     ``window_labels`` (one per window) are needed, and used, only with ``config.pairing == "category"``.
     """
     b, n = config.batch_queries, config.n_negatives
-    if config.pairing == "category":
-        if window_labels is None:
-            raise ValueError('TrainConfig.pairing "category" needs the anchors\' labels (pass Anchor objects)')
-        idx = sample_by_category(plan, window_labels, b, n, rng)  # (B, 2 + n): query, positive, negatives
+    if config.pairing == "category" and window_labels is None:
+        raise ValueError('TrainConfig.pairing "category" needs the anchors\' labels (pass Anchor objects)')
+    if config.negatives == "batch":
+        idx, labels = sample_pairs_by_category(plan, window_labels, b, rng)  # (B, 2): query, positive
+        x = load_batch(frames, idx.T, model, config, rng, device)  # queries first, then positives
+        labels_t = torch.from_numpy(labels).to(device)
+        with autocast_for(device, config.precision):
+            z = model.member_embeddings(x).view(-1, 2, b, config.embed_dim)  # (members, 2, B, D)
+        # Each member its own loss, averaged: Adam's steps do not depend on the 1/members scale.
+        loss = torch.stack([batch_info_nce_loss(m[0], m[1], labels_t, config.tau) for m in z]).mean()
     else:
-        idx = sample_from_plan(plan, b, n, rng)
-    x = load_batch(frames, idx, model, config, rng, device)
-    with autocast_for(device, config.precision):
-        z = model(x).view(b, 2 + n, -1)
-    loss = info_nce_loss(z[:, 0], z[:, 1], z[:, 2:], config.tau)
+        if config.pairing == "category":
+            idx = sample_by_category(plan, window_labels, b, n, rng)  # (B, 2 + n): query, positive, negatives
+        else:
+            idx = sample_from_plan(plan, b, n, rng)
+        x = load_batch(frames, idx, model, config, rng, device)
+        with autocast_for(device, config.precision):
+            z = model.member_embeddings(x).view(-1, b, 2 + n, config.embed_dim)  # (members, B, 2 + n, D)
+        loss = torch.stack([info_nce_loss(m[:, 0], m[:, 1], m[:, 2:], config.tau) for m in z]).mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
@@ -296,7 +317,7 @@ def learning_rate(config: TrainConfig, step: int) -> float:
     return config.lr
 
 
-def make_optimizer(model: AlexNetEncoder, config: TrainConfig) -> torch.optim.Adam:
+def make_optimizer(model: FrameEncoder, config: TrainConfig) -> torch.optim.Adam:
     """Adam with the fused kernel (performance.md: it cut the CPU optimiser step from 225 to 45 ms at 224 px)."""
     return torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay, fused=True)
 

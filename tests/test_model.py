@@ -12,7 +12,10 @@ from annotator.embed import embed_frames, save_embeddings
 from annotator.model import (
     IMAGENET_MEAN,
     IMAGENET_STD,
+    AlexNetEncoder,
     EncoderConfig,
+    EncoderEnsemble,
+    batch_info_nce_loss,
     build_encoder,
     info_nce_loss,
     load_pretrained,
@@ -46,6 +49,53 @@ def test_info_nce_rejects_bad_shapes_and_tau():
         info_nce_loss(q, q, torch.zeros(2, 3, 4), tau=0.0)
 
 
+def _neg_log_softmax_first(*logits: float) -> float:
+    return -math.log(math.exp(logits[0]) / sum(math.exp(x) for x in logits))
+
+
+def test_batch_info_nce_matches_hand_computation():
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    pos = torch.tensor([[0.6, 0.8], [0.8, 0.6]])
+    # tau = 0.5, labels differ: each image's partner, then both images of the other pair.
+    by_hand = [
+        _neg_log_softmax_first(1.2, 0.0, 1.6),  # q0: q0.p0 | q0.q1, q0.p1
+        _neg_log_softmax_first(1.2, 1.6, 1.92),  # p0: p0.q0 | p0.q1, p0.p1
+        _neg_log_softmax_first(1.2, 0.0, 1.6),  # q1: q1.p1 | q1.q0, q1.p0
+        _neg_log_softmax_first(1.2, 1.6, 1.92),  # p1: p1.q1 | p1.q0, p1.p0
+    ]
+    loss = batch_info_nce_loss(q, pos, torch.tensor([0, 1]), tau=0.5)
+    assert abs(loss.item() - sum(by_hand) / 4) < 1e-6
+    assert abs(loss.item() - 1.2707137571) < 1e-6
+
+
+def test_batch_info_nce_leaves_same_label_images_out():
+    # Pairs 0 and 1 share a label: neither is the other's negative, so moving pair 1 onto pair 0
+    # changes nothing for pair 0's images, and only the other-label pair 2 counts against them.
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+    pos = torch.tensor([[0.6, 0.8], [0.0, 1.0], [0.0, -1.0]])
+    labels = torch.tensor([3, 3, 7])
+    moved = batch_info_nce_loss(torch.stack([q[0], q[0], q[2]]), torch.stack([pos[0], pos[0], pos[2]]), labels, tau=0.5)
+    loss = batch_info_nce_loss(q, pos, labels, tau=0.5)
+    q0 = _neg_log_softmax_first(1.2, -2.0, 0.0)  # q0.p0 | q0.q2, q0.p2
+    p0 = _neg_log_softmax_first(1.2, -1.2, -1.6)  # p0.q0 | p0.q2, p0.p2
+    q1 = _neg_log_softmax_first(2.0, 0.0, -2.0)  # q1.p1 | q1.q2, q1.p2
+    p1 = q1
+    q2 = _neg_log_softmax_first(0.0, -2.0, -1.2, 0.0, 0.0)  # q2.p2 | q2.q0, q2.p0, q2.q1, q2.p1
+    p2 = _neg_log_softmax_first(0.0, 0.0, -1.6, -2.0, -2.0)  # p2.q2 | p2.q0, p2.p0, p2.q1, p2.p1
+    assert abs(loss.item() - (q0 + p0 + q1 + p1 + q2 + p2) / 6) < 1e-6
+    q2m = _neg_log_softmax_first(0.0, -2.0, -1.2, -2.0, -1.2)
+    p2m = _neg_log_softmax_first(0.0, 0.0, -1.6, 0.0, -1.6)
+    assert abs(moved.item() - (2 * q0 + 2 * p0 + q2m + p2m) / 6) < 1e-6
+
+
+def test_batch_info_nce_rejects_bad_shapes_and_tau():
+    q = torch.zeros(2, 4)
+    with pytest.raises(ValueError, match=r"labels \(B,\)"):
+        batch_info_nce_loss(q, q, torch.zeros(3))
+    with pytest.raises(ValueError, match="tau must be > 0"):
+        batch_info_nce_loss(q, q, torch.zeros(2), tau=-1.0)
+
+
 @pytest.mark.parametrize("size, head_hidden", [(224, 4096), (112, 512), (96, 512), (64, 0)])
 def test_embeddings_are_unit_vectors_of_size_d_at_every_input_size(size, head_hidden):
     torch.manual_seed(0)
@@ -66,11 +116,39 @@ def test_width_multiplier_scales_channels():
 @pytest.mark.parametrize(
     "kwargs, message",
     [({"input_size": 48}, "input_size must be an integer >= 64"), ({"embed_dim": 0}, "embed_dim"),
-     ({"width": 0}, "width must be in"), ({"head_hidden": -1}, "head_hidden")],
+     ({"width": 0}, "width must be in"), ({"head_hidden": -1}, "head_hidden"), ({"members": 0}, "members must be")],
 )
 def test_encoder_config_errors(kwargs, message):
     with pytest.raises(ValueError, match=message):
         EncoderConfig(**kwargs)
+
+
+def test_an_ensemble_embeds_its_members_side_by_side_so_similarity_is_their_mean():
+    torch.manual_seed(0)
+    config = EncoderConfig(input_size=64, width=0.25, head_hidden=32, embed_dim=16, members=3)
+    model = build_encoder(config).eval()
+    assert isinstance(model, EncoderEnsemble) and len(model.members) == 3 and config.output_dim == 48
+    frames = torch.randint(0, 256, (5, 64, 64, 3), dtype=torch.uint8)
+    with torch.inference_mode():
+        x = model.preprocess(frames)
+        z, parts = model(x), model.member_embeddings(x)
+    assert z.shape == (5, 48) and parts.shape == (3, 5, 16)
+    assert torch.allclose(z.norm(dim=1), torch.ones(5), atol=1e-5)
+    member_sims = torch.stack([p @ p.T for p in parts])
+    assert torch.allclose(z @ z.T, member_sims.mean(0), atol=1e-6)
+    # Initialised one after another: the members are different functions.
+    assert (parts[0] - parts[1]).abs().max() > 0.1
+    with pytest.raises(ValueError, match="AlexNetEncoder is one encoder"):
+        AlexNetEncoder(config)
+
+
+def test_pretrained_weights_load_into_every_member():
+    state = _torchvision_alexnet_state()
+    model = build_encoder(EncoderConfig(input_size=64, head_hidden=512, members=2))
+    loaded = load_pretrained(model, state)
+    assert len(loaded) == 20 and loaded[0].startswith("members.0.") and loaded[-1].startswith("members.1.")
+    for member in model.members:
+        assert torch.equal(member.features[0].weight, state["features.0.weight"])
 
 
 def test_preprocess_applies_imagenet_normalisation_exactly():

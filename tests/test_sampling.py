@@ -12,6 +12,7 @@ from annotator.sampling import (
     default_delta,
     sample_batch,
     sample_by_category,
+    sample_pairs_by_category,
     sample_from_plan,
 )
 
@@ -162,6 +163,20 @@ def test_category_pairing_takes_the_positive_from_another_anchor_of_the_label():
     other = {0: {10, 30}, 20: {10, 30}, 10: {0, 20}, 30: {0, 20}}
     for q, p, *neg in batch.tolist():
         assert p == partner[q] and set(neg) <= other[q]
+
+
+def test_pairs_for_in_batch_negatives_carry_their_labels():
+    plan = anchor_windows([0, 10, 20, 30], n_frames=40, delta=0)
+    pairs, labels = sample_pairs_by_category(plan, [0, 1, 0, 1], batch_pairs=4, rng=np.random.default_rng(0))
+    assert pairs.shape == (4, 2) and sorted(pairs[:, 0].tolist()) == [0, 10, 20, 30]
+    partner = {0: 20, 20: 0, 10: 30, 30: 10}
+    label_of = {0: 0, 20: 0, 10: 1, 30: 1}
+    for (q, p), label in zip(pairs.tolist(), labels.tolist()):
+        assert p == partner[q] and label == label_of[q]
+    with pytest.raises(SamplingError, match="at least two labels"):
+        sample_pairs_by_category(plan, [1, 1, 1, 1], 4, np.random.default_rng(0))
+    with pytest.raises(SamplingError, match="batch_pairs must be an integer >= 2"):
+        sample_pairs_by_category(plan, [0, 1, 0, 1], 1, np.random.default_rng(0))
 
 
 def test_category_pairing_falls_back_to_the_own_window_and_needs_two_labels():

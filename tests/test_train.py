@@ -178,6 +178,42 @@ def test_category_pairing_learns_the_looks_and_needs_labels(tmp_path):
         replace(TINY, pairing="neighbours")
 
 
+def test_in_batch_negatives_learn_the_looks_and_resume_exactly(tmp_path):
+    labelled = [Anchor(f, "AB"[(f // 12) % 2]) for f in ANCHORS]
+    config = replace(TINY, steps=10, pairing="category", negatives="batch", batch_queries=6)
+    full = train(FRAMES, labelled, config, out_dir=tmp_path / "full", device="cpu")
+    # Random init: each image's 1 partner and 6 other-label images score about equally.
+    assert abs(full.losses[0] - math.log(1 + 6)) < 0.2
+    assert np.mean(full.losses[-3:]) < 0.5 * full.losses[0]
+    stop_after = iter([False] * 4 + [True])
+    part = train(FRAMES, labelled, config, out_dir=tmp_path / "part", should_stop=lambda: next(stop_after), device="cpu")
+    rest = train(FRAMES, labelled, config, out_dir=tmp_path / "rest", resume_from=part.checkpoint_path, device="cpu")
+    assert part.steps == 4 and rest.losses == full.losses
+    with pytest.raises(ValueError, match='negatives "batch" needs pairing "category"'):
+        replace(TINY, negatives="batch")
+    with pytest.raises(ValueError, match="negatives must be one of"):
+        replace(TINY, negatives="shared")
+
+
+def test_an_ensemble_trains_each_member_and_resumes_exactly(tmp_path):
+    config = replace(TINY, steps=10, members=2)
+    full = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "full", device="cpu")
+    assert abs(full.losses[0] - math.log(1 + 8)) < 0.1  # the members' mean loss, both at chance
+    assert np.mean(full.losses[-3:]) < 0.5 * full.losses[0]
+    stop_after = iter([False] * 5 + [True])
+    part = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "part", should_stop=lambda: next(stop_after), device="cpu")
+    rest = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "rest", resume_from=part.checkpoint_path, device="cpu")
+    assert part.steps == 5 and rest.losses == full.losses
+    model = load_model(full.checkpoint_path, device="cpu")
+    assert len(model.members) == 2
+    z = embed_frames(model, FRAMES, device="cpu", precision="fp32")
+    assert z.shape == (48, 32) and np.allclose(np.linalg.norm(z, axis=1), 1, atol=1e-5)
+    look = (np.arange(48) // 12) % 2
+    for half in (z[:, :16], z[:, 16:]):  # each member separates the looks on its own
+        sim = half @ half.T * 2  # a member's part of z has length 1 / sqrt(2)
+        assert sim[look[:, None] == look[None, :]].mean() > sim[look[:, None] != look[None, :]].mean()
+
+
 def test_augmented_training_resumes_bit_for_bit(tmp_path):
     config = replace(TINY, steps=4, hue=30, saturation=0.3, grayscale=0.3, blur=0.5, flip=0.5, guard=1)
     full = train(FRAMES, ANCHORS, config, out_dir=tmp_path / "full", device="cpu")
