@@ -5,8 +5,9 @@
 The encoder's weights do not change its speed, so each preset's encoder is freshly initialised;
 its SCPs, class centroids and training embeddings are random (unit vectors of a 3-minute 30 fps
 training video). Each preset labels as its runs do (server.pipeline.profile_config_for): ``paper``
-by DS/SCP per frame; ``fast`` by the nearest centroid on mirror-averaged embeddings (two encoder
-passes a frame), smoothed over 2 s, so its labels come a second late. Decodes the 720p long-GOP
+by DS/SCP per frame; ``fast`` by the nearest centroid on mirror-averaged embeddings of its
+three-member ensemble (each member encodes the frame and its mirror), smoothed over 2 s, so its
+labels come a second late. Decodes the 720p long-GOP
 bench video (bench/frames.py makes it) and reports sustained frames/s and per-frame latency (resize
 + embed + scores + argmin), p50 and p95.
 """
@@ -46,15 +47,16 @@ def main() -> int:
     import frames as bench_frames  # the 720p long-GOP video of bench/frames.py
 
     video, _ = bench_frames.bench_video(60, 30, 250)  # made once, then reused from bench/out/
-    rng = np.random.default_rng(0)
-    train_z = rng.normal(size=(args.train_frames, 128)).astype(np.float32)
-    train_z /= np.linalg.norm(train_z, axis=1, keepdims=True)
-    profiles = rng.dirichlet(np.ones(BINS), size=CATEGORIES)
-    centroids = rng.normal(size=(CATEGORIES, 128))
-    centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
     out = {"video": str(video.name), "frames": args.frames, "train_frames": args.train_frames,
            "threads": torch.get_num_threads(), "load_avg": round(os.getloadavg()[0], 2), "presets": {}}
     for name, config in (("fast", TrainConfig.fast()), ("paper", TrainConfig.paper())):
+        rng = np.random.default_rng(0)
+        dim = config.encoder_config().output_dim  # 128, or 384 for the fast preset's three members
+        train_z = rng.normal(size=(args.train_frames, dim)).astype(np.float32)
+        train_z /= np.linalg.norm(train_z, axis=1, keepdims=True)
+        profiles = rng.dirichlet(np.ones(BINS), size=CATEGORIES)
+        centroids = rng.normal(size=(CATEGORIES, dim))
+        centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
         torch.manual_seed(0)
         model = build_encoder(config.encoder_config()).eval()
         profile = profile_config_for(name)
@@ -65,7 +67,7 @@ def main() -> int:
         t = time.perf_counter()
         results = list(label_stream(labeler, itertools.islice(file_model_frames(str(video)), args.frames), window))
         s = summarize(results, time.perf_counter() - t)
-        out["presets"][name] = {"input": config.input_size, "rule": profile.rule, "mirror_average": profile.mirror_average,
+        out["presets"][name] = {"input": config.input_size, "members": config.members, "rule": profile.rule, "mirror_average": profile.mirror_average,
                                 "smoothing_frames": window, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
                                 "label_ms_p95": round(s.label_ms_p95, 1), "decode_wait_ms_p50": round(s.wait_ms_p50, 2)}
     if args.json:

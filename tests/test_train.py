@@ -51,6 +51,9 @@ def test_presets():
     assert (paper.pairing, paper.guard, paper.flip) == ("window", 0, 0.0)
     assert (fast.pairing, fast.guard, fast.flip) == ("category", 6, 0.5)
     assert fast.steps == 800 and fast.steps < paper.steps
+    # The fast preset is an ensemble of three half-width encoders; the paper's is one AlexNet.
+    assert (fast.members, fast.width, paper.members, paper.width) == (3, 0.5, 1, 1.0)
+    assert fast.encoder_config().output_dim == 384 and paper.encoder_config().output_dim == 128
     assert TrainConfig.fast(steps=7).steps == 7
 
 
