@@ -163,7 +163,7 @@ def test_a_job_trains_in_a_worker_and_stores_predictions(env) -> None:
     assert manager.active_run(video.id) == done and manager.running_run(video.id) is None
     predictions = store.predictions(run.id, video.id)
     assert predictions is not None and predictions.frames.tolist() == list(range(video.frame_count))
-    assert Path(done.checkpoint_path).is_file() and np.load(done.embeddings_path).shape == (video.frame_count, 128)
+    assert Path(done.checkpoint_path).is_file() and np.load(done.embeddings_path).shape == (video.frame_count, 3 * 128)  # fast: three members
     assert (data.run_dir(run.id) / f"worker-job{progress.job_id:04d}.log").read_text().count("done after") == 1
     assert manager.staleness(run.id) == 0
     store.set_anchor(video.id, 50, "SR", "driver")
