@@ -194,6 +194,25 @@ def sample_batch(
 PAIRINGS = ("window", "category")
 
 
+def _category_labels(plan: WindowPlan, window_labels: Sequence[int]) -> np.ndarray:
+    """The windows' labels as an array, checked: one per window, at least two distinct."""
+    labels = np.asarray(window_labels)
+    if labels.shape != (len(plan.windows),):
+        raise SamplingError(f"window_labels: expected one label per window ({len(plan.windows)}), got shape {labels.shape}")
+    if np.unique(labels).size < 2:
+        raise SamplingError("category pairing needs anchors of at least two labels (negatives have another label)")
+    return labels
+
+
+def _query_and_positive(windows: list[Window], labels: np.ndarray, i: int, rng: np.random.Generator) -> tuple[int, int]:
+    """A uniform frame of window i, and one from the windows of the other anchors with its label
+    (window i itself when the label has no other anchor)."""
+    w = windows[i]
+    q = w.start + int(rng.integers(w.length))
+    same = [windows[j] for j in np.flatnonzero(labels == labels[i]).tolist() if j != i] or [w]
+    return q, int(_draw_from_ranges(same, 1, rng)[0])
+
+
 def sample_pairs_by_category(
     plan: WindowPlan, window_labels: Sequence[int], batch_pairs: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -206,19 +225,9 @@ def sample_pairs_by_category(
     """
     if int(batch_pairs) != batch_pairs or batch_pairs < 2:
         raise SamplingError(f"batch_pairs must be an integer >= 2, got {batch_pairs!r}")
-    labels = np.asarray(window_labels)
-    windows = plan.windows
-    if labels.shape != (len(windows),):
-        raise SamplingError(f"window_labels: expected one label per window ({len(windows)}), got shape {labels.shape}")
-    if np.unique(labels).size < 2:
-        raise SamplingError("category pairing needs anchors of at least two labels (negatives have another label)")
-    chosen = rng.choice(len(windows), size=int(batch_pairs), replace=batch_pairs > len(windows))
-    out = np.empty((int(batch_pairs), 2), dtype=np.int64)
-    for row, i in enumerate(chosen.tolist()):
-        w = windows[i]
-        same = [windows[j] for j in np.flatnonzero(labels == labels[i]).tolist() if j != i] or [w]
-        out[row, 0] = w.start + int(rng.integers(w.length))
-        out[row, 1] = _draw_from_ranges(same, 1, rng)[0]
+    labels = _category_labels(plan, window_labels)
+    chosen = rng.choice(len(plan.windows), size=int(batch_pairs), replace=batch_pairs > len(plan.windows))
+    out = np.array([_query_and_positive(plan.windows, labels, i, rng) for i in chosen.tolist()], dtype=np.int64)
     return out, labels[chosen]
 
 
@@ -240,20 +249,12 @@ def sample_by_category(
         raise SamplingError(f"batch_queries must be an integer >= 1, got {batch_queries!r}")
     if int(n_negatives) != n_negatives or n_negatives < 1:
         raise SamplingError(f"n_negatives must be an integer >= 1, got {n_negatives!r}")
-    labels = np.asarray(window_labels)
+    labels = _category_labels(plan, window_labels)
     windows = plan.windows
-    if labels.shape != (len(windows),):
-        raise SamplingError(f"window_labels: expected one label per window ({len(windows)}), got shape {labels.shape}")
-    if np.unique(labels).size < 2:
-        raise SamplingError("category pairing needs anchors of at least two labels (negatives have another label)")
     chosen = rng.choice(len(windows), size=int(batch_queries), replace=batch_queries > len(windows))
     out = np.empty((int(batch_queries), 2 + int(n_negatives)), dtype=np.int64)
     for row, i in enumerate(chosen.tolist()):
-        w = windows[i]
-        q = w.start + int(rng.integers(w.length))
-        same = [windows[j] for j in np.flatnonzero(labels == labels[i]).tolist() if j != i] or [w]
+        out[row, :2] = _query_and_positive(windows, labels, i, rng)
         other = [windows[j] for j in np.flatnonzero(labels != labels[i]).tolist()]
-        out[row, 0] = q
-        out[row, 1] = _draw_from_ranges(same, 1, rng)[0]
         out[row, 2:] = _draw_from_ranges(other, int(n_negatives), rng)
     return out
