@@ -10,6 +10,9 @@ labelling compute the same function of an image (the similarities the loss shape
 later measures). hidden = 4096 matches AlexNet's fc6, so its pretrained weights can load too; the
 fast preset uses hidden = 512: at 112 px the 9216x4096 layer and its Adam update were half the
 step (0.63 s vs 0.30 s a step, measured under load).
+
+``EncoderConfig.members`` > 1 builds an :class:`EncoderEnsemble` (the fast preset: three encoders
+of half the channels), whose embedding is its members' side by side, scaled to unit length.
 """
 
 from __future__ import annotations
@@ -170,7 +173,7 @@ class AlexNetEncoder(FrameEncoder):
 class EncoderEnsemble(FrameEncoder):
     """``config.members`` AlexNet encoders, initialised one after another from the same seed.
 
-    Beyond the paper (the fast preset, docs/method.md section 3): each member is trained with its
+    Beyond the paper (the fast preset, docs/method.md section 5c): each member is trained with its
     own loss on the same batches, and the ensemble's embedding is the members' embeddings side by
     side divided by sqrt(members), a unit vector of members x D whose dot product is the *mean* of
     the members' similarities. Everything downstream (DS, SCPs, centroids, S~) takes it unchanged.
@@ -323,9 +326,8 @@ def batch_info_nce_loss(
     lab = torch.cat([labels, labels])
     sim = z @ z.T / tau
     partner = torch.cat([torch.arange(b, 2 * b), torch.arange(b)]).to(z.device)
-    negative = lab[:, None] != lab[None, :]
-    keep = negative.clone()
-    keep[torch.arange(2 * b), partner] = True
+    keep = lab[:, None] != lab[None, :]  # the negatives
+    keep[torch.arange(2 * b), partner] = True  # and each image's partner
     logits = sim.masked_fill(~keep, float("-inf"))
     pos = sim[torch.arange(2 * b), partner]
     return (torch.logsumexp(logits, dim=1) - pos).mean()
