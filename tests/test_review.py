@@ -349,9 +349,11 @@ def test_train_cancel_switch_restart_and_label_another_video(env, tmp_path) -> N
         app.review.train_overrides = {"steps": 2}
         page.handles["Train"].value = True
         done = store.list_runs()[0]
-        wait_for(lambda: page.review_run is not None and page.review_run.id == done.id, what="the switch to the new run")
+        # The page's run is set before its listeners load the run's labels: wait for both.
+        wait_for(lambda: page.review_run is not None and page.review_run.id == done.id
+                 and page.panels["review"].data is not None, what="the switch to the new run and its labels")
         assert panel_text(page, "progress_text") == f"run {done.id}: done"
-        assert page.panels["review"].data is not None and store.get_run(done.id).status == "done"
+        assert store.get_run(done.id).status == "done"
     finally:
         app.close()
     # A restart shows the last job's outcome; another video is labelled with the run from the page.
