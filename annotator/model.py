@@ -192,8 +192,8 @@ class EncoderEnsemble(FrameEncoder):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) normalised float -> (B, members x D) unit vectors."""
-        z = self.member_embeddings(x)  # (k, B, D)
-        return torch.cat(list(z), dim=1) / math.sqrt(len(self.members))
+        # Concatenated straight from the members: stacking first would copy every embedding once more.
+        return torch.cat([member(x) for member in self.members], dim=1) / math.sqrt(len(self.members))
 
 
 def init_weights(model: nn.Module) -> None:

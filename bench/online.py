@@ -7,9 +7,8 @@ its SCPs, class centroids and training embeddings are random (unit vectors of a 
 training video). Each preset labels as its runs do (server.pipeline.profile_config_for): ``paper``
 by DS/SCP per frame; ``fast`` by the nearest centroid on mirror-averaged embeddings of its
 three-member ensemble (each member encodes the frame and its mirror), smoothed over 2 s, so its
-labels come a second late. Decodes the 720p long-GOP
-bench video (bench/frames.py makes it) and reports sustained frames/s and per-frame latency (resize
-+ embed + scores + argmin), p50 and p95.
+labels come a second late. Decodes the 720p long-GOP bench video (bench/frames.py makes it) and
+reports sustained frames/s and per-frame latency (resize + embed + scores + argmin), p50 and p95.
 """
 
 from __future__ import annotations
