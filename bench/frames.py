@@ -36,11 +36,9 @@ import av
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from annotator.framecache import DISPLAY_FILE, FrameCache, build_cache, open_cache  # noqa: E402
-from annotator.video import open_source  # noqa: E402
-from annotator.videowrite import write_h264  # noqa: E402
+from annotator.media.framecache import DISPLAY_FILE, FrameCache, build_cache, open_cache
+from annotator.media.video import open_source
+from annotator.media.videowrite import write_h264
 
 OUT_DIR = Path(__file__).resolve().parent / "out"
 WIDTH, HEIGHT = 1280, 720

@@ -26,7 +26,6 @@ import argparse
 import csv
 import json
 import math
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -35,9 +34,8 @@ from typing import Iterable, Iterator
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from annotator.odometry import VoResult, estimate_trajectory, shape_error, turn_agreement  # noqa: E402
+from annotator.odometry.visual import VoResult, estimate_trajectory, shape_error, turn_agreement
 
 METADRIVE = ROOT.parent / "shared" / "data" / "metadrive"
 
@@ -104,8 +102,8 @@ def label_runs(labels: list[str], code: str) -> list[tuple[int, int]]:
 
 def synthetic_rows(minutes: float, seed: int, as_video: bool) -> list[dict]:
     """Both synthetic routes, with the true and with the default intrinsics."""
-    from annotator.synth import DriveConfig, render_drive, write_drive
-    from annotator.video import open_source
+    from annotator.media.video import open_source
+    from annotator.synth.drive import DriveConfig, render_drive, write_drive
 
     rows = []
     for route in ("part1", "part2"):
@@ -139,7 +137,7 @@ def metadrive_row() -> dict | None:
     video, truth = METADRIVE / "md_dev.mp4", METADRIVE / "md_dev_truth.csv"
     if not (video.exists() and truth.exists()):
         return None
-    from annotator.video import open_source
+    from annotator.media.video import open_source
 
     with truth.open() as fh:
         rows = list(csv.DictReader(fh))

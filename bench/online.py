@@ -4,7 +4,7 @@
 
 The encoder's weights do not change its speed, so each preset's encoder is freshly initialised;
 its SCPs, class centroids and training embeddings are random (unit vectors of a 3-minute 30 fps
-training video). Each preset labels as its runs do (server.pipeline.profile_config_for): ``paper``
+training video). Each preset labels as its runs do (server.runs.pipeline.profile_config_for): ``paper``
 by DS/SCP per frame; ``fast`` by the nearest centroid on mirror-averaged embeddings of its
 three-member ensemble (each member encodes the frame and its mirror), smoothed over 2 s, so its
 labels come a second late. Decodes the 720p long-GOP bench video (bench/frames.py makes it) and
@@ -25,13 +25,12 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[0] = str(ROOT)  # replace bench/ on the path: bench/profile.py would shadow the stdlib module
 
-from annotator.model import build_encoder  # noqa: E402
-from annotator.online import OnlineLabeler, file_model_frames, label_stream, summarize  # noqa: E402
-from annotator.profiling import smoothing_window  # noqa: E402
-from annotator.train import TrainConfig  # noqa: E402
-from server.pipeline import profile_config_for  # noqa: E402
+from annotator.method.labelling import smoothing_window
+from annotator.method.model import build_encoder
+from annotator.method.online import OnlineLabeler, file_model_frames, label_stream, summarize
+from annotator.method.train import TrainConfig
+from server.runs.pipeline import profile_config_for
 
 BINS, CATEGORIES = 50, 3
 
@@ -42,7 +41,6 @@ def main() -> int:
     ap.add_argument("--train-frames", type=int, default=5400)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    sys.path.insert(0, str(ROOT / "bench"))
     import frames as bench_frames  # the 720p long-GOP video of bench/frames.py
 
     video, _ = bench_frames.bench_video(60, 30, 250)  # made once, then reused from bench/out/

@@ -26,16 +26,16 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[0] = str(ROOT)  # replace bench/: bench/profile.py would shadow the stdlib module
 
-from annotator.anchors import Anchor, reference_labels  # noqa: E402
-from annotator.embed import embed_frames  # noqa: E402
-from annotator.framecache import build_cache  # noqa: E402
-from annotator.model import build_encoder  # noqa: E402
-from annotator.profiling import build_profiles, ds_histograms, label_frames  # noqa: E402
-from annotator.train import TrainConfig, train  # noqa: E402
-from annotator.video import open_source  # noqa: E402
-from annotator.videowrite import write_h264  # noqa: E402
+from annotator.core.anchors import Anchor, reference_labels
+from annotator.media.framecache import build_cache
+from annotator.media.video import open_source
+from annotator.media.videowrite import write_h264
+from annotator.method.ds import ds_histograms
+from annotator.method.embed import embed_frames
+from annotator.method.labelling import build_profiles, label_frames
+from annotator.method.model import build_encoder
+from annotator.method.train import TrainConfig, train
 
 # The 720p test-pattern drive of bench/frames.py (textured scroll, lane dashes, a car, sensor noise).
 _spec = importlib.util.spec_from_file_location("bench_frames", ROOT / "bench" / "frames.py")

@@ -24,9 +24,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import sys
 import tempfile
-import os
 import time
 from dataclasses import asdict, fields, replace
 from pathlib import Path
@@ -34,19 +34,17 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-# Replace (not prepend to) bench/ on the path: bench/profile.py would shadow the stdlib module.
-sys.path[0] = str(ROOT)
 
-from annotator.anchors import reference_labels  # noqa: E402
-from annotator.baselines import nearest_window_baseline  # noqa: E402
-from annotator.evaluation import evaluate  # noqa: E402
-from annotator.profiling import anchor_window_frames, knn_window_labels, labels_from_scores, smoothing_window  # noqa: E402
-from annotator.sampling import default_delta  # noqa: E402
-from annotator.train import TrainConfig  # noqa: E402
-from server import pipeline  # noqa: E402
-from server.demo import prepare_demo  # noqa: E402
-from server.paths import DataDir  # noqa: E402
-from store import open_store  # noqa: E402
+from annotator.core.anchors import reference_labels
+from annotator.method.baselines import nearest_window_baseline
+from annotator.method.evaluation import evaluate
+from annotator.method.labelling import anchor_window_frames, knn_window_labels, labels_from_scores, smoothing_window
+from annotator.method.sampling import default_delta
+from annotator.method.train import TrainConfig
+from server.runs import pipeline
+from server.runs.demo import prepare_demo
+from server.runs.paths import DataDir
+from store import open_store
 
 TARGETS = {"part1_accuracy": 0.97, "part2_accuracy": 0.85, "s_tilde_margin": 0.2, "baseline_gap": 0.15}
 

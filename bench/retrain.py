@@ -22,12 +22,11 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[0] = str(ROOT)  # replace bench/ on the path: bench/profile.py would shadow the stdlib module
 
-from server.app import AnnotatorApp  # noqa: E402
-from server.demo import prepare_demo  # noqa: E402
-from server.paths import DataDir  # noqa: E402
-from store import open_store  # noqa: E402
+from server.runs.demo import prepare_demo
+from server.runs.paths import DataDir
+from server.web.app import AnnotatorApp
+from store import open_store
 
 TARGET_S, TARGET_SCRUB_P95_MS = 300.0, 100.0
 

@@ -44,18 +44,17 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[0] = str(ROOT)  # replace bench/: bench/profile.py would shadow the stdlib module
 
-import msgspec  # noqa: E402
-import viser  # noqa: E402
-from viser import _messages  # noqa: E402
-from websockets.sync.client import connect  # noqa: E402
+import msgspec
+import viser
+from viser import _messages
+from websockets.sync.client import connect
 
-from annotator.anchors import Anchor  # noqa: E402
-from server.app import AnnotatorApp, ClientSession  # noqa: E402
-from server.ingest import IngestResult, ingest  # noqa: E402
-from server.paths import DataDir  # noqa: E402
-from store import Store, open_store  # noqa: E402
+from annotator.core.anchors import Anchor
+from server.runs.ingest import IngestResult, ingest
+from server.runs.paths import DataDir
+from server.web.app import AnnotatorApp, ClientSession
+from store import Store, open_store
 
 _spec = importlib.util.spec_from_file_location("bench_frames", ROOT / "bench" / "frames.py")
 bench_frames = importlib.util.module_from_spec(_spec)

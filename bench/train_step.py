@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/train_step.py [--json] [--steps 5] [--compile]
 
-Training: one real ``annotator.train.train_step`` (sample, crop/resize, jitter, encode 8 x 18
+Training: one real ``annotator.method.train.train_step`` (sample, crop/resize, jitter, encode 8 x 18
 images, InfoNCE, fused Adam) for the paper preset (224 px) and the fast preset, each in its
 configured precision and, as the baseline measured in the same process, in fp32.
 Embedding: images/s at 224 and at the fast size in fp32 and bf16 autocast, with the smallest
@@ -17,22 +17,16 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import torch
 
-# Run as a script, sys.path[0] is bench/, where bench/profile.py would shadow the stdlib module that
-# torch._dynamo imports (via cProfile): put the repository root there instead.
-sys.path[0] = str(Path(__file__).resolve().parents[1])
-
-from annotator.embed import embed_frames  # noqa: E402
-from annotator.model import build_encoder  # noqa: E402
-from annotator.sampling import anchor_windows  # noqa: E402
-from annotator.train import TrainConfig, make_optimizer, resolve_device, resolve_precision, train_step  # noqa: E402
+from annotator.method.embed import embed_frames
+from annotator.method.model import build_encoder
+from annotator.method.sampling import anchor_windows
+from annotator.method.train import TrainConfig, make_optimizer, resolve_device, resolve_precision, train_step
 
 
 def synthetic_frames(n: int, size: int = 224, seed: int = 0) -> np.ndarray:

@@ -14,13 +14,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[0] = str(ROOT)
 
-from annotator.framecache import open_cache  # noqa: E402
-from server.app import READY_TEXT, AnnotatorApp  # noqa: E402
-from server.paths import DataDir  # noqa: E402
-from store import open_store  # noqa: E402
-from tests.browser import chromium_page, wait_for_clients  # noqa: E402
+from annotator.media.framecache import open_cache
+from server.runs.paths import DataDir
+from server.web.app import READY_TEXT, AnnotatorApp
+from store import open_store
+from tests.browser import chromium_page, wait_for_clients
 
 
 def main() -> int:

@@ -15,11 +15,11 @@ from typing import Iterator, Sequence
 
 from tqdm import tqdm
 
-from annotator.interchange import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
+from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
 from store import Store, Video, open_store
 
-from .ingest import import_anchors, ingest, read_anchor_file
-from .paths import DEFAULT_DB, DataDir
+from .runs.ingest import import_anchors, ingest, read_anchor_file
+from .runs.paths import DEFAULT_DB, DataDir
 
 
 class CliError(ValueError):
@@ -85,7 +85,7 @@ def anchor_set_of(store: Store, video: Video) -> AnchorSet:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from .demo import render_drives
+    from .runs.demo import render_drives
 
     paths = render_drives(Path(args.outdir), seed=args.seed, minutes=args.minutes)
     for part, files in paths.items():
@@ -120,7 +120,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def estimate_and_report(store: Store, data: DataDir, video: Video, step: int, replace: bool) -> None:
-    from .ingest import estimate_trajectory_for
+    from .runs.ingest import estimate_trajectory_for
 
     with progress_bar(f"visual odometry on {video.name}") as update:
         points, notes = estimate_trajectory_for(store, data, video, step=step, replace=replace, progress=update)
@@ -137,7 +137,7 @@ def cmd_trajectory_estimate(args: argparse.Namespace) -> int:
 
 
 def cmd_join(args: argparse.Namespace) -> int:
-    from annotator.joined import write_manifest
+    from annotator.media.joined import write_manifest
 
     manifest = write_manifest(args.output, args.clips, fps=args.fps)
     print(f"wrote {manifest}", file=sys.stderr)
@@ -190,7 +190,8 @@ def write_output(text: str, output: str | None) -> None:
 
 
 def cmd_anchors_export(args: argparse.Namespace) -> int:
-    from annotator.formats import export_anchors, labelstudio_config
+    from annotator.formats.detection import export_anchors
+    from annotator.formats.labelstudio import labelstudio_config
 
     store, _ = open_data(args)
     with store:
@@ -222,7 +223,7 @@ def cmd_anchors_import(args: argparse.Namespace) -> int:
 
 
 def cmd_predictions_export(args: argparse.Namespace) -> int:
-    from annotator.formats import export_predictions
+    from annotator.formats.predictions import export_predictions
 
     store, _ = open_data(args)
     with store:
@@ -245,7 +246,7 @@ def cmd_predictions_export(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import describe, prepare_demo
+    from .runs.demo import describe, prepare_demo
 
     check_serve_host(args.host, args.allow_remote)
     store, data = open_data(args)
@@ -279,7 +280,7 @@ def warn_if_remote(args: argparse.Namespace) -> None:
 
 def run_app(store: Store, data: DataDir, video: Video, cache, args: argparse.Namespace, server=None) -> int:
     """Serve the annotator for ``video`` until Ctrl-C (on ``server`` if one is already running)."""
-    from .app import AnnotatorApp, serve_forever
+    from .web.app import AnnotatorApp, serve_forever
 
     if server is None:
         warn_if_remote(args)
@@ -291,11 +292,10 @@ def run_app(store: Store, data: DataDir, video: Video, cache, args: argparse.Nam
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from annotator.framecache import open_cache
+    from annotator.media.framecache import open_cache
 
-    from .ingest import load_or_build_cache
-
-    from .app import page_progress, start_server
+    from .runs.ingest import load_or_build_cache
+    from .web.app import page_progress, start_server
 
     check_serve_host(args.host, args.allow_remote)
     store, data = open_data(args)
@@ -333,7 +333,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from . import pipeline
+    from .runs import pipeline
 
     store, data = open_data(args)
     with store:
@@ -373,7 +373,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from . import pipeline
+    from .runs import pipeline
 
     if args.online:
         return cmd_predict_online(args)
@@ -390,12 +390,11 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
     """Label frames as they are decoded from a file or camera; one line (or JSON object) per frame."""
     import time
 
-    from annotator.online import label_stream, model_frames_of, summarize
+    from annotator.media.video import open_source
+    from annotator.method.labelling import smoothing_window
+    from annotator.method.online import label_stream, model_frames_of, summarize
 
-    from . import pipeline
-
-    from annotator.profiling import smoothing_window
-    from annotator.video import open_source
+    from .runs import pipeline
 
     store, data = open_data(args)
     with store:
@@ -426,7 +425,7 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from . import pipeline
+    from .runs import pipeline
 
     store, data = open_data(args)
     with store:

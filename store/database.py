@@ -22,26 +22,26 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 from sqlite_utils import Database
 
-from annotator.anchors import Anchor
-from annotator.categories import Category, validate_category
+from annotator.core.anchors import Anchor
+from annotator.core.categories import Category, validate_category
 
 from . import validate as check
 from .errors import StoreError
 from .jobs import JobTable
 from .records import (
-    Clip,
     EDIT_ACTIONS,
     FINISHED_RUN_STATUSES,
     RUN_STATUSES,
     RUN_TRANSITIONS,
     VERDICTS,
     VIDEO_KINDS,
+    Clip,
     HistoryEntry,
     Predictions,
     Run,
     StoredAnchor,
-    Trajectory,
     TrainingSnapshot,
+    Trajectory,
     UndoStep,
     Verdict,
     Video,

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from annotator.anchors import Anchor
+from annotator.core.anchors import Anchor
 
 VIDEO_KINDS = ("file", "images")
 RUN_STATUSES = ("queued", "running", "done", "failed", "cancelled")

@@ -11,7 +11,7 @@ import sqlite3
 from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence
 
-from annotator.categories import DEFAULT_CATEGORIES
+from annotator.core.categories import DEFAULT_CATEGORIES
 
 from .errors import MigrationError
 

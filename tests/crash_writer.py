@@ -17,9 +17,9 @@ from typing import Iterator
 if __name__ == "__main__":  # run as a script: make the repository importable (not when the test imports it)
     sys.path[0] = str(Path(__file__).resolve().parents[1])
 
-from annotator.framecache import open_cache  # noqa: E402
-from server.app import AnnotatorApp  # noqa: E402
-from server.paths import DataDir  # noqa: E402
+from annotator.media.framecache import open_cache  # noqa: E402
+from server.runs.paths import DataDir  # noqa: E402
+from server.web.app import AnnotatorApp  # noqa: E402
 from store import open_store  # noqa: E402
 
 CODES = ("SR", "TR", "AT")

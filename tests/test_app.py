@@ -19,14 +19,15 @@ from viser import _messages
 from viser._gui_handles import UploadedFile
 from websockets.sync.client import connect
 
-from annotator.anchors import Anchor
-from annotator.interchange import AnchorFileError, anchor_set_to_json, anchors_to_csv, parse_anchor_file
-from server import timeline
-from server.app import MAX_UPLOAD_BYTES, READY_TEXT, AnnotatorApp, ClientSession
+from annotator.core.anchors import Anchor
+from annotator.formats.problems import AnchorFileError
+from annotator.formats.scenemark import anchor_set_to_json, anchors_to_csv, parse_anchor_file
 from server.cli import anchor_set_of
-from server.ingest import ingest
-from server.paths import DataDir
-from server.player import PlaybackClock, PlayerError, RenderLoop, format_frame_time
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from server.web import timeline
+from server.web.app import MAX_UPLOAD_BYTES, READY_TEXT, AnnotatorApp, ClientSession
+from server.web.player import PlaybackClock, PlayerError, RenderLoop, format_frame_time
 from store import open_store
 from tests.test_video import read_barcode, write_barcode_video
 

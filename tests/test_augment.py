@@ -1,11 +1,11 @@
-"""Extra training augmentation (annotator.augment): exact pixels on tiny images, seeded, validated."""
+"""Extra training augmentation (annotator.method.augment): exact pixels on tiny images, seeded, validated."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from annotator.augment import AugmentError, Augmentation, augment_images, shift_hue_saturation
+from annotator.method.augment import Augmentation, AugmentError, augment_images, shift_hue_saturation
 
 
 def ramp(m: int = 2, size: int = 4) -> np.ndarray:

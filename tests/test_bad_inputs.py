@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from annotator.joined import JoinError, read_manifest
+from annotator.media.joined import JoinError, read_manifest
 from server.cli import main
 from store import open_store
 from tests.test_video import write_barcode_video

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from annotator.anchors import Anchor
-from annotator.baselines import (
+from annotator.core.anchors import Anchor
+from annotator.method.baselines import (
     BaselineInputError,
     anchor_windows,
     frame_features,

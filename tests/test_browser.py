@@ -17,15 +17,15 @@ from pathlib import Path
 
 import pytest
 
-from annotator.anchors import Anchor
-from server.app import READY_TEXT, AnnotatorApp
-from server.ingest import ingest
-from server.paths import DataDir
+from annotator.core.anchors import Anchor
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from server.web.app import READY_TEXT, AnnotatorApp
 from store import open_store
 from tests.browser import chromium_page, wait_for_clients
-from tests.waiting import wait_for
 from tests.test_review import ANCHORS, fake_run
 from tests.test_video import write_barcode_video
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.browser
 
@@ -176,6 +176,6 @@ def test_review_tags_mismatches_by_key_and_the_table_follows(tmp_path):
 
 
 def app_cache(data: DataDir, video):
-    from server.pipeline import video_cache
+    from server.runs.pipeline import video_cache
 
     return video_cache(data, video)

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotator.anchors import Anchor
-from annotator.videowrite import write_h264
+from annotator.core.anchors import Anchor
+from annotator.media.videowrite import write_h264
 from server.cli import main
 from store import open_store
 
@@ -117,7 +117,7 @@ def test_missing_and_non_video_inputs_fail_clearly(env, capsys) -> None:
 @pytest.fixture
 def served(monkeypatch):
     """Replace the blocking serve loop: record each app the CLI started (and its page state), then close it."""
-    import server.app
+    import server.web.app
 
     apps: list[dict] = []
 
@@ -127,7 +127,7 @@ def served(monkeypatch):
                      "frames": app.cache.n_frames, "status": session.status})
         app.close()
 
-    monkeypatch.setattr(server.app, "serve_forever", serve_once)
+    monkeypatch.setattr(server.web.app, "serve_forever", serve_once)
     return apps
 
 

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from annotator.anchors import Anchor
-from server.app import AnnotatorApp
-from server.ingest import ingest
-from server.paths import DataDir
+from annotator.core.anchors import Anchor
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from server.web.app import AnnotatorApp
 from store import open_store
 from tests.test_video import write_barcode_video
 

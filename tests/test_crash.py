@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pytest
 
-from server.ingest import ingest
-from server.paths import DataDir
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
 from store import open_store
 from tests.crash_writer import actions
 from tests.test_video import write_barcode_video

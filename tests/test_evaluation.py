@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from annotator.evaluation import (
+from annotator.method.evaluation import (
     VERDICT_AG,
     VERDICT_FN,
     EvaluationError,

@@ -9,30 +9,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from annotator import formats
-from annotator.anchors import Anchor, Segment, reference_labels
-from annotator.categories import DEFAULT_CATEGORIES, Category
-from annotator.formats import (
-    ANCHOR_FORMATS,
-    FormatError,
-    FormatImport,
-    cvat_document,
-    detect_format,
-    export_anchors,
-    export_predictions,
-    frame_at_time,
-    labelstudio_config,
-    labelstudio_tasks,
-    parse_cvat,
-    parse_format,
-    parse_labelstudio,
-    parse_via_csv,
-    predictions_to_csv,
-    ranges_from_frame_labels,
-    read_format_file,
-    via_csv,
-)
-from annotator.interchange import AnchorFileError, AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
+from annotator.core.anchors import Anchor, Segment, reference_labels
+from annotator.core.categories import DEFAULT_CATEGORIES, Category
+from annotator.formats import detection
+from annotator.formats.common import ANCHOR_FORMATS, FormatError, FormatImport
+from annotator.formats.cvat import cvat_document, parse_cvat
+from annotator.formats.detection import detect_format, export_anchors, parse_format, read_format_file
+from annotator.formats.labelstudio import labelstudio_config, labelstudio_tasks, parse_labelstudio
+from annotator.formats.predictions import export_predictions, predictions_to_csv, ranges_from_frame_labels
+from annotator.formats.problems import AnchorFileError
+from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
+from annotator.formats.via import frame_at_time, parse_via_csv, via_csv
 
 KNOWN = list(DEFAULT_CATEGORIES)
 N = 10
@@ -568,7 +555,7 @@ def test_read_format_file_reads_checks_size_and_reports_missing_files(tmp_path, 
     path.write_text(export_anchors(_set(EDGE), "via"))
     kw = dict(n_frames=N, fps=10.0, known_categories=KNOWN)
     assert read_format_file(path, **kw).imported.anchors == EDGE
-    monkeypatch.setattr(formats, "MAX_FORMAT_FILE_BYTES", 100)
+    monkeypatch.setattr(detection, "MAX_FORMAT_FILE_BYTES", 100)
     with pytest.raises(AnchorFileError, match="expected an annotation file of at most 100 bytes"):
         read_format_file(path, **kw)
     with pytest.raises(AnchorFileError, match="cannot read the file"):

@@ -15,15 +15,9 @@ import cv2
 import numpy as np
 import pytest
 
-from annotator import framecache
-from annotator.framecache import (
-    CACHE_FORMAT_VERSION,
-    FrameIndexError,
-    TqdmProgress,
-    build_cache,
-    open_cache,
-)
-from annotator.video import FrameSource, VideoError, downscale, fingerprint, open_source, rgb_from_i420
+from annotator.media import framecache
+from annotator.media.framecache import CACHE_FORMAT_VERSION, FrameIndexError, TqdmProgress, build_cache, open_cache
+from annotator.media.video import FrameSource, VideoError, downscale, fingerprint, open_source, rgb_from_i420
 from tests.test_video import (
     H,
     W,

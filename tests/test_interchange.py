@@ -9,11 +9,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from annotator import interchange
-from annotator.anchors import Anchor
-from annotator.categories import DEFAULT_CATEGORIES, Category
-from annotator.interchange import (
-    AnchorFileError,
+from annotator.core.anchors import Anchor
+from annotator.core.categories import DEFAULT_CATEGORIES, Category
+from annotator.formats import scenemark
+from annotator.formats.problems import AnchorFileError
+from annotator.formats.scenemark import (
     AnchorImport,
     AnchorSet,
     VideoInfo,
@@ -440,7 +440,7 @@ def test_parse_anchor_file_unreadable_or_too_big(tmp_path, monkeypatch):
         parse_anchor_file(tmp_path, **kw)
     big = tmp_path / "big.json"
     big.write_text(" " * 2000)
-    monkeypatch.setattr(interchange, "MAX_ANCHOR_FILE_BYTES", 1024)
+    monkeypatch.setattr(scenemark, "MAX_ANCHOR_FILE_BYTES", 1024)
     with pytest.raises(AnchorFileError) as e:
         parse_anchor_file(big, **kw)
     assert str(e.value.problems[0]) == f"{big}: the file is 2000 bytes; expected an anchor file of at most 1024 bytes (is it the video?)"

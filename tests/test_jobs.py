@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from annotator.anchors import Anchor
-from annotator.videowrite import write_h264
-from server.ingest import ingest
-from server.jobs import JobError, JobManager, process_start_ticks, remove_partial_files, worker_alive
-from server.paths import DataDir
-from server.pipeline import PipelineError
-from server.worker import ProgressWriter, decimate
+from annotator.core.anchors import Anchor
+from annotator.media.videowrite import write_h264
+from server.runs.ingest import ingest
+from server.runs.jobs import JobError, JobManager, process_start_ticks, remove_partial_files, worker_alive
+from server.runs.paths import DataDir
+from server.runs.pipeline import PipelineError
+from server.runs.worker import ProgressWriter, decimate
 from store import JobConflictError, Store, open_store
 from tests import waiting
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotator.joined import JoinError, is_join_manifest, open_joined, read_manifest, write_manifest
-from annotator.videowrite import write_h264
+from annotator.media.joined import JoinError, is_join_manifest, open_joined, read_manifest, write_manifest
+from annotator.media.videowrite import write_h264
 from server.cli import main
-from server.ingest import ingest
-from server.paths import DataDir
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
 from store import open_store
 from tests.test_framecache import shared_data_dir
 from tests.test_video import H, W, barcode_frame, read_barcode, write_barcode_video
@@ -113,8 +113,8 @@ def test_a_clip_changed_after_the_manifest_was_written_is_refused(tmp_path: Path
 
 
 def test_the_page_marks_the_cuts_of_a_joined_video(tmp_path: Path) -> None:
-    from server.app import AnnotatorApp
-    from server.timeline import CUT_RGB, frame_column
+    from server.web.app import AnnotatorApp
+    from server.web.timeline import CUT_RGB, frame_column
 
     a = write_barcode_video(tmp_path / "a.mp4", 20)
     b = write_barcode_video(tmp_path / "b.mp4", 10, first=20)

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from annotator.anchors import Anchor
-from server import pipeline
-from server.app import AnnotatorApp
-from server.ingest import ingest
-from server.paths import DataDir
+from annotator.core.anchors import Anchor
+from server.runs import pipeline
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from server.web.app import AnnotatorApp
 from store import open_store
 from tests.test_cli import make_video
 

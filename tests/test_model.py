@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from annotator.embed import embed_frames, save_embeddings
-from annotator.model import (
+from annotator.method.embed import embed_frames, save_embeddings
+from annotator.method.model import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     AlexNetEncoder,

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from annotator.odometry import (
+from annotator.odometry.visual import (
     OdometryError,
     TurnCheck,
     default_focal_px,
@@ -278,8 +278,8 @@ def test_rgb_frames_from_a_frame_cache_like_source(left_turn_clip):
 
 
 def test_an_h264_file_through_frame_source_scaled_by_the_decoder(left_turn_clip, tmp_path):
-    from annotator.video import open_source
-    from annotator.videowrite import write_h264
+    from annotator.media.video import open_source
+    from annotator.media.videowrite import write_h264
 
     clip = left_turn_clip
     path = tmp_path / "turn.mp4"
@@ -301,7 +301,7 @@ def test_vo_on_a_synthetic_drive_turn():
     far, so turn angles come out wrong by up to about 20 % (bench/odometry.py); directions and
     shape are right.
     """
-    from annotator.synth import DriveConfig, render_drive
+    from annotator.synth.drive import DriveConfig, render_drive
 
     drive = render_drive(DriveConfig(seed=2, route="part1", minutes=0.2))
     kin = drive.world.kin

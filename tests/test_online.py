@@ -8,10 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from annotator.embed import embed_frames
-from annotator.framecache import build_cache
-from annotator.model import EncoderConfig, build_encoder
-from annotator.online import (
+from annotator.media.framecache import build_cache
+from annotator.media.video import open_source
+from annotator.media.videowrite import write_h264
+from annotator.method.ds import ds_histograms
+from annotator.method.embed import embed_frames
+from annotator.method.labelling import label_frames
+from annotator.method.model import EncoderConfig, build_encoder
+from annotator.method.online import (
     OnlineError,
     OnlineLabel,
     OnlineLabeler,
@@ -20,9 +24,6 @@ from annotator.online import (
     model_frames_of,
     summarize,
 )
-from annotator.profiling import ds_histograms, label_frames
-from annotator.video import open_source
-from annotator.videowrite import write_h264
 
 BINS = 200  # a random encoder puts every similarity in [0.87, 1]: fine bins tell frames apart
 
@@ -78,7 +79,7 @@ def test_online_labels_equal_offline_labels(clip: Path, model) -> None:
 
 
 def test_smoothed_centroid_labels_online_equal_offline_half_a_window_late(clip: Path, model) -> None:
-    from annotator.profiling import centroid_distances, smooth_over_time
+    from annotator.method.labelling import centroid_distances, smooth_over_time
 
     frames = np.stack(list(file_model_frames(str(clip))))
     z = embed_frames(model, frames, precision="fp32", mirror_average=True)

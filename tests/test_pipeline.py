@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server import pipeline
-from server.demo import prepare_demo
-from server.paths import DataDir
+from server.runs import pipeline
+from server.runs.demo import prepare_demo
+from server.runs.paths import DataDir
 from store import open_store
 
 pytestmark = pytest.mark.slow
@@ -57,11 +57,11 @@ def test_labels_beat_the_majority_class(trained) -> None:
 
 
 def test_the_fast_preset_labels_by_smoothed_centroids_and_keeps_the_papers_rule(trained) -> None:
-    from annotator.anchors import reference_labels
-    from annotator.profiling import (
+    from annotator.core.anchors import reference_labels
+    from annotator.method.ds import ds_histograms
+    from annotator.method.labelling import (
         centroid_distances,
         class_centroids,
-        ds_histograms,
         label_frames,
         smooth_over_time,
         smoothing_window,
@@ -113,8 +113,8 @@ def test_predict_new_video_and_report_from_stored_verdicts(trained) -> None:
     assert before["table_one"]["unreviewed"] == before["table_one"]["n_reference"] - before["table_one"]["tp"]
     # Tag the first mismatch span FN and the last AG: the table moves exactly by their lengths.
     pred = store.predictions(outcome.run.id, part2.video.id).label_index
-    from annotator.anchors import reference_labels
-    from annotator.evaluation import mismatch_spans
+    from annotator.core.anchors import reference_labels
+    from annotator.method.evaluation import mismatch_spans
 
     codes = before["categories"]
     ref = reference_labels(store.anchors(part2.video.id), part2.video.frame_count, codes)
@@ -144,8 +144,8 @@ def test_run_with_too_few_anchors_is_marked_failed(trained) -> None:
 
 
 def test_a_cancel_after_training_stops_the_run_before_it_is_labelled(tmp_path) -> None:
-    from annotator.anchors import Anchor
-    from server.ingest import ingest
+    from annotator.core.anchors import Anchor
+    from server.runs.ingest import ingest
     from tests.test_cli import make_video
 
     data = DataDir(tmp_path / "scenemark.db")

@@ -7,14 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from annotator import profiling
-from annotator.profiling import (
-    ProfilingError,
+from annotator.method import ds, labelling
+from annotator.method.ds import ProfilingError, ds_histograms
+from annotator.method.labelling import (
     anchor_window_frames,
     build_profiles,
     category_similarity_matrix,
     choose_typical_frame,
-    ds_histograms,
     js_divergence,
     js_divergence_matrix,
     knn_window_labels,
@@ -22,7 +21,7 @@ from annotator.profiling import (
     scene_category_profile,
 )
 
-BACKENDS = ["torch"] + (["numba"] if profiling.numba_available() else [])
+BACKENDS = ["torch"] + (["numba"] if ds.numba_available() else [])
 
 
 def unit_rows(n: int, d: int, seed: int) -> np.ndarray:
@@ -74,17 +73,17 @@ def test_ds_chunking_and_column_tiles_do_not_change_the_result(backend: str, mon
     np.testing.assert_array_equal(ds_histograms(q, t, chunk=1, backend=backend), whole)
     np.testing.assert_array_equal(ds_histograms(q, t, chunk=7, backend=backend), whole)
     # tiny tiles force tiles over the training frames as well (4 of them, the last short)
-    monkeypatch.setattr(profiling, "_FUSED_TILE_COLS", 100)
-    monkeypatch.setattr(profiling, "_TORCH_TILE_BYTES", 64 * 4 * 100)
-    assert profiling._tile_shape(50, 333, None, profiling._TORCH_TILE_BYTES) == (50, 100)
+    monkeypatch.setattr(ds, "_FUSED_TILE_COLS", 100)
+    monkeypatch.setattr(ds, "_TORCH_TILE_BYTES", 64 * 4 * 100)
+    assert ds._tile_shape(50, 333, None, ds._TORCH_TILE_BYTES) == (50, 100)
     np.testing.assert_array_equal(ds_histograms(q, t, backend=backend), whole)
     np.testing.assert_array_equal(ds_histograms(q, t, chunk=3, backend=backend), whole)
 
 
-@pytest.mark.skipif(not profiling.numba_available(), reason="numba not installed")
+@pytest.mark.skipif(not ds.numba_available(), reason="numba not installed")
 def test_numba_kernel_accumulates_sub_histograms() -> None:
     sims = (unit_rows(9, 8, 14) @ unit_rows(301, 8, 15).T).astype(np.float32)  # 301: a tail
-    kernel = profiling._numba_bin_counts()
+    kernel = ds._numba_bin_counts()
     for bins in (1, 5, 50):
         sub = np.zeros((9, 4, bins), np.int32)
         kernel(sims, bins, sub)
@@ -94,10 +93,10 @@ def test_numba_kernel_accumulates_sub_histograms() -> None:
         np.testing.assert_array_equal(sub.sum(axis=1), expected)
 
 
-@pytest.mark.skipif(not profiling.numba_available(), reason="numba not installed")
+@pytest.mark.skipif(not ds.numba_available(), reason="numba not installed")
 def test_shared_kernel_counts_rows_and_columns_past_the_diagonal_square() -> None:
     sims = (unit_rows(6, 8, 21) @ unit_rows(11, 8, 22).T).astype(np.float32)  # 11: a tail of 3
-    kernel = profiling._numba_bin_counts_shared()
+    kernel = ds._numba_bin_counts_shared()
     edges = np.linspace(-1, 1, 6)
     sub, col = np.zeros((6, 4, 5), np.int32), np.zeros((11, 5), np.int32)
     kernel(sims, 5, sub, col, 2, np.empty((8, 16), np.uint8))  # scratch larger than the tile
@@ -108,20 +107,20 @@ def test_shared_kernel_counts_rows_and_columns_past_the_diagonal_square() -> Non
 
 
 def test_shared_prefix_rows() -> None:
-    z = profiling._as_embeddings(unit_rows(10, 4, 23), "z")
-    assert profiling._shared_prefix_rows(z, z) == 10
-    assert profiling._shared_prefix_rows(z, z[:4].clone()) == 4  # equal values, another array
-    assert profiling._shared_prefix_rows(z, z[1:5]) == 0
-    assert profiling._shared_prefix_rows(z[:3], z) == 0  # fewer queries than training frames
+    z = ds.as_embeddings(unit_rows(10, 4, 23), "z")
+    assert ds._shared_prefix_rows(z, z) == 10
+    assert ds._shared_prefix_rows(z, z[:4].clone()) == 4  # equal values, another array
+    assert ds._shared_prefix_rows(z, z[1:5]) == 0
+    assert ds._shared_prefix_rows(z[:3], z) == 0  # fewer queries than training frames
 
 
 def test_fused_work_items_put_the_most_work_first() -> None:
     # 10 queries, the first 7 shared, blocks of 3: full-width blocks first, then the triangle.
-    assert profiling._fused_work_items(10, 3, 7) == [(7, 10, False), (0, 3, True), (3, 6, True), (6, 7, True)]
-    assert profiling._fused_work_items(5, 3, 0) == [(0, 3, False), (3, 5, False)]
+    assert ds._fused_work_items(10, 3, 7) == [(7, 10, False), (0, 3, True), (3, 6, True), (6, 7, True)]
+    assert ds._fused_work_items(5, 3, 0) == [(0, 3, False), (3, 5, False)]
 
 
-@pytest.mark.skipif(not profiling.numba_available(), reason="numba not installed")
+@pytest.mark.skipif(not ds.numba_available(), reason="numba not installed")
 @pytest.mark.parametrize("n_train", [110, 50, 1])
 def test_ds_of_the_training_video_itself_equals_every_similarity_computed(n_train: int, monkeypatch) -> None:
     # Queries that start with the training frames take the symmetric path (half the matmul);
@@ -139,7 +138,7 @@ def test_ds_of_the_training_video_itself_equals_every_similarity_computed(n_trai
     np.testing.assert_array_equal(np.rint(ref.astype(np.float64) * n_train), counts)
     np.testing.assert_array_equal(ds_histograms(z, train, backend="numba"), ref)
     np.testing.assert_array_equal(ds_histograms(z, train, chunk=7, backend="numba"), ref)
-    monkeypatch.setattr(profiling, "_FUSED_TILE_COLS", 32)
+    monkeypatch.setattr(ds, "_FUSED_TILE_COLS", 32)
     np.testing.assert_array_equal(ds_histograms(z, train, backend="numba"), ref)
     np.testing.assert_array_equal(ds_histograms(z, train, chunk=70, backend="numba"), ref)
     np.testing.assert_array_equal(ds_histograms(z, train, chunk=3, backend="numba"), ref)
@@ -328,7 +327,7 @@ def test_knn_window_labels_votes() -> None:
 
 
 def test_unit_embeddings_are_checked_once_and_give_the_same_ds() -> None:
-    from annotator.profiling import UnitEmbeddings, unit_embeddings
+    from annotator.method.ds import UnitEmbeddings, unit_embeddings
 
     rng = np.random.default_rng(3)
     z = rng.normal(size=(40, 8)).astype(np.float32)
@@ -345,44 +344,44 @@ def test_unit_embeddings_are_checked_once_and_give_the_same_ds() -> None:
 
 def test_class_centroids_are_unit_group_means():
     z = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.6, 0.8]], dtype=np.float32)
-    m = profiling.class_centroids(z, np.array([0, 0, 1, -1]), 2)
+    m = labelling.class_centroids(z, np.array([0, 0, 1, -1]), 2)
     np.testing.assert_allclose(m, [[math.sqrt(0.5), math.sqrt(0.5)], [-1.0, 0.0]])
-    with pytest.raises(profiling.ProfilingError, match=r"categories \[2\] have no reference frames"):
-        profiling.class_centroids(z, np.array([0, 0, 1, 1]), 3)
-    with pytest.raises(profiling.ProfilingError, match="cancel out"):
-        profiling.class_centroids(z[[0, 2]], np.array([0, 0]), 1)
+    with pytest.raises(ds.ProfilingError, match=r"categories \[2\] have no reference frames"):
+        labelling.class_centroids(z, np.array([0, 0, 1, 1]), 3)
+    with pytest.raises(ds.ProfilingError, match="cancel out"):
+        labelling.class_centroids(z[[0, 2]], np.array([0, 0]), 1)
 
 
 def test_centroid_distances_are_half_one_minus_cosine():
     z = np.array([[1.0, 0.0], [0.0, 1.0]], dtype=np.float32)
-    d = profiling.centroid_distances(z, np.array([[1.0, 0.0], [-1.0, 0.0]]))
+    d = labelling.centroid_distances(z, np.array([[1.0, 0.0], [-1.0, 0.0]]))
     np.testing.assert_allclose(d, [[0.0, 1.0], [0.5, 0.5]])
-    with pytest.raises(profiling.ProfilingError, match=r"centroids: expected \(C, 2\)"):
-        profiling.centroid_distances(z, np.ones((2, 3)))
+    with pytest.raises(ds.ProfilingError, match=r"centroids: expected \(C, 2\)"):
+        labelling.centroid_distances(z, np.ones((2, 3)))
 
 
 def test_smooth_over_time_is_a_centred_mean_with_repeated_ends():
     s = np.array([[0.0], [3.0], [6.0], [9.0]])
-    np.testing.assert_allclose(profiling.smooth_over_time(s, 3), [[1.0], [3.0], [6.0], [8.0]])
-    np.testing.assert_allclose(profiling.smooth_over_time(s, 1), s)
+    np.testing.assert_allclose(labelling.smooth_over_time(s, 3), [[1.0], [3.0], [6.0], [8.0]])
+    np.testing.assert_allclose(labelling.smooth_over_time(s, 1), s)
     for bad in (0, 2, 1.5):
-        with pytest.raises(profiling.ProfilingError, match="odd number of frames"):
-            profiling.smooth_over_time(s, bad)
+        with pytest.raises(ds.ProfilingError, match="odd number of frames"):
+            labelling.smooth_over_time(s, bad)
 
 
 @pytest.mark.parametrize("n", [1, 2, 5, 40])
 @pytest.mark.parametrize("window", [1, 3, 7])
 def test_stream_smoother_equals_offline_smoothing_bit_for_bit(n, window):
     scores = np.random.default_rng(n * 10 + window).random((n, 3))
-    smoother = profiling.StreamSmoother(window)
+    smoother = labelling.StreamSmoother(window)
     out = [r for r in (smoother.push(s) for s in scores) if r is not None] + smoother.finish()
     assert len(out) == n
-    np.testing.assert_array_equal(np.stack(out), profiling.smooth_over_time(scores, window))
+    np.testing.assert_array_equal(np.stack(out), labelling.smooth_over_time(scores, window))
 
 
 def test_smoothing_window_is_the_nearest_odd_frame_count():
-    assert profiling.smoothing_window(0, 30) == 1
-    assert profiling.smoothing_window(2.0, 15) == 31 and profiling.smoothing_window(1.0, 30) == 31
-    assert profiling.smoothing_window(0.5, 10) == 5
-    with pytest.raises(profiling.ProfilingError, match="fps > 0"):
-        profiling.smoothing_window(1.0, 0)
+    assert labelling.smoothing_window(0, 30) == 1
+    assert labelling.smoothing_window(2.0, 15) == 31 and labelling.smoothing_window(1.0, 30) == 31
+    assert labelling.smoothing_window(0.5, 10) == 5
+    with pytest.raises(ds.ProfilingError, match="fps > 0"):
+        labelling.smoothing_window(1.0, 0)

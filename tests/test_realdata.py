@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotator.anchors import Anchor
-from server import pipeline
-from server.app import AnnotatorApp
+from annotator.core.anchors import Anchor
 from server.cli import main
-from server.ingest import estimate_trajectory_for, ingest
-from server.paths import DataDir
+from server.runs import pipeline
+from server.runs.ingest import estimate_trajectory_for, ingest
+from server.runs.paths import DataDir
+from server.web.app import AnnotatorApp
 from store import open_store
 from tests.test_framecache import shared_data_dir
 

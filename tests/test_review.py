@@ -14,16 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotator.anchors import Anchor
-from annotator.evaluation import TableOne, table_one
-from annotator.profiling import ds_histograms
-from server import review as rv
-from server.app import AnnotatorApp, ClientSession
-from server.ingest import ingest
-from server.jobs import JobProgress, worker_alive
-from server.paths import DataDir
-from server.pipeline import embeddings_path, report
-from server.timeline import DEFAULT_HEIGHT, NO_LABEL_RGB
+from annotator.core.anchors import Anchor
+from annotator.method.ds import ds_histograms
+from annotator.method.evaluation import TableOne, table_one
+from server.runs.ingest import ingest
+from server.runs.jobs import JobProgress, worker_alive
+from server.runs.paths import DataDir
+from server.runs.pipeline import embeddings_path, report
+from server.web import review as rv
+from server.web.app import AnnotatorApp, ClientSession
+from server.web.timeline import DEFAULT_HEIGHT, NO_LABEL_RGB
 from store import Run, Store, open_store
 from tests import waiting
 from tests.test_video import write_barcode_video
@@ -128,7 +128,7 @@ def clip(tmp_path_factory) -> Path:
 
 
 def start_app(store: Store, data: DataDir, video, **kwargs) -> AnnotatorApp:
-    from server.pipeline import video_cache
+    from server.runs.pipeline import video_cache
 
     return AnnotatorApp.start(store, data, video, video_cache(data, video), port=0, per_client=False,
                               poll_interval_s=0.1, **kwargs)
@@ -233,7 +233,7 @@ def test_verdict_lifecycle_table_one_and_restart(env) -> None:
         table = panel_text(page, "table_one")
         assert "| TP (prediction = reference) | 45 | 75.0 % |" in table
         assert "| AG (arguable) | 12 | 20.0 % |" in table and "| **TP + AG** | 57 | 95.0 % |" in table
-        # The page's Table I is the report's (stored verdicts through annotator.evaluation).
+        # The page's Table I is the report's (stored verdicts through annotator.method.evaluation).
         stored = report(store, data, run.id, video.id)["table_one"]
         assert (stored["tp"], stored["ag"], stored["fn"], stored["unreviewed"]) == (45, 12, 3, 0)
         # Change a verdict, then clear it; clearing twice says so.

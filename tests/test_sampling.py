@@ -1,19 +1,19 @@
-"""Anchor windows and contrastive batches (annotator.sampling)."""
+"""Anchor windows and contrastive batches (annotator.method.sampling)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from annotator.sampling import (
+from annotator.method.sampling import (
     SamplingError,
     Window,
     anchor_windows,
     default_delta,
     sample_batch,
     sample_by_category,
-    sample_pairs_by_category,
     sample_from_plan,
+    sample_pairs_by_category,
 )
 
 
@@ -129,7 +129,7 @@ def test_batch_sizes_must_be_positive(batch_queries, n_negatives, message):
 
 
 def test_window_bounds_is_the_one_window_definition() -> None:
-    from annotator.anchors import window_bounds
+    from annotator.core.anchors import window_bounds
 
     # cut before the next anchor (frame 12 -> 11), at delta (0 + 5), and at the video end (19)
     assert window_bounds([0, 12, 14, 18], 20, 5) == [(0, 5), (12, 13), (14, 17), (18, 19)]

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from server.app import AnnotatorApp
-from server.cli import check_serve_host, warn_if_remote, CliError
-from server.ingest import ingest
-from server.paths import DataDir
+from server.cli import CliError, check_serve_host, warn_if_remote
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from server.web.app import AnnotatorApp
 from store import open_store
 from tests.test_video import write_barcode_video
 

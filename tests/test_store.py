@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from annotator.anchors import Anchor
-from annotator.categories import DEFAULT_CATEGORIES, Category
+from annotator.core.anchors import Anchor
+from annotator.core.categories import DEFAULT_CATEGORIES, Category
 from store import (
     MIGRATIONS,
     JobConflictError,

@@ -9,18 +9,9 @@ import av
 import numpy as np
 import pytest
 
-from annotator.anchors import anchors_from_labels
-from annotator.synth import (
-    CODES,
-    DriveConfig,
-    SynthConfigError,
-    generate_demo,
-    label_shares,
-    max_reaction_frames,
-    render_drive,
-    write_drive,
-)
-from annotator.synth.plan import AT, TR
+from annotator.core.anchors import anchors_from_labels
+from annotator.synth.drive import DriveConfig, SynthConfigError, generate_demo, label_shares, render_drive, write_drive
+from annotator.synth.plan import AT, CODES, TR, max_reaction_frames
 from annotator.synth.world import (
     ALERT_Z_M,
     DISTANT_TRAFFIC_M,

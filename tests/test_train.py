@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from annotator.anchors import Anchor
-from annotator.embed import embed_frames, load_model
-from annotator.train import (
+from annotator.core.anchors import Anchor
+from annotator.method.embed import embed_frames, load_model
+from annotator.method.train import (
     CHECKPOINT_NAME,
     CheckpointError,
     TrainConfig,
@@ -229,7 +229,7 @@ def test_augmented_training_resumes_bit_for_bit(tmp_path):
 
 
 def test_cpu_threads_follow_the_environment(monkeypatch):
-    from annotator.train import CPU_THREADS_ENV, cpu_threads
+    from annotator.method.train import CPU_THREADS_ENV, cpu_threads
 
     monkeypatch.setenv(CPU_THREADS_ENV, "1")
     assert cpu_threads() == 1

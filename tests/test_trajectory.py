@@ -9,17 +9,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from annotator.trajectory import (
+from annotator.formats.trajectory import (
     WGS84_A,
     WGS84_E2,
     Trajectory,
     TrajectoryFileError,
     latlon_to_local_metres,
-    nearest_frame,
     parse_trajectory_csv,
-    resample_to_frames,
-    trajectory_gaps,
 )
+from annotator.odometry.resample import nearest_frame, resample_to_frames, trajectory_gaps
 
 N = 100
 RANGE = "an integer frame 0..99 (the video has 100 frames, numbered from 0)"

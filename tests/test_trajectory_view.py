@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import viser
 
-from annotator.anchors import Anchor
-from server.paths import DataDir
-from server.pipeline import embeddings_path
-from server.trajectory_view import (
+from annotator.core.anchors import Anchor
+from server.runs.paths import DataDir
+from server.runs.pipeline import embeddings_path
+from server.web.trajectory_view import (
     COLOUR_MODES,
     TrackGeometry,
     TrajectoryView,
@@ -87,7 +87,7 @@ def test_status_lines() -> None:
 
 @dataclass
 class FakeSession:
-    """The parts of server.app.ClientSession the view uses."""
+    """The parts of server.web.app.ClientSession the view uses."""
 
     app: Any
     gui: Any
@@ -174,8 +174,8 @@ def test_points_colours_marker_and_click(world) -> None:
 
 
 def test_estimate_button_fills_a_missing_track_by_visual_odometry(tmp_path: Path) -> None:
-    from annotator.videowrite import write_h264
-    from server.ingest import ingest
+    from annotator.media.videowrite import write_h264
+    from server.runs.ingest import ingest
     from tests.test_odometry import render_pinhole_clip  # a true pinhole drive with a turn
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

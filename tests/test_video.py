@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from annotator.video import (
+from annotator.media.video import (
     DEFAULT_FPS,
     I420,
     DecodeStats,
@@ -25,7 +25,7 @@ from annotator.video import (
     open_source,
     rgb_from_i420,
 )
-from annotator.videowrite import write_h264
+from annotator.media.videowrite import write_h264
 
 BARCODE_BITS = 10  # frame indices 0..1023
 W, H = 320, 192  # small, even, not the display box's aspect ratio

@@ -19,10 +19,10 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from ..anchors import Anchor, anchors_from_labels, segments_from_anchors
-from ..categories import DEFAULT_CATEGORIES
-from ..interchange import AnchorSet, VideoInfo, anchor_set_to_json
-from ..videowrite import write_h264
+from ..core.anchors import Anchor, anchors_from_labels, segments_from_anchors
+from ..core.categories import DEFAULT_CATEGORIES
+from ..formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json
+from ..media.videowrite import write_h264
 from .plan import CODES, driver_anchors
 from .render import Renderer
 from .styles import ZONE_STYLES

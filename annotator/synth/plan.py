@@ -19,12 +19,11 @@ pulled out in front of it.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
-from typing import Sequence
-
-from ..anchors import Anchor, Segment
+from ..core.anchors import Anchor, Segment
 
 SR, TR, AT = "SR", "TR", "AT"
 CODES: tuple[str, ...] = (SR, TR, AT)

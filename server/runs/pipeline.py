@@ -1,0 +1,371 @@
+"""Training runs and predictions: wires the method (``annotator``) to the store.
+
+A run trains an encoder on one video's frame cache from its anchors, then embeds every frame,
+computes DS against the training frames, builds one SCP per category and stores the labels.
+Everything a later prediction needs lives in the run folder:
+
+    runs/run-NNNN/checkpoint.pt           encoder (atomic, written every epoch)
+    runs/run-NNNN/embeddings-vVVV.npy     z of every frame of video VVV (training video first)
+    runs/run-NNNN/profiles.npz            scp(c) rows, class centroids, typical frames, codes,
+                                          bins, sigma, labelling rule, smoothing seconds
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from annotator.core.anchors import reference_labels
+from annotator.core.atomic import write_atomically
+from annotator.media.framecache import FrameCache, open_cache
+from annotator.method.ds import DEFAULT_BINS, ds_histograms
+from annotator.method.embed import embed_frames, load_model, save_embeddings
+from annotator.method.evaluation import evaluate
+from annotator.method.labelling import (
+    DEFAULT_MIN_MEMBERS,
+    DEFAULT_SIGMA,
+    RULES,
+    Profiles,
+    build_profiles,
+    category_similarity_matrix,
+    class_centroids,
+    frame_scores,
+    js_divergence_matrix,
+    labels_from_scores,
+    smoothing_window,
+)
+from annotator.method.train import TrainConfig, config_from_dict, train
+from store import Run, Store, Video
+
+from .paths import DataDir
+
+StepProgress = Callable[[int, int, float, float], None]  # step, total, loss, eta_s
+FrameProgress = Callable[[int, int], None]  # done, total
+PRESETS = ("fast", "paper")
+
+
+class PipelineError(ValueError):
+    """A run or prediction that cannot be made as asked (no cache, too few anchors …)."""
+
+
+# The fast preset's labelling (beyond the paper, docs/method.md section 5): nearest class
+# centroid, scores averaged over a centred 2 s window before the argmin.
+FAST_RULE = "centroid"
+FAST_SMOOTH_SECONDS = 2.0
+FAST_MIRROR_AVERAGE = True  # the fast preset trains with mirrors: embed both views (annotator.method.embed)
+
+
+@dataclass(frozen=True)
+class ProfileConfig:
+    """How frames are labelled (paper §III-D, and the options beyond it); stored with every run.
+
+    ``bins``, ``sigma``, ``min_members``: DS and Algorithm 1 (the SCPs are built for every run).
+    ``rule``: "ds_scp" (the paper's argmin JS) or "centroid" (nearest class-mean embedding).
+    ``smooth_seconds``: per-category scores are averaged over a centred window this long before
+    the argmin (0 = per frame, the paper's); online labels then arrive half a window late.
+    ``mirror_average``: every frame is embedded with its mirror image (annotator.method.embed), for
+    this run's training video and every video it labels, offline and online.
+    """
+
+    bins: int = DEFAULT_BINS
+    sigma: float = DEFAULT_SIGMA
+    min_members: int = DEFAULT_MIN_MEMBERS
+    rule: str = "ds_scp"
+    smooth_seconds: float = 0.0
+    mirror_average: bool = False
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise PipelineError(f"labelling rule {self.rule!r}: expected one of {', '.join(RULES)}")
+        if not 0 <= self.smooth_seconds <= 60:
+            raise PipelineError(f"smooth_seconds: expected 0 to 60 seconds, got {self.smooth_seconds!r}")
+
+
+@dataclass
+class RunHooks:
+    """Callbacks a caller (CLI progress bar, background job) may pass; all optional."""
+
+    train_progress: StepProgress | None = None
+    embed_progress: FrameProgress | None = None
+    should_stop: Callable[[], bool] | None = None
+    stage: Callable[[str], None] | None = None  # "training", "embedding", "profiling", "storing"
+
+    def say(self, stage: str) -> None:
+        if self.stage is not None:
+            self.stage(stage)
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """The finished run row and the labelling of its training video."""
+
+    run: Run
+    labels: np.ndarray | None
+    notes: list[str] = field(default_factory=list)
+
+
+def video_cache(data: DataDir, video: Video) -> FrameCache:
+    """The frame cache of a stored video, or PipelineError saying how to rebuild it."""
+    cache = open_cache(data.cache, video.fingerprint)
+    if cache is None:
+        raise PipelineError(f"video {video.id} ({video.name}): its frame cache is missing; run: scenemark ingest {video.path}")
+    return cache
+
+
+def train_config_for(preset: str, fps: float, **overrides) -> TrainConfig:
+    """The preset's TrainConfig for a video at ``fps`` (delta derives from fps), with overrides."""
+    if preset not in PRESETS:
+        raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
+    make = TrainConfig.paper if preset == "paper" else TrainConfig.fast
+    return make(fps=fps, **{k: v for k, v in overrides.items() if v is not None})
+
+
+def profile_config_for(preset: str, **overrides) -> ProfileConfig:
+    """The preset's labelling: the paper's DS/SCP per frame for ``paper``; for ``fast`` the
+    nearest class centroid smoothed over FAST_SMOOTH_SECONDS, on mirror-averaged embeddings.
+    Overrides that are None are ignored."""
+    if preset not in PRESETS:
+        raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
+    fast = {"rule": FAST_RULE, "smooth_seconds": FAST_SMOOTH_SECONDS, "mirror_average": FAST_MIRROR_AVERAGE}
+    base = fast if preset == "fast" else {}
+    return ProfileConfig(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
+
+
+def run_codes(store: Store, anchors, typical: dict[str, int]) -> list[str]:
+    """Categories a run can learn: those (in project order) that have an anchor or a typical frame."""
+    used = {a.label for a in anchors} | set(typical)
+    return [c.code for c in store.categories() if c.code in used]
+
+
+def embeddings_path(data: DataDir, run_id: int, video_id: int) -> Path:
+    return data.run_dir(run_id) / f"embeddings-v{video_id:04d}.npy"
+
+
+def create_training_run(store: Store, video: Video, preset: str, config: TrainConfig, profile: ProfileConfig) -> Run:
+    """A queued run row holding the configuration and the anchor revision it will train on."""
+    return store.create_run(
+        video.id,
+        preset,
+        {"train": asdict(config), "profile": asdict(profile)},
+        anchor_revision=store.anchor_revision(video.id),
+    )
+
+
+def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None = None, device: str | None = None) -> RunOutcome:
+    """Train, embed, profile and label the training video of a queued run; the row tracks each outcome."""
+    hooks = hooks or RunHooks()
+    run = store.get_run(run_id)
+    video = store.get_video(run.video_id)
+    config = config_from_dict(run.config["train"])
+    profile = ProfileConfig(**run.config["profile"])
+    snapshot = store.training_snapshot(video.id)
+    store.update_run(run.id, status="running", anchor_revision=snapshot.anchor_revision)
+    try:
+        if len(snapshot.anchors) < 3:
+            raise PipelineError(
+                f"video {video.id} ({video.name}) has {len(snapshot.anchors)} anchors; training needs at least 3"
+            )
+        cache = video_cache(data, video)
+        codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
+        out_dir = data.run_dir(run.id)
+        hooks.say("training")
+        result = train(
+            cache.model_frames,
+            list(snapshot.anchors),  # Anchor objects: category pairing needs their labels
+            config,
+            out_dir=out_dir,
+            progress=hooks.train_progress,
+            should_stop=hooks.should_stop,
+            device=device,
+        )
+        if result.cancelled:
+            run = store.update_run(run.id, status="cancelled", checkpoint_path=str(result.checkpoint_path))
+            return RunOutcome(run, None, result.notes)
+
+        def stopped() -> RunOutcome | None:
+            # A cancel that arrives after training still stops the run between stages.
+            if hooks.should_stop is not None and hooks.should_stop():
+                cancelled = store.update_run(run.id, status="cancelled", checkpoint_path=str(result.checkpoint_path))
+                return RunOutcome(cancelled, None, result.notes + ["cancelled after training"])
+            return None
+
+        if (out := stopped()) is not None:
+            return out
+        hooks.say("embedding")
+        model = load_model(result.checkpoint_path, device=device)
+        z = embed_frames(
+            model, cache.model_frames, progress=hooks.embed_progress, device=device, mirror_average=profile.mirror_average
+        )
+        z_path = save_embeddings(embeddings_path(data, run.id, video.id), z)
+
+        if (out := stopped()) is not None:
+            return out
+        hooks.say("profiling")
+        ref = reference_labels(snapshot.anchors, cache.n_frames, codes)
+        ds = ds_histograms(z, z, bins=profile.bins)
+        typical = {i: snapshot.typical_frames.get(code) for i, code in enumerate(codes)}
+        profiles = build_profiles(ds, typical, ref, sigma=profile.sigma, min_members=profile.min_members)
+        centroids = class_centroids(z, ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
+        save_profiles(out_dir / "profiles.npz", profiles, centroids, codes, profile)
+        if profile.rule == "ds_scp":
+            scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
+        else:
+            scores = frame_scores(profile.rule, z, centroids=centroids)
+        labels, divergences = labels_from_scores(scores, smoothing_window(profile.smooth_seconds, video.fps))
+
+        hooks.say("storing")
+        store.put_predictions(run.id, video.id, labels, divergences, codes=codes)
+        metrics = {
+            "losses": [float(x) for x in result.losses],
+            "train_seconds": result.seconds,
+            "sampling_notes": result.notes,
+            "profile_notes": profiles.notes,
+            "typical_frames": dict(zip(codes, profiles.typical_frames)),
+            "typical_auto_chosen": dict(zip(codes, profiles.auto_chosen)),
+            "codes": codes,
+            "s_tilde": _nan_to_none(category_similarity_matrix(z, ref, len(codes))),
+            "training_video": evaluate(labels, ref, len(codes), codes=codes, anchor_frames=[a.frame for a in snapshot.anchors]),
+        }
+        run = store.update_run(
+            run.id, status="done", checkpoint_path=str(result.checkpoint_path), embeddings_path=str(z_path), metrics=metrics
+        )
+        return RunOutcome(run, labels, result.notes + profiles.notes)
+    except BaseException as exc:
+        store.update_run(run.id, status="failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+
+
+def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig) -> None:
+    """profiles.npz, written through a temp file so a reader never sees half of it."""
+    write_atomically(
+        path,
+        lambda f: np.savez(
+            f,
+            profiles=profiles.profiles,
+            centroids=centroids,
+            typical_frames=np.asarray(profiles.typical_frames),
+            auto_chosen=np.asarray(profiles.auto_chosen),
+            codes=np.asarray(codes),
+            bins=config.bins,
+            sigma=config.sigma,
+            rule=config.rule,
+            smooth_seconds=config.smooth_seconds,
+            mirror_average=config.mirror_average,
+        ),
+    )
+
+
+@dataclass(frozen=True)
+class StoredProfiles:
+    """What a finished run labels with: SCPs, class centroids, codes and the labelling settings."""
+
+    profiles: np.ndarray
+    codes: list[str]
+    bins: int
+    centroids: np.ndarray | None = None  # None in runs made before the centroid rule existed
+    rule: str = "ds_scp"
+    smooth_seconds: float = 0.0
+    mirror_average: bool = False  # how this run embeds every video (annotator.method.embed)
+
+    def scores(self, z: np.ndarray, z_train: np.ndarray) -> np.ndarray:
+        """Per-frame scores (N, C) of embeddings ``z`` under this run's rule, before smoothing."""
+        return frame_scores(self.rule, z, train_z=z_train, profiles=self.profiles, bins=self.bins, centroids=self.centroids)
+
+
+def load_profiles(path: Path) -> StoredProfiles:
+    with np.load(path) as f:
+        extra = {}
+        if "rule" in f:
+            extra = {"centroids": f["centroids"], "rule": str(f["rule"]), "smooth_seconds": float(f["smooth_seconds"]),
+                     "mirror_average": bool(f["mirror_average"])}
+        return StoredProfiles(f["profiles"], [str(c) for c in f["codes"]], int(f["bins"]), **extra)
+
+
+def finished_run(store: Store, run_id: int) -> Run:
+    run = store.get_run(run_id)
+    if run.status != "done":
+        raise PipelineError(f"run {run_id} is {run.status}; predictions need a finished (done) run")
+    return run
+
+
+def predict_video(
+    store: Store, data: DataDir, run_id: int, video_id: int, *, progress: FrameProgress | None = None, device: str | None = None
+) -> np.ndarray:
+    """Label every frame of a stored video with a finished run (DS against the run's training frames)."""
+    run = finished_run(store, run_id)
+    video = store.get_video(video_id)
+    stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
+    z_train = np.load(embeddings_path(data, run.id, run.video_id), mmap_mode="r")
+    z = video_embeddings(store, data, run, video, progress=progress, device=device)
+    scores = stored.scores(z, np.asarray(z_train))
+    labels, divergences = labels_from_scores(scores, smoothing_window(stored.smooth_seconds, video.fps))
+    store.put_predictions(run.id, video.id, labels, divergences, codes=stored.codes)
+    return labels
+
+
+def video_embeddings(
+    store: Store, data: DataDir, run: Run, video: Video, *, progress: FrameProgress | None = None, device: str | None = None
+) -> np.ndarray:
+    """z of every frame of ``video`` under the run's encoder, computed once and kept in the run folder."""
+    path = embeddings_path(data, run.id, video.id)
+    if path.exists():
+        return np.load(path)
+    cache = video_cache(data, video)
+    model = load_model(run.checkpoint_path, device=device)
+    mirror = load_profiles(data.run_dir(run.id) / "profiles.npz").mirror_average
+    z = embed_frames(model, cache.model_frames, progress=progress, device=device, mirror_average=mirror)
+    save_embeddings(path, z)
+    return z
+
+
+def report(store: Store, data: DataDir, run_id: int, video_id: int | None = None) -> dict:
+    """Table I (TP/AG/FN/unreviewed from stored verdicts), accuracy, confusion and S̃ for one video."""
+    run = finished_run(store, run_id)
+    video = store.get_video(video_id if video_id is not None else run.video_id)
+    pred = store.predictions(run.id, video.id)
+    if pred is None:
+        raise PipelineError(f"run {run.id} has no predictions for video {video.id}; run: scenemark predict {run.id} {video.id}")
+    codes = list(pred.codes)
+    anchors = store.anchors(video.id)
+    unknown = sorted({a.label for a in anchors} - set(codes))
+    # Reference labels of categories the run never learned count as mismatches of their own index.
+    all_codes = codes + unknown
+    ref = reference_labels(anchors, video.frame_count, all_codes)
+    spans = [(v.start_frame, v.end_frame, 1 if v.verdict == "AG" else 2) for v in store.verdicts(run.id, video.id)]
+    result = evaluate(
+        np.asarray(pred.label_index), ref, len(all_codes), codes=all_codes, verdicts=spans, anchor_frames=[a.frame for a in anchors]
+    )
+    z = video_embeddings(store, data, run, video)
+    result["s_tilde"] = _nan_to_none(category_similarity_matrix(z, ref, len(all_codes)))
+    result["run"] = run.id
+    result["video"] = {"id": video.id, "name": video.name, "frames": video.frame_count}
+    result["training_video"] = video.id == run.video_id
+    return result
+
+
+def _nan_to_none(m: np.ndarray) -> list:
+    return [[None if not np.isfinite(x) else float(x) for x in row] for row in np.asarray(m)]
+
+
+def dumps(obj: dict) -> str:
+    return json.dumps(obj, indent=2, allow_nan=False)
+
+
+def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None = None):
+    """An OnlineLabeler for a finished run (its encoder, training embeddings, SCPs, centroids and
+    rule), its codes, and the run's smoothing in seconds (turn it into frames with the source's fps)."""
+    from annotator.method.online import OnlineLabeler
+
+    run = finished_run(store, run_id)
+    stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
+    z_train = np.load(embeddings_path(data, run.id, run.video_id))
+    model = load_model(run.checkpoint_path, device=device)
+    labeler = OnlineLabeler(
+        model, z_train, stored.profiles, stored.bins, device=device, rule=stored.rule, centroids=stored.centroids,
+        mirror_average=stored.mirror_average,
+    )
+    return labeler, stored.codes, stored.smooth_seconds

@@ -1,0 +1,102 @@
+"""Play a stored video "as a camera": each frame the player shows is labelled online, from its pixels.
+
+With *Label live* on, every frame the page shows goes through the reviewed run's encoder, DS against
+the training video and the SCPs one at a time (``annotator.method.online``), exactly as
+``scenemark predict RUN SOURCE --online`` labels a camera: no stored embedding or prediction is
+used. The panel shows the live label, its JS-D to each category and the latency. Frames arrive
+through the session's frame listener (newest wins), so when labelling is slower than playback,
+frames are skipped rather than queued, as with a real camera.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def live_markdown(frame: int, codes: list[str], label: int, divergences: np.ndarray, ms: float, score: str = "JS-D") -> str:
+    """The panel text for one live-labelled frame (``score`` names the rule's per-category score)."""
+    js = " · ".join(f"{c} {d:.3f}" for c, d in zip(codes, divergences))
+    return f"Live label of frame {frame}: **{codes[label]}** ({ms:.1f} ms) · {score} {js}"
+
+
+@dataclass
+class LiveView:
+    """One browser's live-labelling panel."""
+
+    session: Any  # server.web.app.ClientSession
+    handles: dict[str, Any] = field(default_factory=dict)
+    labeler: Any = None
+    codes: list[str] = field(default_factory=list)
+    run_id: int | None = None
+    last_ms: float | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @classmethod
+    def attach(cls, session: Any) -> "LiveView":
+        """Build the panel for ``session`` and follow its frames and reviewed run."""
+        view = cls(session)
+        gui = session.gui
+        with gui.add_folder("Live (as a camera)", expand_by_default=False):
+            toggle = gui.add_checkbox("Label live", initial_value=False,
+                                      hint="label each shown frame from its pixels, as a camera would be")
+            toggle.on_update(lambda _: view.on_toggle())
+            status = gui.add_markdown("Off. Play the video with *Label live* on to see online labels.")
+        view.handles.update(toggle=toggle, status=status)
+        view.set_run(getattr(session, "review_run", None))
+        session.frame_listeners.append(view.on_frame)
+        session.run_listeners.append(view.set_run)
+        session.panels["live"] = view
+        return view
+
+    def set_run(self, run: Any) -> None:
+        """Forget the loaded model when the reviewed run changes (it loads again when needed)."""
+        with self._lock:
+            self.labeler, self.codes = None, []
+            self.run_id = run.id if run is not None and getattr(run, "status", None) == "done" else None
+
+    def on_toggle(self) -> None:
+        if self.handles["toggle"].value:
+            self.on_frame(self.session.frame)
+        else:
+            self.handles["status"].content = "Off."
+
+    def _load(self) -> bool:
+        if self.labeler is not None:
+            return True
+        if self.run_id is None:
+            self.handles["status"].content = "No model yet: train one (Train) to label live."
+            return False
+        from server.runs.pipeline import online_labeler
+
+        app = self.session.app
+        # Frames come in any order as the user scrubs: each is labelled on its own (no smoothing).
+        self.labeler, self.codes, _ = online_labeler(app.store, app.data, self.run_id)
+        return True
+
+    def on_frame(self, frame: int) -> None:
+        """Label ``frame`` from its cached model pixels when *Label live* is on (a frame listener)."""
+        if not self.handles["toggle"].value:
+            return
+        with self._lock:
+            try:
+                if not self._load():
+                    return
+                pixels = np.asarray(self.session.app.cache.model_frames[frame])[None]
+                t = time.perf_counter()
+                labels, divergences = self.labeler.label(pixels)
+                self.last_ms = (time.perf_counter() - t) * 1e3
+                score = "JS-D" if self.labeler.rule == "ds_scp" else "centroid distance"
+                self.handles["status"].content = live_markdown(
+                    frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms, score
+                )
+            except Exception as exc:  # shown in the panel; playback goes on
+                log.exception("live labelling failed")
+                self.handles["status"].content = f"Not done: {exc}"

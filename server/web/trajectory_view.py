@@ -1,0 +1,366 @@
+"""The drive's trajectory, top-down in the 3D view, coloured like the paper's Fig. 5d.
+
+Every frame's position is a point; by default it is coloured by the similarity of that frame to the
+current one under the reviewed run's encoder (red = 1, blue = -1), or by predicted or reference
+label. A marker follows the current frame during playback, and a click near the track jumps the
+video to the nearest frame. A video without a trajectory gets a clear "no trajectory" state.
+
+The pure parts (positions, colours, picking) are functions over numpy arrays; ``TrajectoryView``
+wires them to one browser session (its own scene, so two browsers can look at different frames).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from annotator.core.anchors import NO_LABEL, reference_labels
+from annotator.core.categories import hex_to_rgb
+from annotator.formats.trajectory import Trajectory as TrackSamples
+from annotator.odometry.resample import nearest_frame, resample_to_frames
+
+log = logging.getLogger(__name__)
+
+COLOUR_MODES = ("Similarity to this frame", "Predicted label", "Reference label")
+NO_LABEL_RGB = (150, 150, 150)
+PICK_RADIUS_FRACTION = 0.05  # a click counts when within 5 % of the track's extent of a point
+COLOUR_UPDATE_MIN_S = 0.1  # similarity colours follow playback at most 10 times a second
+SOURCES_WITHOUT_SCALE = ("odometry", "visual odometry", "vo")
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+def frame_positions(frames: np.ndarray, xs: np.ndarray, ys: np.ndarray, n_frames: int) -> np.ndarray:
+    """(n_frames, 2) metres, one row per video frame: given samples, linear between them, NaN outside."""
+    samples = TrackSamples(np.asarray(frames, np.int64), np.stack([np.asarray(xs, float), np.asarray(ys, float)], 1), "xy")
+    return resample_to_frames(samples, n_frames)
+
+
+def similarity_colors(sims: np.ndarray) -> np.ndarray:
+    """(N,) similarities in [-1, 1] -> (N, 3) uint8 RGB on the jet scale: -1 blue, 0 green, 1 red."""
+    s = np.clip(np.nan_to_num(np.asarray(sims, np.float64), nan=-1.0), -1.0, 1.0)
+    levels = np.round((s + 1.0) * 127.5).astype(np.uint8)
+    bgr = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
+    return np.ascontiguousarray(bgr[:, ::-1])
+
+
+def label_colors(labels: np.ndarray, codes: Sequence[str], colors: dict[str, str]) -> np.ndarray:
+    """(N,) category indices into ``codes`` (NO_LABEL = -1) -> (N, 3) uint8 in the categories' colours."""
+    palette = np.array([hex_to_rgb(colors.get(c, "#969696")) for c in codes] + [NO_LABEL_RGB], np.uint8)
+    idx = np.asarray(labels, np.int64)
+    idx = np.where((idx < 0) | (idx >= len(codes)), len(codes), idx)
+    return palette[idx]
+
+
+def ray_ground_point(origin: Sequence[float], direction: Sequence[float], ground_z: float = 0.0) -> np.ndarray | None:
+    """Where a click ray meets the ground plane z = ``ground_z`` ((x, y)), or None if it never does."""
+    o, d = np.asarray(origin, np.float64), np.asarray(direction, np.float64)
+    if abs(d[2]) < 1e-9:
+        return None
+    t = (ground_z - o[2]) / d[2]
+    if t < 0:
+        return None
+    return (o + t * d)[:2]
+
+
+def pick_frame(positions: np.ndarray, point_xy: np.ndarray | None, radius: float) -> int | None:
+    """The frame whose position is nearest ``point_xy`` if within ``radius`` metres, else None."""
+    if point_xy is None or not np.isfinite(positions).any():
+        return None
+    frame = nearest_frame(positions, point_xy)
+    return frame if float(np.hypot(*(positions[frame] - point_xy))) <= radius else None
+
+
+@dataclass(frozen=True)
+class TrackGeometry:
+    """Positions recentred for the scene (viser sends float32; big coordinates lose precision)."""
+
+    positions: np.ndarray  # (N, 2) metres, NaN where unknown
+    centre: np.ndarray  # (2,) subtracted from positions for the scene
+    extent: float  # the larger side of the bounding box, metres (>= 1)
+
+    @classmethod
+    def of(cls, positions: np.ndarray) -> "TrackGeometry":
+        """Centre and extent of the known positions."""
+        known = positions[np.isfinite(positions).all(axis=1)]
+        lo, hi = known.min(axis=0), known.max(axis=0)
+        return cls(positions, (lo + hi) / 2, float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0)))
+
+    def scene_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) float32 points of the known frames in scene units, and their frame indices (M,)."""
+        known = np.flatnonzero(np.isfinite(self.positions).all(axis=1))
+        xy = self.positions[known] - self.centre
+        return np.column_stack([xy, np.zeros(len(known))]).astype(np.float32), known
+
+    def scene_xy(self, frame: int) -> np.ndarray | None:
+        """The frame's position in scene units, or None when unknown."""
+        p = self.positions[frame]
+        return None if not np.isfinite(p).all() else p - self.centre
+
+
+def trajectory_status(source: str | None, n_known: int, n_frames: int, has_embeddings: bool) -> str:
+    """The line under the view: where the track came from, coverage, and what colouring can do."""
+    if source is None:
+        return (
+            "**No trajectory** for this video. Import one with "
+            "`scenemark ingest VIDEO --trajectory track.csv` (frame,x,y or frame,lat,lon), or press "
+            "*Estimate trajectory from the video* (visual odometry, scale unknown)."
+        )
+    scale = " · scale unknown (estimated from the video)" if source.lower() in SOURCES_WITHOUT_SCALE else " · metres"
+    parts = [f"Trajectory: {source}{scale} · {n_known}/{n_frames} frames placed"]
+    if not has_embeddings:
+        parts.append("similarity colours need a trained model: train one, or colour by label")
+    return " · ".join(parts)
+
+
+# ----------------------------------------------------------------------------- the view
+
+
+@dataclass
+class TrajectoryView:
+    """One browser's trajectory view: its scene nodes, colour mode and follow-the-frame marker."""
+
+    session: Any  # server.web.app.ClientSession
+    geometry: TrackGeometry | None = None
+    frame_ids: np.ndarray | None = None
+    source: str | None = None
+    embeddings: np.ndarray | None = None
+    predicted: np.ndarray | None = None
+    predicted_codes: tuple[str, ...] = ()
+    handles: dict[str, Any] = field(default_factory=dict)
+    _points: Any = None
+    _marker: Any = None
+    _frame: int = 0
+    _last_colour_time: float = 0.0
+    _colour_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _pending: threading.Event = field(default_factory=threading.Event, repr=False)
+    _closed: bool = False
+    _estimating: bool = False
+    _click_registered: bool = False
+
+    # -------------------------------------------------------------- building
+
+    @classmethod
+    def attach(cls, session: Any) -> "TrajectoryView":
+        """Build the view for ``session`` and subscribe it to frame, run and anchor changes."""
+        view = cls(session)
+        view._build_gui()
+        view.load_track()
+        view.set_run(getattr(session, "review_run", None))
+        session.frame_listeners.append(view.on_frame)
+        session.run_listeners.append(view.set_run)
+        session.app.listeners.append(view.on_snapshot)
+        session.close_listeners.append(view.close)
+        session.panels["trajectory"] = view
+        threading.Thread(target=view._colour_worker, name="trajectory-colours", daemon=True).start()
+        return view
+
+    @property
+    def scene(self):
+        """This browser's scene (the shared server scene when there is no client, as in tests)."""
+        client = self.session.client
+        return client.scene if client is not None else self.session.app.server.scene
+
+    def _build_gui(self) -> None:
+        gui = self.session.gui
+        with gui.add_folder("Trajectory", expand_by_default=True):
+            mode = gui.add_dropdown("Colour by", COLOUR_MODES, initial_value=COLOUR_MODES[0])
+            mode.on_update(lambda _: self.recolour())
+            status = gui.add_markdown("")
+            estimate = gui.add_button("Estimate trajectory from the video", hint="monocular visual odometry; scale unknown")
+            estimate.on_click(lambda _: self.start_estimate())
+        self.handles.update(colour_by=mode, status=status, estimate=estimate)
+
+    def load_track(self) -> None:
+        """Read the video's trajectory from the store and put it in the scene (or the no-track state)."""
+        app = self.session.app
+        track = app.store.trajectory(app.video.id)
+        if track is None or len(track.frames) == 0:
+            self.geometry, self.source = None, None
+            self._update_status()
+            return
+        positions = frame_positions(track.frames, track.x, track.y, app.cache.n_frames)
+        if not np.isfinite(positions).any():
+            self.geometry, self.source = None, None
+            self._update_status()
+            return
+        self.geometry, self.source = TrackGeometry.of(positions), track.source
+        points, self.frame_ids = self.geometry.scene_points()
+        size = self.geometry.extent / 250
+        self._points = self.scene.add_point_cloud(
+            "/trajectory/points", points, self._colours(), point_size=size, point_shape="circle", precision="float32"
+        )
+        self._marker = self.scene.add_icosphere("/trajectory/here", radius=size * 4, color=(20, 20, 20))
+        if not self._click_registered:
+            self.scene.on_click()(self._on_click)
+            self._click_registered = True
+        self._place_camera()
+        self._update_status()
+        self.on_frame(self.session.frame)
+
+    def start_estimate(self) -> threading.Thread | None:
+        """Estimate the track by visual odometry in a background thread (the page stays live)."""
+        if self.geometry is not None and self.source != "vo":
+            self.handles["status"].content = (
+                f"Trajectory: {self.source} is imported and wins over an estimate "
+                "(`scenemark trajectory estimate VIDEO --replace` overwrites it)"
+            )
+            return None
+        if self._estimating:
+            return None
+        self._estimating = True
+        thread = threading.Thread(target=self._estimate, name="trajectory-vo", daemon=True)
+        thread.start()
+        return thread
+
+    def _estimate(self) -> None:
+        from server.runs.ingest import estimate_trajectory_for
+
+        app = self.session.app
+        status = self.handles["status"]
+
+        def progress(done: int, total: int | None) -> None:
+            status.content = f"Estimating the trajectory by visual odometry: frame {done} of {total or app.cache.n_frames}"
+
+        try:
+            estimate_trajectory_for(app.store, app.data, app.video, progress=progress)
+            self.load_track()
+            app.publish()  # other browsers pick the new track up from the snapshot
+        except Exception as exc:  # shown in the page; the stored track is unchanged on failure
+            status.content = f"Not done: {exc}"
+            log.exception("trajectory estimate failed")
+        finally:
+            self._estimating = False
+
+    def _place_camera(self) -> None:
+        client = self.session.client
+        if client is None or self.geometry is None:
+            return
+        height = self.geometry.extent * 1.3
+        # Top-down with north up: a hair of y offset keeps the view direction off the up axis.
+        client.camera.position = (0.0, -height * 0.02, height)
+        client.camera.look_at = (0.0, 0.0, 0.0)
+        client.camera.up_direction = (0.0, 1.0, 0.0)
+
+    def _update_status(self) -> None:
+        n_known = 0 if self.frame_ids is None or self.geometry is None else len(self.frame_ids)
+        self.handles["status"].content = trajectory_status(
+            self.source, n_known, self.session.app.cache.n_frames, self.embeddings is not None
+        )
+
+    # -------------------------------------------------------------- data from the run and anchors
+
+    def set_run(self, run: Any) -> None:
+        """Use ``run``'s embeddings and predictions for this video (None: no model yet)."""
+        app = self.session.app
+        self.embeddings, self.predicted, self.predicted_codes = None, None, ()
+        if run is not None and getattr(run, "status", None) == "done":
+            from server.runs.pipeline import embeddings_path  # server wiring: the run folder layout
+
+            path = embeddings_path(app.data, run.id, app.video.id)
+            if path.exists():
+                self.embeddings = np.load(path, mmap_mode="r")
+            pred = app.store.predictions(run.id, app.video.id)
+            if pred is not None:
+                self.predicted, self.predicted_codes = np.asarray(pred.label_index), tuple(pred.codes)
+        self._update_status()
+        self.recolour()
+
+    def on_snapshot(self, _snapshot: Any) -> None:
+        """Anchors or categories changed: reference colours (and label colours) follow; a video
+        that had no track picks up one estimated meanwhile (in another browser)."""
+        if self.geometry is None and not self._estimating:
+            if self.session.app.store.trajectory(self.session.app.video.id) is not None:
+                self.load_track()
+            return
+        if self.handles["colour_by"].value != COLOUR_MODES[0]:
+            self.recolour()
+
+    # -------------------------------------------------------------- colours and marker
+
+    def _colours(self) -> np.ndarray:
+        """Colours of the scene points under the current mode."""
+        assert self.geometry is not None and self.frame_ids is not None
+        mode = self.handles["colour_by"].value
+        app = self.session.app
+        snapshot = app.snapshot
+        colors = {c.code: c.color for c in snapshot.categories} if snapshot is not None else {}
+        if mode == COLOUR_MODES[1] and self.predicted is not None:
+            return label_colors(self.predicted[self.frame_ids], self.predicted_codes, colors)
+        if mode == COLOUR_MODES[2] or (mode == COLOUR_MODES[1] and self.predicted is None):
+            codes = [c.code for c in snapshot.categories] if snapshot is not None else []
+            anchors = list(snapshot.anchors) if snapshot is not None else []
+            ref = reference_labels(anchors, app.cache.n_frames, codes) if codes else np.full(app.cache.n_frames, NO_LABEL)
+            return label_colors(ref[self.frame_ids], codes, colors)
+        if self.embeddings is None:
+            return np.full((len(self.frame_ids), 3), NO_LABEL_RGB, np.uint8)
+        z = np.asarray(self.embeddings[self.frame_ids], np.float32)
+        return similarity_colors(z @ np.asarray(self.embeddings[self._frame], np.float32))
+
+    def recolour(self) -> None:
+        """Recompute every point's colour now."""
+        if self.geometry is None or self._points is None:
+            return
+        with self._colour_lock:
+            if self._closed:  # the scene nodes are gone with the session
+                return
+            self._points.colors = self._colours()
+            self._last_colour_time = time.monotonic()
+
+    def on_frame(self, frame: int) -> None:
+        """The session shows ``frame``: move the marker; similarity colours follow (throttled)."""
+        self._frame = int(frame)
+        if self.geometry is None or self._marker is None or self._closed:
+            return
+        xy = self.geometry.scene_xy(self._frame)
+        self._marker.visible = xy is not None
+        if xy is not None:
+            self._marker.position = (float(xy[0]), float(xy[1]), 0.0)
+        if self.handles["colour_by"].value == COLOUR_MODES[0] and self.embeddings is not None:
+            self._pending.set()
+
+    def _colour_worker(self) -> None:
+        # Latest frame wins: at most one recolour per COLOUR_UPDATE_MIN_S, the newest frame last.
+        while not self._closed:
+            if not self._pending.wait(timeout=0.5):
+                continue
+            wait = COLOUR_UPDATE_MIN_S - (time.monotonic() - self._last_colour_time)
+            if wait > 0:
+                time.sleep(wait)
+            self._pending.clear()
+            try:
+                self.recolour()
+            except Exception:  # a closed client must not kill the worker with a traceback storm
+                log.exception("trajectory recolour failed")
+
+    def _on_click(self, event: Any) -> None:
+        if self.geometry is None or (self.session.client is not None and event.client_id != self.session.client.client_id):
+            return
+        ground = ray_ground_point(event.ray_origin, event.ray_direction)
+        point = None if ground is None else ground + self.geometry.centre
+        frame = pick_frame(self.geometry.positions, point, PICK_RADIUS_FRACTION * self.geometry.extent)
+        if frame is not None:
+            self.session.seek(frame)
+
+    def close(self) -> None:
+        """Stop the colour worker and leave the scene and the app's listeners (the session is closing)."""
+        with self._colour_lock:  # a recolour in progress finishes first
+            self._closed = True
+        self._pending.set()
+        try:
+            self.session.app.listeners.remove(self.on_snapshot)
+        except ValueError:
+            pass
+        for node in (self._points, self._marker):
+            if node is not None:
+                try:
+                    node.remove()
+                except Exception:  # the browser (and its scene) may already be gone
+                    pass
