@@ -22,6 +22,10 @@ DEFAULT_CATEGORIES: tuple[Category, ...] = (
     Category("AT", "alerting traffic", "#ef4444"),
 )
 
+# The colour of frames without a label (before the first anchor, or a label no category has):
+# the timeline strips and the trajectory view draw them alike.
+NO_LABEL_RGB = (160, 160, 160)
+
 _CODE_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,15}$")
 _COLOR_RE = re.compile(r"^#[0-9a-fA-F]{6}$")
 
