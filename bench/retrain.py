@@ -51,9 +51,9 @@ def main() -> int:
         page.wait_shown()
         before = {r.id for r in store.list_runs(part1.video.id)}
         review = page.panels["review"]
-        review.handles["preset"].value = args.preset
+        review.handles.preset.value = args.preset
         t0 = time.perf_counter()
-        page.handles["Train"].value = True
+        page.buttons["Train"].value = True
         latencies, stages, rng = [], {}, random.Random(0)
         while True:
             run = page.review_run
@@ -65,7 +65,7 @@ def main() -> int:
             # Scrub while the worker trains: slider message -> frame shown, in this process.
             frame = rng.randrange(part1.video.frame_count)
             t = time.perf_counter()
-            page.handles["slider"].value = frame
+            page.player.slider.value = frame
             page.wait_shown()
             latencies.append((time.perf_counter() - t) * 1e3)
             time.sleep(0.2)

@@ -53,7 +53,9 @@ from websockets.sync.client import connect
 from annotator.core.anchors import Anchor
 from server.runs.ingest import IngestResult, ingest
 from server.runs.paths import DataDir
-from server.web.app import AnnotatorApp, ClientSession
+from server.web.app import AnnotatorApp
+from server.web.gui import handle_id, jpeg_of, last_update_time
+from server.web.session import ClientSession
 from store import Store, open_store
 
 _spec = importlib.util.spec_from_file_location("bench_frames", ROOT / "bench" / "frames.py")
@@ -215,7 +217,7 @@ def percentiles(ms: list[float]) -> dict[str, float]:
 
 def sent_barcode(session: ClientSession) -> int:
     """The frame index shown in the JPEG bytes last handed to viser."""
-    jpeg = np.frombuffer(session.handles["image"]._data, np.uint8)
+    jpeg = np.frombuffer(jpeg_of(session.player.image), np.uint8)
     return bench_frames.read_index(cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
 
 
@@ -237,21 +239,21 @@ def scrub_by_clicks(chromium: Chromium, session: ClientSession, log: ShownLog, r
                     rng: random.Random, page_latencies: list[float]) -> tuple[list[float], int, int]:
     """Random clicks on the slider track in Chromium: server latencies (ms), wrong frames, clicks
     without a new frame; appends click -> image changed in the page (ms) to ``page_latencies``."""
-    slider = session.handles["slider"]
+    slider = session.player.slider
     latencies, wrong, lost = [], 0, 0
     for _ in range(requests):
         tick = time.monotonic()
-        before = slider._impl.update_timestamp
+        before = last_update_time(slider)
         after = len(log.entries)
         clicked_at, seen = chromium.click_slider(rng.random())
         deadline = time.monotonic() + 2.0
-        while slider._impl.update_timestamp == before and time.monotonic() < deadline:
+        while last_update_time(slider) == before and time.monotonic() < deadline:
             time.sleep(0.001)
         entry = log.wait_for(int(slider.value), after, timeout=2.0)
         if entry is None:  # the click landed on the frame already shown: no message
             lost += 1
             continue
-        latencies.append((entry[1] - slider._impl.update_timestamp) * 1000)
+        latencies.append((entry[1] - last_update_time(slider)) * 1000)
         wrong += sent_barcode(session) != entry[0]
         changed_at = chromium.image_change_after(seen)
         if changed_at is not None:
@@ -275,12 +277,12 @@ def run(mode: str, seconds: int, requests: int, interval_ms: float, play_seconds
         session = next(iter(app.sessions.values()))
         session.wait_shown()
         log = ShownLog(session)
-        slider = session.handles["slider"]
+        slider = session.player.slider
 
         def move_slider(frame: int) -> float:
             """Deliver one slider value; returns the 'message received' time (time.time())."""
             if mode == "websocket":
-                browser.send(_messages.GuiUpdateMessage(slider._impl.uuid, {"value": frame}))
+                browser.send(_messages.GuiUpdateMessage(handle_id(slider), {"value": frame}))
                 return -1.0  # read from the handle once viser has processed it
             received = time.time()
             threading.Thread(target=lambda: setattr(slider, "value", frame)).start()
@@ -307,7 +309,7 @@ def run(mode: str, seconds: int, requests: int, interval_ms: float, play_seconds
                     lost += 1
                     continue
                 if mode == "websocket":
-                    received = slider._impl.update_timestamp
+                    received = last_update_time(slider)
                 latencies.append((entry[1] - received) * 1000)
                 wrong += sent_barcode(session) != frame
                 previous = frame

@@ -52,10 +52,10 @@ def main() -> None:
     for i, (kind, frame, value) in enumerate(actions(seed, video.frame_count)):
         session.seek(frame)
         if kind == "anchor":
-            session.drop_anchor(value)
+            session.panels["anchors"].drop_anchor(value)
         elif kind == "typical":
-            session.handles["category"].value = value
-            session.set_typical_here()
+            session.panels["anchors"].handles.category.value = value
+            session.panels["anchors"].set_typical_here()
         else:
             # The review panel's own verdict path (what its FN/AG buttons call once a span is chosen).
             app.review.set_verdict(run_id, video.id, (frame, frame), value, f"note {i}")

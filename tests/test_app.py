@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import viser
 from viser import _messages
-from viser._gui_handles import UploadedFile
 from websockets.sync.client import connect
 
 from annotator.core.anchors import Anchor
@@ -26,8 +25,11 @@ from server.cli import anchor_set_of
 from server.runs.ingest import ingest
 from server.runs.paths import DataDir
 from server.web import timeline
-from server.web.app import MAX_UPLOAD_BYTES, READY_TEXT, AnnotatorApp, ClientSession
+from server.web.app import AnnotatorApp
+from server.web.gui import fire_command, fire_upload, handle_id, jpeg_of, slider_marks_of
 from server.web.player import PlaybackClock, PlayerError, RenderLoop, format_frame_time
+from server.web.session import READY_TEXT, ClientSession
+from server.web.transfer_panel import MAX_UPLOAD_BYTES
 from store import open_store
 from tests.test_video import read_barcode, write_barcode_video
 
@@ -68,7 +70,7 @@ def page(app) -> ClientSession:
 
 def shown_barcode(session: ClientSession) -> int:
     """The frame index the player image shows, read from the JPEG bytes sent to viser."""
-    jpeg = session.handles["image"]._data
+    jpeg = jpeg_of(session.player.image)
     return read_barcode(cv2.cvtColor(cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
 
 
@@ -78,27 +80,25 @@ def settle(session: ClientSession) -> None:
 
 def press(session: ClientSession, command: str) -> None:
     """A hotkey: fire the command's trigger callbacks as viser would."""
-    for callback in session.commands[command]._impl.trigger_cb:
-        callback(None)
+    fire_command(session.commands[command])
     settle(session)
 
 
 def click(session: ClientSession, label: str) -> None:
-    session.handles[label].value = True
+    session.buttons[label].value = True
     settle(session)
 
 
 def group(session: ClientSession, name: str, option: str) -> None:
-    session.handles[name].value = option  # a button group fires on every assignment
+    """Click ``option`` of a button group: the player's "seek", or the anchor panel's "drop", "nav", "history"."""
+    handle = session.player.seek if name == "seek" else getattr(session.panels["anchors"].handles, name)
+    handle.value = option  # a button group fires on every assignment
     settle(session)
 
 
 def upload(session: ClientSession, name: str, content: bytes) -> None:
     """What viser does when a file arrives: set the value, call the upload callbacks."""
-    handle = session.handles["upload"]
-    handle._impl.value = UploadedFile(name, content)
-    for callback in handle._impl.update_cb:
-        callback(None)
+    fire_upload(session.panels["transfer"].handles.upload, name, content)
 
 
 def anchors(app: AnnotatorApp) -> list[tuple[int, str]]:
@@ -106,7 +106,7 @@ def anchors(app: AnnotatorApp) -> list[tuple[int, str]]:
 
 
 def drop_at(session: ClientSession, frame: int, code: str) -> None:
-    session.handles["slider"].value = frame
+    session.player.slider.value = frame
     settle(session)
     group(session, "drop", code)
 
@@ -116,20 +116,20 @@ def drop_at(session: ClientSession, frame: int, code: str) -> None:
 
 def test_page_is_ready_with_frame_zero(page, app) -> None:
     assert page.status.startswith(READY_TEXT)
-    assert page.handles["image"]._data == app.cache.display_jpeg(0)  # the cached bytes, not re-encoded
-    assert (shown_barcode(page), page.handles["slider"].value, page.handles["frame_box"].value) == (0, 0, 0)
-    assert page.handles["time"].content == "frame 0 · 00:00.00"
-    assert (page.handles["slider"].min, page.handles["slider"].max) == (0, N - 1)
+    assert jpeg_of(page.player.image) == app.cache.display_jpeg(0)  # the cached bytes, not re-encoded
+    assert (shown_barcode(page), page.player.slider.value, page.player.frame_box.value) == (0, 0, 0)
+    assert page.player.time.content == "frame 0 · 00:00.00"
+    assert (page.player.slider.min, page.player.slider.max) == (0, N - 1)
 
 
 def test_slider_box_and_seek_buttons_show_exact_frames(page) -> None:
-    page.handles["slider"].value = 17
+    page.player.slider.value = 17
     settle(page)
-    assert (page.shown_frame, shown_barcode(page), page.handles["frame_box"].value) == (17, 17, 17)
-    assert page.handles["time"].content == "frame 17 · 00:00.57"
-    page.handles["frame_box"].value = 40
+    assert (page.shown_frame, shown_barcode(page), page.player.frame_box.value) == (17, 17, 17)
+    assert page.player.time.content == "frame 17 · 00:00.57"
+    page.player.frame_box.value = 40
     settle(page)
-    assert (shown_barcode(page), page.handles["slider"].value) == (40, 40)
+    assert (shown_barcode(page), page.player.slider.value) == (40, 40)
     seen = []
     for option in ("-10", "+1", "Start", "End", "-1", "+10", "-10"):
         group(page, "seek", option)
@@ -138,8 +138,8 @@ def test_slider_box_and_seek_buttons_show_exact_frames(page) -> None:
 
 
 def test_frame_outside_the_video_is_refused(page) -> None:
-    page._attempt(lambda: page.seek(N))
-    assert "frame 60: expected 0..59" in page.status and "Not done" in page.handles["status"].content
+    page.attempt(lambda: page.seek(N))
+    assert "frame 60: expected 0..59" in page.status and "Not done" in page.player.status.content
     assert page.shown_frame == 0
 
 
@@ -158,21 +158,21 @@ def test_hotkeys_step_and_jump(page) -> None:
 
 
 def test_play_pause_follows_the_clock_and_stops_at_the_end(page) -> None:
-    page.handles["slider"].value = 45
+    page.player.slider.value = 45
     settle(page)
-    click(page, "play")
+    click(page, "Play / pause")
     assert page.playing
     deadline = time.monotonic() + 3.0
     while page.playing and time.monotonic() < deadline:
         time.sleep(0.02)
     # 14 frames at 30 fps: ~0.47 s; it stops by itself on the last frame.
     assert not page.playing and page.shown_frame == N - 1 and shown_barcode(page) == N - 1
-    assert page.handles["slider"].value == N - 1 and "last frame" in page.status
-    page.handles["speed"].value = "4x"
+    assert page.player.slider.value == N - 1 and "last frame" in page.status
+    page.player.speed.value = "4x"
     assert page.speed == 4.0
-    click(page, "play")  # at the end: plays again from the start
+    click(page, "Play / pause")  # at the end: plays again from the start
     time.sleep(0.1)
-    click(page, "play")
+    click(page, "Play / pause")
     paused_at = page.shown_frame
     assert not page.playing and 0 < paused_at < N - 1 and page.frame == paused_at
     assert page.status == f"paused at frame {paused_at}"
@@ -189,8 +189,8 @@ def test_drop_by_button_and_digit_relabel_in_place(page, app) -> None:
     assert page.status == "anchored frame 15 as TR"
     press(page, "Drop anchor with category 3")  # same frame: relabels
     assert anchors(app) == [(5, "SR"), (15, "AT")] and page.status == "relabelled frame 15 as AT"
-    assert page.handles["anchor"].value == "15 · AT"
-    assert page.handles["anchor"].options == ("5 · SR", "15 · AT")
+    assert page.panels["anchors"].handles.anchor.value == "15 · AT"
+    assert page.panels["anchors"].handles.anchor.options == ("5 · SR", "15 · AT")
     press(page, "Drop anchor with category 9")
     assert "key 9: expected 1..3" in page.status and anchors(app) == [(5, "SR"), (15, "AT")]
 
@@ -198,7 +198,7 @@ def test_drop_by_button_and_digit_relabel_in_place(page, app) -> None:
 def test_anchor_table_flags_repeated_labels(page, app) -> None:
     for frame, code in ((0, "SR"), (30, "SR"), (45, "TR")):
         drop_at(page, frame, code)
-    assert page.handles["anchor_table"].content.splitlines() == [
+    assert page.panels["anchors"].handles.anchor_table.content.splitlines() == [
         "| # | frame | time | label | note |",
         "|---|---|---|---|---|",
         "| 1 | 0 | 00:00.00 | SR straight road |  |",
@@ -211,13 +211,13 @@ def test_timeline_strip_shows_segments_ticks_flag_and_cursor(page, app) -> None:
     drop_at(page, 12, "SR")
     drop_at(page, 30, "SR")
     drop_at(page, 45, "AT")
-    strip = page.handles["timeline"].image
+    strip = page.player.timeline.image
     assert strip.shape == (timeline.DEFAULT_HEIGHT, timeline.DEFAULT_WIDTH, 3)
     col = lambda frame: timeline.frame_column(frame, N)  # noqa: E731
     assert tuple(strip[5, col(5)]) == timeline.NO_LABEL_RGB  # before the first anchor
     assert tuple(strip[5, col(20)]) == SR and tuple(strip[5, col(55)]) == AT
     assert tuple(strip[5, col(12)]) == timeline.TICK_RGB
-    marks = [(m.value, m.label) for m in page.handles["slider"]._marks]
+    marks = slider_marks_of(page.player.slider)
     assert marks == [(0.0, "0"), (12.0, None), (30.0, None), (45.0, None), (59.0, "59")]
     assert tuple(strip[-1, col(30) + 2]) == timeline.FLAG_RGB  # 30 repeats SR: flagged
     assert tuple(strip[-1, col(12) + 2]) == SR  # 12 is not
@@ -225,28 +225,28 @@ def test_timeline_strip_shows_segments_ticks_flag_and_cursor(page, app) -> None:
     assert tuple(strip[5, col(45)]) == timeline.CURSOR_CORE_RGB
     assert tuple(strip[5, col(45) - 1]) == timeline.CURSOR_EDGE_RGB
     press(page, "First frame")
-    strip = page.handles["timeline"].image
+    strip = page.player.timeline.image
     assert tuple(strip[5, 0]) == timeline.CURSOR_CORE_RGB and tuple(strip[5, col(45) + 3]) == AT
 
 
 def test_select_go_move_relabel_delete(page, app) -> None:
     drop_at(page, 10, "SR")
     drop_at(page, 40, "TR")
-    page.handles["anchor"].value = "10 · SR"
+    page.panels["anchors"].handles.anchor.value = "10 · SR"
     click(page, "Go to anchor")
     assert shown_barcode(page) == 10
-    page.handles["slider"].value = 20
+    page.player.slider.value = 20
     settle(page)
     click(page, "Move anchor here")
-    assert anchors(app) == [(20, "SR"), (40, "TR")] and page.handles["anchor"].value == "20 · SR"
-    page.handles["category"].value = "AT"
+    assert anchors(app) == [(20, "SR"), (40, "TR")] and page.panels["anchors"].handles.anchor.value == "20 · SR"
+    page.panels["anchors"].handles.category.value = "AT"
     click(page, "Relabel anchor")
     assert anchors(app) == [(20, "AT"), (40, "TR")]
-    page.handles["anchor"].value = "40 · TR"
+    page.panels["anchors"].handles.anchor.value = "40 · TR"
     click(page, "Delete anchor")
     assert anchors(app) == [(20, "AT")] and page.status == "deleted the anchor at frame 40 (TR)"
     click(page, "Delete anchor")  # the list moved on to the remaining anchor
-    assert anchors(app) == [] and page.handles["anchor"].options == ("(no anchors)",)
+    assert anchors(app) == [] and page.panels["anchors"].handles.anchor.options == ("(no anchors)",)
     click(page, "Go to anchor")
     assert "no anchor selected" in page.status
 
@@ -255,10 +255,10 @@ def test_move_onto_an_anchor_is_refused_and_changes_nothing(page, app) -> None:
     drop_at(page, 10, "SR")
     drop_at(page, 40, "TR")
     revision = app.store.anchor_revision(app.video.id)
-    page.handles["anchor"].value = "10 · SR"
+    page.panels["anchors"].handles.anchor.value = "10 · SR"
     click(page, "Move anchor here")  # the current frame, 40, has an anchor
     assert "to_frame 40" in page.status and "already has an anchor (TR)" in page.status
-    assert "**Not done:**" in page.handles["status"].content
+    assert "**Not done:**" in page.player.status.content
     assert anchors(app) == [(10, "SR"), (40, "TR")] and app.store.anchor_revision(app.video.id) == revision
 
 
@@ -270,11 +270,11 @@ def test_next_previous_and_delete_at_or_before(page, app) -> None:
     for command in ("Next anchor", "Next anchor", "Next anchor", "Previous anchor"):
         press(page, command)
         seen.append(shown_barcode(page))
-    assert seen == [10, 30, 50, 30] and page.handles["anchor"].value == "30 · SR"
+    assert seen == [10, 30, 50, 30] and page.panels["anchors"].handles.anchor.value == "30 · SR"
     press(page, "Next anchor")
     press(page, "Next anchor")
     assert "no anchor after frame 50" in page.status
-    page.handles["slider"].value = 45
+    page.player.slider.value = 45
     settle(page)
     press(page, "Delete anchor at or before this frame")
     assert anchors(app) == [(10, "SR"), (50, "SR")]
@@ -287,12 +287,12 @@ def test_next_previous_and_delete_at_or_before(page, app) -> None:
 def test_undo_redo_by_button_and_key_with_counts(page, app) -> None:
     drop_at(page, 10, "SR")
     drop_at(page, 20, "TR")
-    assert page.handles["undo_counts"].content == "Undo: 2 · Redo: 0"
+    assert page.panels["anchors"].handles.undo_counts.content == "Undo: 2 · Redo: 0"
     group(page, "history", "Undo")
-    assert anchors(app) == [(10, "SR")] and page.handles["undo_counts"].content == "Undo: 1 · Redo: 1"
+    assert anchors(app) == [(10, "SR")] and page.panels["anchors"].handles.undo_counts.content == "Undo: 1 · Redo: 1"
     press(page, "Undo")
     press(page, "Redo")
-    assert anchors(app) == [(10, "SR")] and page.handles["undo_counts"].content == "Undo: 1 · Redo: 1"
+    assert anchors(app) == [(10, "SR")] and page.panels["anchors"].handles.undo_counts.content == "Undo: 1 · Redo: 1"
     group(page, "history", "Redo")
     assert anchors(app) == [(10, "SR"), (20, "TR")] and page.status.startswith("redid add")
     press(page, "Redo")
@@ -303,41 +303,41 @@ def test_undo_redo_by_button_and_key_with_counts(page, app) -> None:
 
 
 def test_typical_frame_and_thumbnail(page, app) -> None:
-    page.handles["slider"].value = 33
+    page.player.slider.value = 33
     settle(page)
-    page.handles["category"].value = "TR"
+    page.panels["anchors"].handles.category.value = "TR"
     click(page, "Use this frame as typical")
     assert app.store.typical_frames(app.video.id) == {"TR": 33}
     expected = cv2.resize(app.cache.display_frame(33), (160, 90), interpolation=cv2.INTER_AREA)
-    assert np.array_equal(page.handles["thumbnail:TR"].image, expected)
-    assert page.handles["thumbnail_text:TR"].content == "**TR** turn road: frame 33"
-    assert page.handles["thumbnail_text:SR"].content == "**SR** straight road: no typical frame"
-    assert "| 2 | TR | turn road | #f59e0b | 33 |" in page.handles["categories_table"].content
+    assert np.array_equal(page.panels["anchors"].thumbnails["TR"].image, expected)
+    assert page.panels["anchors"].thumbnail_texts["TR"].content == "**TR** turn road: frame 33"
+    assert page.panels["anchors"].thumbnail_texts["SR"].content == "**SR** straight road: no typical frame"
+    assert "| 2 | TR | turn road | #f59e0b | 33 |" in page.panels["anchors"].handles.categories_table.content
     click(page, "Clear typical")
     assert app.store.typical_frames(app.video.id) == {}
-    assert page.handles["thumbnail:TR"].image.max() == 48
+    assert page.panels["anchors"].thumbnails["TR"].image.max() == 48
     click(page, "Clear typical")
     assert page.status == "category TR has no typical frame to clear"
 
 
 def test_add_rename_recolour_categories(page, app) -> None:
-    h = page.handles
-    h["code"].value, h["name"].value, h["colour"].value = "PK", "parking", (16, 185, 129)
+    h = page.panels["anchors"].handles
+    h.code.value, h.name.value, h.colour.value = "PK", "parking", (16, 185, 129)
     click(page, "Add category")
     assert [c.code for c in app.store.categories()] == ["SR", "TR", "AT", "PK"]
-    assert h["drop"].options == ("SR", "TR", "AT", "PK") and h["category"].options == ("SR", "TR", "AT", "PK")
+    assert h.drop.options == ("SR", "TR", "AT", "PK") and h.category.options == ("SR", "TR", "AT", "PK")
     assert page.commands["Drop anchor with category 4"].description == "PK parking"
     press(page, "Drop anchor with category 4")
     assert anchors(app) == [(0, "PK")]
     click(page, "Add category")  # the same code again
     assert "category code 'PK' already exists" in page.status
-    h["name"].value = "car park"
+    h.name.value = "car park"
     click(page, "Rename category")
-    h["colour"].value = (1, 2, 3)
+    h.colour.value = (1, 2, 3)
     click(page, "Recolour category")
     assert app.store.categories()[3].name == "car park" and app.store.categories()[3].color == "#010203"
-    assert tuple(h["timeline"].image[5, 500]) == (1, 2, 3)
-    h["code"].value = "9bad"
+    assert tuple(page.player.timeline.image[5, 500]) == (1, 2, 3)
+    h.code.value = "9bad"
     click(page, "Add category")
     assert "category code '9bad'" in page.status and len(app.store.categories()) == 4
 
@@ -361,7 +361,7 @@ def test_upload_replaces_anchors_as_one_undo_step(page, app) -> None:
     drop_at(page, 3, "SR")
     upload(page, "new.csv", b"frame,label\n0,TR\n25,AT\n")
     assert anchors(app) == [(0, "TR"), (25, "AT")] and page.status == "imported 2 anchors from new.csv (scenemark-csv)"
-    assert page.handles["anchor"].options == ("0 · TR", "25 · AT")
+    assert page.panels["anchors"].handles.anchor.options == ("0 · TR", "25 · AT")
     press(page, "Undo")
     assert anchors(app) == [(3, "SR")]
 
@@ -389,17 +389,17 @@ def test_changes_reach_every_browser(app, page) -> None:
     other = app.open_session(app.server.gui, None)
     settle(other)
     drop_at(page, 8, "TR")
-    assert other.handles["anchor_table"].content == page.handles["anchor_table"].content
-    assert "| 1 | 8 | 00:00.27 | TR turn road |  |" in other.handles["anchor_table"].content
+    assert other.panels["anchors"].handles.anchor_table.content == page.panels["anchors"].handles.anchor_table.content
+    assert "| 1 | 8 | 00:00.27 | TR turn road |  |" in other.panels["anchors"].handles.anchor_table.content
     assert other.shown_frame == 0  # each browser keeps its own frame
     # A write from another process (another connection to the same file) arrives by the poll.
     with open_store(app.store.path) as cli_store:
         cli_store.set_anchor(app.video.id, 50, "AT", "cli")
     deadline = time.monotonic() + 1.0
-    while "| 50 |" not in other.handles["anchor_table"].content and time.monotonic() < deadline:
+    while "| 50 |" not in other.panels["anchors"].handles.anchor_table.content and time.monotonic() < deadline:
         time.sleep(0.02)
-    assert "| 2 | 50 | 00:01.67 | AT alerting traffic |  |" in other.handles["anchor_table"].content
-    assert page.handles["anchor"].options == ("8 · TR", "50 · AT")
+    assert "| 2 | 50 | 00:01.67 | AT alerting traffic |  |" in other.panels["anchors"].handles.anchor_table.content
+    assert page.panels["anchors"].handles.anchor.options == ("8 · TR", "50 · AT")
 
 
 def connect_browser(app: AnnotatorApp):
@@ -438,19 +438,19 @@ def test_each_connected_browser_gets_its_own_session(clip, data_root) -> None:
             one, two = (app.sessions[key] for key in sorted(app.sessions))  # by client id: connection order
             assert one.client is not None and one.gui is one.client.gui and one.status.startswith(READY_TEXT)
             # A slider message from the browser, as viser delivers it: the frame goes out to that browser only.
-            update = _messages.GuiUpdateMessage(one.handles["slider"]._impl.uuid, {"value": 25})
+            update = _messages.GuiUpdateMessage(handle_id(one.player.slider), {"value": 25})
             first.send(msgspec.msgpack.encode(update.as_serializable_dict()))
             assert wait_for(lambda: one.shown_frame == 25)
             assert two.shown_frame == 0 and shown_barcode(one) == 25
             # A fast drag: the newest value wins, and the server never writes an older frame back
             # into the slider being dragged (that would lose the newer request).
             for frame in (3, 41, 7, 58, 12, 33, 49, 2, 30, 44):
-                update = _messages.GuiUpdateMessage(one.handles["slider"]._impl.uuid, {"value": frame})
+                update = _messages.GuiUpdateMessage(handle_id(one.player.slider), {"value": frame})
                 first.send(msgspec.msgpack.encode(update.as_serializable_dict()))
-            assert wait_for(lambda: one.shown_frame == 44 and one.handles["slider"].value == 44)
+            assert wait_for(lambda: one.shown_frame == 44 and one.player.slider.value == 44)
             assert one.wait_shown() and shown_barcode(one) == 44 and one.frame == 44
-            two.handles["drop"].value = "AT"
-            assert one.handles["anchor"].options == ("0 · AT",)
+            two.panels["anchors"].handles.drop.value = "AT"
+            assert one.panels["anchors"].handles.anchor.options == ("0 · AT",)
             first.close()
             assert wait_for(lambda: len(app.sessions) == 1) and one.loop._stopped
         finally:
@@ -534,8 +534,8 @@ def test_other_tools_formats_download_and_upload_back(app, page, tool) -> None:
     drop_at(page, 0, "SR")
     drop_at(page, 20, "TR")
     drop_at(page, 41, "AT")
-    page.handles["other_tool"].value = tool
-    page.handles["Download for the other tool"].value = True
+    page.panels["transfer"].handles.other_tool.value = tool
+    page.buttons["Download for the other tool"].value = True
     name, content = page.last_download
     assert name.startswith("clip.anchors.") and content
     want = app.store.anchors(app.video.id)

@@ -81,7 +81,7 @@ def test_same_frame_different_labels_last_commit_wins(two) -> None:
         frame = 10 + round_
         a.seek(frame)
         b.seek(frame)
-        assert at_once(lambda: a.drop_anchor("SR"), lambda: b.drop_anchor("TR")) == [None, None]
+        assert at_once(lambda: a.panels["anchors"].drop_anchor("SR"), lambda: b.panels["anchors"].drop_anchor("TR")) == [None, None]
         anchors = [x for x in app.store.anchors(app.video.id) if x.frame == frame]
         assert len(anchors) == 1  # never two anchors on a frame
         history = [h for h in app.store.history(app.video.id) if h.action in ("add", "relabel")][-2:]
@@ -101,14 +101,14 @@ def test_delete_versus_relabel(two) -> None:
     # Delete first, then a stale relabel from the other browser: refused, the anchor stays deleted.
     a.seek(5)
     b.seek(5)
-    a.delete_at_or_before()
+    a.panels["anchors"].delete_at_or_before()
     with pytest.raises(ValueError, match="no anchor at frame 5"):
         app.store.relabel_anchor(video, 5, "AT", "b")
     assert [x.frame for x in app.store.anchors(video)] == [30]
     # At once on frame 30: either order leaves at most one anchor and both pages agree.
     a.seek(30)
     b.seek(30)
-    errors = at_once(a.delete_at_or_before, lambda: app.store.relabel_anchor(video, 30, "AT", "b"))
+    errors = at_once(a.panels["anchors"].delete_at_or_before, lambda: app.store.relabel_anchor(video, 30, "AT", "b"))
     # Delete first: the relabel fails ("no anchor at frame 30"). Relabel first: the delete removes
     # the relabelled anchor. Either way the delete succeeds and no anchor is left.
     assert errors[0] is None
@@ -121,9 +121,9 @@ def test_undo_in_one_while_the_other_adds(two) -> None:
     app, a, b = two
     video = app.video.id
     a.seek(3)
-    a.drop_anchor("SR")
+    a.panels["anchors"].drop_anchor("SR")
     b.seek(40)
-    assert at_once(a.undo, lambda: b.drop_anchor("AT")) == [None, None]
+    assert at_once(a.panels["anchors"].undo, lambda: b.panels["anchors"].drop_anchor("AT")) == [None, None]
     anchors = app.store.anchors(video)
     # Undo reverts the most recent edit committed before it: either A's add (B's anchor stays) or,
     # when B committed first, B's add (A's anchor stays). Never both gone, never a duplicate.
@@ -155,7 +155,7 @@ def test_ui_and_training_worker_write_at_once_without_locking_errors(two, tmp_pa
     while worker.poll() is None and written < 2000:
         frame = written % N
         a.seek(frame)
-        a.drop_anchor("SR" if written % 2 else "TR")  # raises on any store error, "database is locked" included
+        a.panels["anchors"].drop_anchor("SR" if written % 2 else "TR")  # raises on any store error, "database is locked" included
         written += 1
     out, err = worker.communicate(timeout=120)
     assert worker.returncode == 0, err

@@ -31,15 +31,15 @@ def test_live_labels_follow_playback_and_equal_the_offline_ones(tmp_path) -> Non
         assert live.run_id == run.id
         live.on_frame(3)  # off: nothing happens
         assert live.last_ms is None
-        live.handles["toggle"].value = True
+        live.handles.toggle.value = True
         for frame in (3, 20, 33):
             session.seek(frame)
             assert session.wait_shown() and session.wait_listeners()
-            assert f"Live label of frame {frame}: **{offline[frame]}**" in live.handles["status"].content
+            assert f"Live label of frame {frame}: **{offline[frame]}**" in live.handles.status.content
         assert live.last_ms is not None and live.last_ms > 0
         session.set_review_run(None)
         live.on_frame(5)
-        assert "No model yet" in live.handles["status"].content
+        assert "No model yet" in live.handles.status.content
     finally:
         app.close()
         store.close()

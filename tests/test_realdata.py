@@ -45,7 +45,7 @@ def test_dashcam_and_image_folder_train_predict_and_review(shared: Path, tmp_pat
             for frame, code in ((0, "SR"), (40, "AT"), (75, "TR")):
                 session.seek(frame)
                 assert session.wait_shown() and session.shown_frame == frame
-                session.drop_anchor(code)
+                session.panels["anchors"].drop_anchor(code)
         finally:
             app.close()
         assert store.anchors(dad.video.id) == [Anchor(0, "SR"), Anchor(40, "AT"), Anchor(75, "TR")]

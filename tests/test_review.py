@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from annotator.core.anchors import Anchor
+from annotator.core.categories import NO_LABEL_RGB
 from annotator.method.ds import ds_histograms
 from annotator.method.evaluation import TableOne, table_one
 from server.runs.ingest import ingest
@@ -22,8 +23,11 @@ from server.runs.jobs import JobProgress, worker_alive
 from server.runs.paths import DataDir
 from server.runs.pipeline import embeddings_path, report
 from server.web import review as rv
-from server.web.app import AnnotatorApp, ClientSession
-from server.web.timeline import DEFAULT_HEIGHT, NO_LABEL_RGB
+from server.web import review_text
+from server.web.app import AnnotatorApp
+from server.web.gui import fire_command
+from server.web.session import ClientSession
+from server.web.timeline import DEFAULT_HEIGHT, SEPARATOR_RGB, SEPARATOR_ROWS, stack_strips
 from store import Run, Store, open_store
 from tests import waiting
 from tests.test_video import write_barcode_video
@@ -51,71 +55,71 @@ def progress(**changes) -> JobProgress:
 
 
 def test_progress_text_and_bar_for_each_job_state() -> None:
-    assert rv.progress_text(progress()) == "run 7 · training · step 120/400 · loss 0.3142 · ETA 1:05"
-    assert rv.progress_percent(progress()) == 30.0
+    assert review_text.progress_text(progress()) == "run 7 · training · step 120/400 · loss 0.3142 · ETA 1:05"
+    assert review_text.progress_percent(progress()) == 30.0
     embedding = progress(stage="embedding", frames_done=150, frames_total=600)
-    assert rv.progress_text(embedding) == "run 7 · embedding · 150/600 frames"
-    assert rv.progress_percent(embedding) == 25.0
-    assert rv.progress_text(progress(status="queued", stage=None)) == "run 7: queued (its worker is starting)"
-    assert rv.progress_text(progress(status="done")) == "run 7: done" and rv.progress_percent(progress(status="done")) == 100.0
+    assert review_text.progress_text(embedding) == "run 7 · embedding · 150/600 frames"
+    assert review_text.progress_percent(embedding) == 25.0
+    assert review_text.progress_text(progress(status="queued", stage=None)) == "run 7: queued (its worker is starting)"
+    assert review_text.progress_text(progress(status="done")) == "run 7: done" and review_text.progress_percent(progress(status="done")) == 100.0
     failed = progress(status="failed", error="worker process died (pid 9 is gone); the last good model stays active")
-    assert rv.progress_text(failed) == "run 7: failed: worker process died (pid 9 is gone); the last good model stays active"
+    assert review_text.progress_text(failed) == "run 7: failed: worker process died (pid 9 is gone); the last good model stays active"
     labelling = progress(kind="predict", video_id=2, stage="embedding", frames_done=1, frames_total=4)
-    assert rv.progress_text(labelling) == "labelling video 2 with run 7 · embedding · 1/4 frames"
-    assert (rv.format_eta(None), rv.format_eta(float("nan")), rv.format_eta(0.4), rv.format_eta(600)) == ("?", "?", "0:00", "10:00")
+    assert review_text.progress_text(labelling) == "labelling video 2 with run 7 · embedding · 1/4 frames"
+    assert (review_text.format_eta(None), review_text.format_eta(float("nan")), review_text.format_eta(0.4), review_text.format_eta(600)) == ("?", "?", "0:00", "10:00")
 
 
 def test_stale_text_and_run_and_span_options_round_trip() -> None:
-    assert rv.stale_text(0, 4) == ""
-    assert rv.stale_text(1, 4) == "**Model is stale:** 1 anchor edit since run 4"
-    assert rv.stale_text(3, 4) == "**Model is stale:** 3 anchor edits since run 4"
+    assert review_text.stale_text(0, 4) == ""
+    assert review_text.stale_text(1, 4) == "**Model is stale:** 1 anchor edit since run 4"
+    assert review_text.stale_text(3, 4) == "**Model is stale:** 3 anchor edits since run 4"
     run = Run(12, 1, "fast", {}, "done", None, "2026-12-15T03:40:00Z", None, "2026-12-15T03:44:59Z", None, None, 0, None)
-    assert rv.run_option(run, True, "drive.mp4") == "run 12 · fast · trained on drive.mp4 · 03:44"
-    assert rv.run_option(run, False, "drive.mp4") == "run 12 · fast · trained on drive.mp4 · 03:44 · not labelled here"
-    assert rv.option_run_id(rv.run_option(run, False, "x")) == 12 and rv.option_run_id(rv.NO_RUN_OPTION) is None
-    assert rv.span_option(2, 41, (120, 140), "FN") == "3/41 · 120–140 · FN"
-    assert rv.span_option(0, 1, (5, 5), None) == "1/1 · 5–5 · unreviewed"
-    assert rv.option_span_index("3/41 · 120–140 · FN") == 2 and rv.option_span_index(rv.NO_SPAN_OPTION) is None
+    assert review_text.run_option(run, True, "drive.mp4") == "run 12 · fast · trained on drive.mp4 · 03:44"
+    assert review_text.run_option(run, False, "drive.mp4") == "run 12 · fast · trained on drive.mp4 · 03:44 · not labelled here"
+    assert review_text.option_run_id(review_text.run_option(run, False, "x")) == 12 and review_text.option_run_id(review_text.NO_RUN_OPTION) is None
+    assert review_text.span_option(2, 41, (120, 140), "FN") == "3/41 · 120–140 · FN"
+    assert review_text.span_option(0, 1, (5, 5), None) == "1/1 · 5–5 · unreviewed"
+    assert review_text.option_span_index("3/41 · 120–140 · FN") == 2 and review_text.option_span_index(review_text.NO_SPAN_OPTION) is None
 
 
 def test_mismatch_navigation_from_any_frame() -> None:
     spans = [(5, 7), (30, 31), (50, 59)]
-    assert [rv.next_span(spans, f) for f in (0, 5, 6, 31, 50)] == [0, 1, 1, 2, None]
-    assert [rv.previous_span(spans, f) for f in (0, 5, 6, 8, 30, 31, 59)] == [None, None, 0, 0, 0, 0, 1]
-    assert [rv.span_at(spans, f) for f in (4, 5, 7, 8, 31, 59)] == [None, 0, 0, None, 1, 2]
-    assert rv.span_at([], 3) is None and rv.next_span([], 0) is None
+    assert [review_text.next_span(spans, f) for f in (0, 5, 6, 31, 50)] == [0, 1, 1, 2, None]
+    assert [review_text.previous_span(spans, f) for f in (0, 5, 6, 8, 30, 31, 59)] == [None, None, 0, 0, 0, 0, 1]
+    assert [review_text.span_at(spans, f) for f in (4, 5, 7, 8, 31, 59)] == [None, 0, 0, None, 1, 2]
+    assert review_text.span_at([], 3) is None and review_text.next_span([], 0) is None
 
 
 def test_prediction_strip_has_the_timeline_geometry_and_marks_verdicts() -> None:
     colors = {"SR": "#3b82f6", "TR": "#f59e0b"}
     pred = np.asarray([0, 0, 1, 1, 1, 0, 0, 0, 2, 2])  # code 2 ("XX") has no colour: grey
-    strip = rv.prediction_strip(pred, ("SR", "TR", "XX"), colors, [(2, 4), (8, 9)], {(2, 4): "FN"}, width=10, height=8)
+    strip = review_text.prediction_strip(pred, ("SR", "TR", "XX"), colors, [(2, 4), (8, 9)], {(2, 4): "FN"}, width=10, height=8)
     assert strip.shape == (8, 10, 3) and strip.dtype == np.uint8
     top = [tuple(int(v) for v in strip[0, c]) for c in range(10)]
     assert top == [SR_RGB] * 2 + [TR_RGB] * 3 + [SR_RGB] * 3 + [NO_LABEL_RGB] * 2
     band = [tuple(int(v) for v in strip[7, c]) for c in range(10)]
-    assert band == [SR_RGB] * 2 + [rv.FN_RGB] * 3 + [SR_RGB] * 3 + [rv.UNREVIEWED_RGB] * 2
-    assert tuple(strip[8 - rv.VERDICT_BAND_ROWS - 1, 3]) == TR_RGB and tuple(strip[8 - rv.VERDICT_BAND_ROWS, 3]) == rv.FN_RGB
+    assert band == [SR_RGB] * 2 + [review_text.FN_RGB] * 3 + [SR_RGB] * 3 + [review_text.UNREVIEWED_RGB] * 2
+    assert tuple(strip[8 - review_text.VERDICT_BAND_ROWS - 1, 3]) == TR_RGB and tuple(strip[8 - review_text.VERDICT_BAND_ROWS, 3]) == review_text.FN_RGB
     # 20 frames on 10 columns: column c shows frame c * 19 // 9, as the reference strip does.
-    wide = rv.prediction_strip(np.repeat([0, 1], 10), ("SR", "TR"), colors, [], {}, width=10, height=8)
+    wide = review_text.prediction_strip(np.repeat([0, 1], 10), ("SR", "TR"), colors, [], {}, width=10, height=8)
     assert [tuple(int(v) for v in wide[0, c]) for c in range(10)] == [SR_RGB] * 5 + [TR_RGB] * 5
-    stacked = rv.stack_strips(np.zeros((4, 10, 3), np.uint8), wide)
-    assert stacked.shape == (4 + rv.SEPARATOR_ROWS + 8, 10, 3) and tuple(stacked[4, 0]) == rv.SEPARATOR_RGB
+    stacked = stack_strips(np.zeros((4, 10, 3), np.uint8), wide)
+    assert stacked.shape == (4 + SEPARATOR_ROWS + 8, 10, 3) and tuple(stacked[4, 0]) == SEPARATOR_RGB
 
 
 def test_table_one_and_matrix_markdown_are_exact() -> None:
     t = table_one(np.asarray([0, 1, 1, 0]), np.asarray([0, 0, 0, -1]), [(1, 1, 2)])
     assert t == TableOne(3, 1, 0, 1, 1, 100 / 3, 0.0, 100 / 3, 100 / 3)
-    assert rv.table_one_markdown(t) == (
+    assert review_text.table_one_markdown(t) == (
         "| Table I | frames | share |\n|---|---|---|\n"
         "| TP (prediction = reference) | 1 | 33.3 % |\n| AG (arguable) | 0 | 0.0 % |\n"
         "| FN (wrong) | 1 | 33.3 % |\n| unreviewed mismatch | 1 | 33.3 % |\n"
         "| **TP + AG** | 1 | 33.3 % |\n\nOver 3 frames with a reference label."
     )
-    assert rv.matrix_markdown("S̃", [[1.0, None], [float("nan"), 0.25]], ["SR", "TR"], digits=2) == (
+    assert review_text.matrix_markdown("S̃", [[1.0, None], [float("nan"), 0.25]], ["SR", "TR"], digits=2) == (
         "| S̃ | SR | TR |\n|---|---|---|\n| **SR** | 1.00 | – |\n| **TR** | – | 0.25 |"
     )
-    x, ds, scp_a, scp_b = rv.ds_plot_data(np.asarray([0.5, 0.5]), np.asarray([[1.0, 0.0], [0.0, 1.0]]))
+    x, ds, scp_a, scp_b = review_text.ds_plot_data(np.asarray([0.5, 0.5]), np.asarray([[1.0, 0.0], [0.0, 1.0]]))
     assert x.tolist() == [-0.5, 0.5] and ds.tolist() == [0.5, 0.5] and scp_a.tolist() == [1.0, 0.0]
 
 
@@ -171,18 +175,17 @@ def open_page(app: AnnotatorApp) -> ClientSession:
 
 
 def press(session: ClientSession, command: str) -> None:
-    for callback in session.commands[command]._impl.trigger_cb:
-        callback(None)
+    fire_command(session.commands[command])
     assert session.wait_listeners()
 
 
 def group(session: ClientSession, name: str, option: str) -> None:
-    session.panels["review"].handles[name].value = option
+    getattr(session.panels["review"].handles, name).value = option
     assert session.wait_listeners()
 
 
 def panel_text(session: ClientSession, name: str) -> str:
-    return session.panels["review"].handles[name].content
+    return getattr(session.panels["review"].handles, name).content
 
 
 def test_before_the_first_run_every_panel_says_there_is_no_model(env) -> None:
@@ -191,16 +194,16 @@ def test_before_the_first_run_every_panel_says_there_is_no_model(env) -> None:
     try:
         page = open_page(app)
         assert page.review_run is None
-        assert panel_text(page, "review_text") == rv.NO_MODEL_TEXT == panel_text(page, "frame_text")
+        assert panel_text(page, "review_text") == review_text.NO_MODEL_TEXT == panel_text(page, "frame_text")
         assert panel_text(page, "progress_text") == "No training job yet."
         review = page.panels["review"].handles
-        assert review["run"].options == (rv.NO_RUN_OPTION,) and review["span"].options == (rv.NO_SPAN_OPTION,)
-        assert page.handles["timeline"].image.shape[0] == DEFAULT_HEIGHT  # no prediction strip
+        assert review.run.options == (review_text.NO_RUN_OPTION,) and review.span.options == (review_text.NO_SPAN_OPTION,)
+        assert page.player.timeline.image.shape[0] == DEFAULT_HEIGHT  # no prediction strip
         press(page, "Next mismatch")
         assert page.status.startswith("no predictions on this video to review: train a model")
         press(page, "Tag mismatch FN")
         assert page.status.startswith("no predictions on this video to review")
-        page.handles["Cancel training"].value = True
+        page.buttons["Cancel training"].value = True
         assert page.status == "no job is running on this video: nothing to cancel"
     finally:
         app.close()
@@ -213,17 +216,17 @@ def test_verdict_lifecycle_table_one_and_restart(env) -> None:
     try:
         page = open_page(app)
         assert page.review_run.id == run.id
-        image = page.handles["timeline"].image
-        assert image.shape[0] == 2 * DEFAULT_HEIGHT + rv.SEPARATOR_ROWS  # prediction strip under the reference strip
-        assert page.panels["review"].handles["span"].options == tuple(
-            rv.span_option(i, 3, s, None) for i, s in enumerate(SPANS))
+        image = page.player.timeline.image
+        assert image.shape[0] == 2 * DEFAULT_HEIGHT + SEPARATOR_ROWS  # prediction strip under the reference strip
+        assert page.panels["review"].handles.span.options == tuple(
+            review_text.span_option(i, 3, s, None) for i, s in enumerate(SPANS))
         assert "| unreviewed mismatch | 15 | 25.0 % |" in panel_text(page, "table_one")
         press(page, "Next mismatch")
         assert page.frame == 5 and page.shown_frame == 5
-        page.panels["review"].handles["note"].value = "lane change"
+        page.panels["review"].handles.note.value = "lane change"
         press(page, "Tag mismatch FN")  # F
         assert [(v.start_frame, v.end_frame, v.verdict, v.note) for v in store.verdicts(run.id)] == [(5, 7, "FN", "lane change")]
-        assert page.panels["review"].handles["note"].value == ""
+        assert page.panels["review"].handles.note.value == ""
         table = panel_text(page, "table_one")
         assert "| FN (wrong) | 3 | 5.0 % |" in table and "| unreviewed mismatch | 12 | 20.0 % |" in table
         press(page, "Next mismatch")
@@ -256,8 +259,8 @@ def test_verdict_lifecycle_table_one_and_restart(env) -> None:
         page = open_page(app)
         assert page.review_run.id == second.id  # the newest run
         assert "| unreviewed mismatch | 40 | 66.7 % |" in panel_text(page, "table_one")
-        options = page.panels["review"].handles["run"].options
-        group(page, "run", next(o for o in options if rv.option_run_id(o) == run.id))
+        options = page.panels["review"].handles.run.options
+        group(page, "run", next(o for o in options if review_text.option_run_id(o) == run.id))
         assert page.review_run.id == run.id
         table = panel_text(page, "table_one")
         assert "| FN (wrong) | 3 | 5.0 % |" in table and "| AG (arguable) | 10 | 16.7 % |" in table
@@ -273,14 +276,14 @@ def test_stale_message_counts_anchor_edits_since_the_run(env) -> None:
     try:
         page = open_page(app)
         assert panel_text(page, "stale") == ""
-        page.handles["slider"].value = 10
+        page.player.slider.value = 10
         assert page.wait_listeners()
-        page.handles["drop"].value = "AT"
+        page.panels["anchors"].handles.drop.value = "AT"
         assert page.wait_listeners()
         assert panel_text(page, "stale") == f"**Model is stale:** 1 anchor edit since run {run.id}"
         # The reference changed with the anchor: frames 10-19 are now AT, a new mismatch span.
         assert page.panels["review"].data.spans == ((5, 7), (10, 19), (30, 31), (50, 59))
-        page.handles["history"].value = "Undo"
+        page.panels["anchors"].handles.history.value = "Undo"
         assert page.wait_listeners()
         assert panel_text(page, "stale") == f"**Model is stale:** 2 anchor edits since run {run.id}"
         assert page.panels["review"].data.spans == tuple(SPANS)
@@ -294,12 +297,12 @@ def test_current_frame_shows_prediction_js_d_and_its_ds_with_each_scp(env) -> No
     app = start_app(store, data, video)
     try:
         page = open_page(app)
-        page.handles["slider"].value = 31
+        page.player.slider.value = 31
         assert page.wait_listeners()
         text = panel_text(page, "frame_text")
         assert text.startswith("**Frame 31:** predicted **AT** alerting traffic · reference TR turn road\n")
         assert "| SR | 0.1000 |" in text and "| **AT** | 0.3000 |" in text
-        plot = page.panels["review"].handles["ds_plot"].data
+        plot = page.panels["review"].handles.ds_plot.data
         assert len(plot) == 2 + len(CODES)
         np.testing.assert_array_equal(plot[1], ds_histograms(z[31:32], z, bins=BINS)[0].astype(np.float64))
         assert plot[2].tolist() == (np.eye(3, BINS)[0] * 0.5 + 0.05).tolist()
@@ -319,7 +322,7 @@ def test_a_restart_shows_a_dead_workers_job_as_failed_and_keeps_the_last_model(e
             f"run {job.run_id}: failed: worker process died (no worker started within 60 s); the last good model stays active"
         )
         assert page.review_run.id == run.id and store.get_run(job.run_id).status == "failed"
-        page.handles["Cancel training"].value = True
+        page.buttons["Cancel training"].value = True
         assert page.status == "no job is running on this video: nothing to cancel"
     finally:
         app.close()
@@ -337,17 +340,17 @@ def test_train_cancel_switch_restart_and_label_another_video(env, tmp_path) -> N
     app = start_app(store, data, video, train_overrides={"steps": 10_000})
     try:
         page = open_page(app)
-        page.handles["Train"].value = True
+        page.buttons["Train"].value = True
         run = store.list_runs()[0]
         assert page.status == f"run {run.id} started (fast); the page switches to it when it is done"
-        page.handles["Train"].value = True  # a second press while the job runs
+        page.buttons["Train"].value = True  # a second press while the job runs
         assert page.status.startswith(f"a job is already running on this video (run {run.id}")
         wait_for(lambda: "· training · step" in panel_text(page, "progress_text"), what="training progress on the page")
-        page.handles["Cancel training"].value = True
+        page.buttons["Cancel training"].value = True
         wait_for(lambda: panel_text(page, "progress_text").startswith(f"run {run.id}: cancelled"), what="the cancel")
         assert store.get_run(run.id).status == "cancelled" and page.review_run is None
         app.review.train_overrides = {"steps": 2}
-        page.handles["Train"].value = True
+        page.buttons["Train"].value = True
         done = store.list_runs()[0]
         # The page's run is set before its listeners load the run's labels: wait for both.
         wait_for(lambda: page.review_run is not None and page.review_run.id == done.id
@@ -363,13 +366,13 @@ def test_train_cancel_switch_restart_and_label_another_video(env, tmp_path) -> N
     try:
         page = open_page(app)
         assert panel_text(page, "progress_text") == f"run {done.id}: done" and page.review_run.id == done.id
-        page.panels["review"].handles["video"].value = rv.ReviewPanel.video_option(other)
+        page.panels["review"].handles.video.value = rv.ReviewPanel.video_option(other)
         page = next(iter(app.sessions.values()))  # rebuilt on the other video
         assert page.wait_listeners() and app.video.id == other.id and page.n_frames == 30
         assert page.review_run.id == done.id  # the newest model, offered for this video
-        assert page.panels["review"].handles["run"].value == rv.run_option(store.get_run(done.id), False, video.name)
+        assert page.panels["review"].handles.run.value == review_text.run_option(store.get_run(done.id), False, video.name)
         assert panel_text(page, "review_text").startswith(f"Run {done.id} has no labels for this video yet")
-        page.handles["Label this video with the run"].value = True
+        page.buttons["Label this video with the run"].value = True
         wait_for(lambda: page.panels["review"].data is not None, what="labels of the other video")
         assert store.predictions(done.id, other.id).frames.tolist() == list(range(30))
         assert panel_text(page, "stale").startswith(f"Run {done.id} was trained on another video")
@@ -386,9 +389,9 @@ def test_predictions_download_in_every_format(env) -> None:
     try:
         page = open_page(app)
         panel = page.panels["review"]
-        for option, fmt in rv.PREDICTION_EXPORTS.items():
-            panel.handles["predictions_format"].value = option
-            page.handles["Download predictions"].value = True
+        for option, fmt in review_text.PREDICTION_EXPORTS.items():
+            panel.handles.predictions_format.value = option
+            page.buttons["Download predictions"].value = True
             name, content = page.last_download
             assert name.endswith(f".run{run.id}.predictions" + {"csv": ".csv", "labelstudio": ".labelstudio.json",
                                                                   "cvat": ".cvat.json", "via": ".via.csv"}[fmt])

@@ -13,6 +13,7 @@ import pytest
 import viser
 
 from annotator.core.anchors import Anchor
+from annotator.core.categories import NO_LABEL_RGB
 from server.runs.paths import DataDir
 from server.runs.pipeline import embeddings_path
 from server.web.trajectory_view import (
@@ -49,7 +50,7 @@ def test_similarity_colours_run_blue_to_red() -> None:
 
 def test_label_colours_use_category_colours_and_grey_for_no_label() -> None:
     rgb = label_colors(np.array([0, 2, -1, 9]), ["SR", "TR", "AT"], COLORS)
-    assert rgb.tolist() == [[59, 130, 246], [239, 68, 68], [150, 150, 150], [150, 150, 150]]
+    assert rgb.tolist() == [[59, 130, 246], [239, 68, 68], list(NO_LABEL_RGB), list(NO_LABEL_RGB)]
 
 
 def test_ray_meets_the_ground_or_not() -> None:
@@ -122,7 +123,7 @@ def world(tmp_path: Path):
 def test_no_trajectory_state(world) -> None:
     view = TrajectoryView.attach(FakeSession(world, world.server.gui))
     assert view.geometry is None
-    assert "No trajectory" in view.handles["status"].content
+    assert "No trajectory" in view.handles.status.content
     view.on_frame(5)  # nothing to move, and no error
     view.close()
 
@@ -145,7 +146,7 @@ def test_points_colours_marker_and_click(world) -> None:
 
     session = FakeSession(world, world.server.gui, review_run=run)
     view = TrajectoryView.attach(session)
-    assert view.handles["status"].content == "Trajectory: gps · metres · 39/40 frames placed"
+    assert view.handles.status.content == "Trajectory: gps · metres · 39/40 frames placed"
     assert len(view.frame_ids) == 39  # frame 39 lies after the last sample
     colours = np.asarray(view._points.colors)
     assert colours[:10].tolist() == [[128, 0, 0]] * 10  # similar to frame 0: red
@@ -156,9 +157,9 @@ def test_points_colours_marker_and_click(world) -> None:
     view.recolour()
     assert np.asarray(view._points.colors)[0].tolist() == [0, 0, 128]
 
-    view.handles["colour_by"].value = COLOUR_MODES[1]  # predicted label colours
+    view.handles.colour_by.value = COLOUR_MODES[1]  # predicted label colours
     assert np.asarray(view._points.colors)[[0, 25]].tolist() == [[59, 130, 246], [245, 158, 11]]
-    view.handles["colour_by"].value = COLOUR_MODES[2]  # reference label colours
+    view.handles.colour_by.value = COLOUR_MODES[2]  # reference label colours
     assert np.asarray(view._points.colors)[[0, 25]].tolist() == [[59, 130, 246], [245, 158, 11]]
 
     # A click ray straight down onto x = 12 (scene x = 12 - 19) jumps to frame 12; far off does nothing.
@@ -167,9 +168,9 @@ def test_points_colours_marker_and_click(world) -> None:
     assert session.seeks == [12]
 
     session.run_listeners[0](None)  # no model: similarity mode greys out, status says why
-    view.handles["colour_by"].value = COLOUR_MODES[0]
-    assert np.asarray(view._points.colors)[0].tolist() == [150, 150, 150]
-    assert "need a trained model" in view.handles["status"].content
+    view.handles.colour_by.value = COLOUR_MODES[0]
+    assert np.asarray(view._points.colors)[0].tolist() == list(NO_LABEL_RGB)
+    assert "need a trained model" in view.handles.status.content
     view.close()
 
 
@@ -190,10 +191,10 @@ def test_estimate_button_fills_a_missing_track_by_visual_odometry(tmp_path: Path
         app = SimpleNamespace(store=store, data=data, video=result.video, cache=result.cache, server=server,
                               snapshot=snapshot, listeners=[], publish=lambda: None)
         view = TrajectoryView.attach(FakeSession(app, server.gui))
-        assert view.geometry is None and "Estimate trajectory" in view.handles["status"].content
+        assert view.geometry is None and "Estimate trajectory" in view.handles.status.content
         view.start_estimate().join(timeout=60)
         assert view.source == "vo" and view.geometry is not None
-        assert "scale unknown" in view.handles["status"].content
+        assert "scale unknown" in view.handles.status.content
         assert store.trajectory(result.video.id).source == "vo"
         view.close()
     finally:

@@ -17,6 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import viser
+
+from .session import ClientSession
 
 log = logging.getLogger(__name__)
 
@@ -27,12 +30,20 @@ def live_markdown(frame: int, codes: list[str], label: int, divergences: np.ndar
     return f"Live label of frame {frame}: **{codes[label]}** ({ms:.1f} ms) · {score} {js}"
 
 
+@dataclass(frozen=True)
+class LiveHandles:
+    """The Live folder's widgets."""
+
+    toggle: viser.GuiCheckboxHandle
+    status: viser.GuiMarkdownHandle
+
+
 @dataclass
 class LiveView:
     """One browser's live-labelling panel."""
 
-    session: Any  # server.web.app.ClientSession
-    handles: dict[str, Any] = field(default_factory=dict)
+    session: ClientSession
+    handles: LiveHandles | None = None
     labeler: Any = None
     codes: list[str] = field(default_factory=list)
     run_id: int | None = None
@@ -40,7 +51,7 @@ class LiveView:
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @classmethod
-    def attach(cls, session: Any) -> "LiveView":
+    def attach(cls, session: ClientSession) -> "LiveView":
         """Build the panel for ``session`` and follow its frames and reviewed run."""
         view = cls(session)
         gui = session.gui
@@ -49,7 +60,7 @@ class LiveView:
                                       hint="label each shown frame from its pixels, as a camera would be")
             toggle.on_update(lambda _: view.on_toggle())
             status = gui.add_markdown("Off. Play the video with *Label live* on to see online labels.")
-        view.handles.update(toggle=toggle, status=status)
+        view.handles = LiveHandles(toggle, status)
         view.set_run(getattr(session, "review_run", None))
         session.frame_listeners.append(view.on_frame)
         session.run_listeners.append(view.set_run)
@@ -63,16 +74,16 @@ class LiveView:
             self.run_id = run.id if run is not None and getattr(run, "status", None) == "done" else None
 
     def on_toggle(self) -> None:
-        if self.handles["toggle"].value:
+        if self.handles.toggle.value:
             self.on_frame(self.session.frame)
         else:
-            self.handles["status"].content = "Off."
+            self.handles.status.content = "Off."
 
     def _load(self) -> bool:
         if self.labeler is not None:
             return True
         if self.run_id is None:
-            self.handles["status"].content = "No model yet: train one (Train) to label live."
+            self.handles.status.content = "No model yet: train one (Train) to label live."
             return False
         from server.runs.pipeline import online_labeler
 
@@ -83,7 +94,7 @@ class LiveView:
 
     def on_frame(self, frame: int) -> None:
         """Label ``frame`` from its cached model pixels when *Label live* is on (a frame listener)."""
-        if not self.handles["toggle"].value:
+        if not self.handles.toggle.value:
             return
         with self._lock:
             try:
@@ -94,9 +105,9 @@ class LiveView:
                 labels, divergences = self.labeler.label(pixels)
                 self.last_ms = (time.perf_counter() - t) * 1e3
                 score = "JS-D" if self.labeler.rule == "ds_scp" else "centroid distance"
-                self.handles["status"].content = live_markdown(
+                self.handles.status.content = live_markdown(
                     frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms, score
                 )
             except Exception as exc:  # shown in the panel; playback goes on
                 log.exception("live labelling failed")
-                self.handles["status"].content = f"Not done: {exc}"
+                self.handles.status.content = f"Not done: {exc}"

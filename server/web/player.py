@@ -9,12 +9,15 @@ is due next and counts the ones it skipped; time is never stretched.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0)
+
+log = logging.getLogger(__name__)
 
 
 class PlayerError(ValueError):
@@ -205,3 +208,60 @@ class RenderLoop:
                     self._cond.notify_all()
             if reached_end and self.on_stop is not None:
                 self.on_stop(target)
+
+
+class FrameNotifier:
+    """Calls frame listeners with the newest shown frame on a thread of its own ("latest wins").
+
+    The render loop only records the frame and wakes this thread, so a slow listener (a DS plot,
+    a trajectory recolour) never delays the next frame; frames shown while a listener runs
+    collapse into the newest. A listener's exception is logged, not raised.
+    """
+
+    def __init__(self, listeners: list[Callable[[int], None]]) -> None:
+        self.listeners = listeners
+        self._cond = threading.Condition()
+        self._pending: int | None = None
+        self._busy = False
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Start the notifier thread."""
+        self._thread = threading.Thread(target=self._run, name="scenemark-frame-listeners", daemon=True)
+        self._thread.start()
+
+    def notify(self, frame: int) -> None:
+        """Frame ``frame`` is on screen: the listeners get it (or a newer one) soon."""
+        with self._cond:
+            self._pending = frame
+            self._cond.notify()
+
+    def wait_idle(self, timeout: float = 5.0) -> bool:
+        """Wait until no frame is pending or being handled; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout)
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """End the thread (``timeout`` 0: do not wait for it)."""
+        with self._cond:
+            self._stopped = True
+            self._cond.notify_all()
+        if self._thread is not None and timeout > 0 and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._pending is not None or self._stopped)
+                if self._stopped:
+                    return
+                frame, self._pending, self._busy = self._pending, None, True
+            for listener in list(self.listeners):
+                try:
+                    listener(frame)
+                except Exception:
+                    log.exception("frame listener failed on frame %d", frame)
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()

@@ -21,11 +21,11 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from annotator.core.anchors import Anchor, repeated_labels, sorted_anchors
-from annotator.core.categories import hex_to_rgb
+from annotator.core.categories import NO_LABEL_RGB, hex_to_rgb
 
 DEFAULT_WIDTH = 1000
 DEFAULT_HEIGHT = 28
-NO_LABEL_RGB = (160, 160, 160)  # frames before the first anchor (and unknown labels)
+
 TICK_RGB = (20, 20, 20)
 CUT_RGB = (255, 255, 255)  # a joined video's clip boundary, dashed
 FLAG_RGB = (255, 255, 255)
@@ -33,6 +33,8 @@ FLAG_HALF_WIDTH = 2  # the flag mark spans columns x-2..x+2
 FLAG_HEIGHT = 6  # ... and the bottom 6 rows
 CURSOR_CORE_RGB = (0, 0, 0)
 CURSOR_EDGE_RGB = (255, 255, 255)
+SEPARATOR_ROWS = 3
+SEPARATOR_RGB = (30, 30, 30)
 
 
 class TimelineError(ValueError):
@@ -147,3 +149,10 @@ class TimelineRenderer:
                 self._static = render_static([], self.n_frames, {}, self.width, self.height, self.cuts)
             static = self._static
         return draw_cursor(static, frame, self.n_frames)
+
+
+def stack_strips(reference: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """Reference strip on top, a dark separator, the prediction strip below (same width)."""
+    separator = np.empty((SEPARATOR_ROWS, reference.shape[1], 3), np.uint8)
+    separator[:] = SEPARATOR_RGB
+    return np.concatenate([reference, separator, lower], axis=0)

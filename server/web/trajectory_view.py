@@ -19,16 +19,18 @@ from typing import Any, Sequence
 
 import cv2
 import numpy as np
+import viser
 
 from annotator.core.anchors import NO_LABEL, reference_labels
-from annotator.core.categories import hex_to_rgb
+from annotator.core.categories import NO_LABEL_RGB, hex_to_rgb
 from annotator.formats.trajectory import Trajectory as TrackSamples
 from annotator.odometry.resample import nearest_frame, resample_to_frames
+
+from .session import ClientSession
 
 log = logging.getLogger(__name__)
 
 COLOUR_MODES = ("Similarity to this frame", "Predicted label", "Reference label")
-NO_LABEL_RGB = (150, 150, 150)
 PICK_RADIUS_FRACTION = 0.05  # a click counts when within 5 % of the track's extent of a point
 COLOUR_UPDATE_MIN_S = 0.1  # similarity colours follow playback at most 10 times a second
 SOURCES_WITHOUT_SCALE = ("odometry", "visual odometry", "vo")
@@ -53,7 +55,7 @@ def similarity_colors(sims: np.ndarray) -> np.ndarray:
 
 def label_colors(labels: np.ndarray, codes: Sequence[str], colors: dict[str, str]) -> np.ndarray:
     """(N,) category indices into ``codes`` (NO_LABEL = -1) -> (N, 3) uint8 in the categories' colours."""
-    palette = np.array([hex_to_rgb(colors.get(c, "#969696")) for c in codes] + [NO_LABEL_RGB], np.uint8)
+    palette = np.array([hex_to_rgb(colors[c]) if c in colors else NO_LABEL_RGB for c in codes] + [NO_LABEL_RGB], np.uint8)
     idx = np.asarray(labels, np.int64)
     idx = np.where((idx < 0) | (idx >= len(codes)), len(codes), idx)
     return palette[idx]
@@ -123,18 +125,27 @@ def trajectory_status(source: str | None, n_known: int, n_frames: int, has_embed
 # ----------------------------------------------------------------------------- the view
 
 
+@dataclass(frozen=True)
+class TrajectoryHandles:
+    """The Trajectory folder's widgets."""
+
+    colour_by: viser.GuiDropdownHandle
+    status: viser.GuiMarkdownHandle
+    estimate: viser.GuiButtonHandle
+
+
 @dataclass
 class TrajectoryView:
     """One browser's trajectory view: its scene nodes, colour mode and follow-the-frame marker."""
 
-    session: Any  # server.web.app.ClientSession
+    session: ClientSession
     geometry: TrackGeometry | None = None
     frame_ids: np.ndarray | None = None
     source: str | None = None
     embeddings: np.ndarray | None = None
     predicted: np.ndarray | None = None
     predicted_codes: tuple[str, ...] = ()
-    handles: dict[str, Any] = field(default_factory=dict)
+    handles: TrajectoryHandles | None = None
     _points: Any = None
     _marker: Any = None
     _frame: int = 0
@@ -148,7 +159,7 @@ class TrajectoryView:
     # -------------------------------------------------------------- building
 
     @classmethod
-    def attach(cls, session: Any) -> "TrajectoryView":
+    def attach(cls, session: ClientSession) -> "TrajectoryView":
         """Build the view for ``session`` and subscribe it to frame, run and anchor changes."""
         view = cls(session)
         view._build_gui()
@@ -176,7 +187,7 @@ class TrajectoryView:
             status = gui.add_markdown("")
             estimate = gui.add_button("Estimate trajectory from the video", hint="monocular visual odometry; scale unknown")
             estimate.on_click(lambda _: self.start_estimate())
-        self.handles.update(colour_by=mode, status=status, estimate=estimate)
+        self.handles = TrajectoryHandles(mode, status, estimate)
 
     def load_track(self) -> None:
         """Read the video's trajectory from the store and put it in the scene (or the no-track state)."""
@@ -208,7 +219,7 @@ class TrajectoryView:
     def start_estimate(self) -> threading.Thread | None:
         """Estimate the track by visual odometry in a background thread (the page stays live)."""
         if self.geometry is not None and self.source != "vo":
-            self.handles["status"].content = (
+            self.handles.status.content = (
                 f"Trajectory: {self.source} is imported and wins over an estimate "
                 "(`scenemark trajectory estimate VIDEO --replace` overwrites it)"
             )
@@ -224,7 +235,7 @@ class TrajectoryView:
         from server.runs.ingest import estimate_trajectory_for
 
         app = self.session.app
-        status = self.handles["status"]
+        status = self.handles.status
 
         def progress(done: int, total: int | None) -> None:
             status.content = f"Estimating the trajectory by visual odometry: frame {done} of {total or app.cache.n_frames}"
@@ -251,7 +262,7 @@ class TrajectoryView:
 
     def _update_status(self) -> None:
         n_known = 0 if self.frame_ids is None or self.geometry is None else len(self.frame_ids)
-        self.handles["status"].content = trajectory_status(
+        self.handles.status.content = trajectory_status(
             self.source, n_known, self.session.app.cache.n_frames, self.embeddings is not None
         )
 
@@ -280,7 +291,7 @@ class TrajectoryView:
             if self.session.app.store.trajectory(self.session.app.video.id) is not None:
                 self.load_track()
             return
-        if self.handles["colour_by"].value != COLOUR_MODES[0]:
+        if self.handles.colour_by.value != COLOUR_MODES[0]:
             self.recolour()
 
     # -------------------------------------------------------------- colours and marker
@@ -288,7 +299,7 @@ class TrajectoryView:
     def _colours(self) -> np.ndarray:
         """Colours of the scene points under the current mode."""
         assert self.geometry is not None and self.frame_ids is not None
-        mode = self.handles["colour_by"].value
+        mode = self.handles.colour_by.value
         app = self.session.app
         snapshot = app.snapshot
         colors = {c.code: c.color for c in snapshot.categories} if snapshot is not None else {}
@@ -323,7 +334,7 @@ class TrajectoryView:
         self._marker.visible = xy is not None
         if xy is not None:
             self._marker.position = (float(xy[0]), float(xy[1]), 0.0)
-        if self.handles["colour_by"].value == COLOUR_MODES[0] and self.embeddings is not None:
+        if self.handles.colour_by.value == COLOUR_MODES[0] and self.embeddings is not None:
             self._pending.set()
 
     def _colour_worker(self) -> None:

@@ -1,0 +1,308 @@
+"""Review state every browser shares: the review data of a (run, video, anchor revision) and the hub.
+
+``ReviewData`` holds what the page needs of one run on one video: predictions, reference labels
+from the current anchors, mismatch spans, scores, embeddings and profiles. Table I is computed by
+``annotator.method.evaluation.evaluate`` from the stored verdicts, exactly as
+``server.runs.pipeline.report`` does, so the page and ``scenemark report`` agree.
+
+``ReviewHub`` (one per app) owns the job manager, a cache of review data, the job being watched
+and the verdict writes; the panels (``review.py``) ask it and listen to it.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+import numpy as np
+
+from annotator.core.anchors import Anchor, reference_labels
+from annotator.core.errors import UserError
+from annotator.method.ds import ds_histograms
+from annotator.method.evaluation import VERDICT_AG, VERDICT_FN, TableOne, evaluate, mismatch_spans, table_one
+from annotator.method.labelling import category_similarity_matrix
+from store import Predictions, Run, Store, Verdict
+
+from ..runs.jobs import JobManager, JobProgress
+from ..runs.pipeline import StoredProfiles, embeddings_path, load_profiles
+from .review_text import NO_RUN_OPTION, progress_text, run_option
+from .snapshot import VideoSnapshot
+
+if TYPE_CHECKING:
+    from .app import AnnotatorApp
+    from .review import ReviewPanel
+
+log = logging.getLogger(__name__)
+
+VERDICT_CODES = {"AG": VERDICT_AG, "FN": VERDICT_FN}
+class ReviewError(UserError):
+    """A review action that cannot be done (no model, no mismatch selected, nothing to clear)."""
+
+# ----------------------------------------------------------------------------- review data
+
+
+@dataclass(frozen=True, eq=False)
+class ReviewData:
+    """A run's labelling of one video, with reference labels from the video's anchors at ``revision``.
+
+    ``codes`` are the run's codes followed by reference codes it never learned (as in
+    ``pipeline.report``); ``pred`` indexes the first ``n_learned`` of them.
+    """
+
+    run: Run
+    video_id: int
+    revision: int
+    codes: tuple[str, ...]
+    n_learned: int
+    pred: np.ndarray
+    ref: np.ndarray
+    divergences: np.ndarray
+    anchor_frames: tuple[int, ...]
+    spans: tuple[tuple[int, int], ...]
+    s_tilde: np.ndarray
+    z: np.ndarray | None  # this video's embeddings under the run (None when the file is gone)
+    z_train: np.ndarray | None
+    profiles: StoredProfiles | None
+
+    def scores(self, verdicts: Mapping[tuple[int, int], str]) -> dict:
+        """Everything ``evaluate`` reports, with these verdicts (span -> 'AG' | 'FN')."""
+        return evaluate(self.pred, self.ref, len(self.codes), codes=list(self.codes),
+                        verdicts=verdict_spans(verdicts), anchor_frames=list(self.anchor_frames))
+
+    def table(self, verdicts: Mapping[tuple[int, int], str]) -> TableOne:
+        """Table I with these verdicts."""
+        return table_one(self.pred, self.ref, verdict_spans(verdicts))
+
+
+def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:
+    """(start, end, code) spans for ``annotator.method.evaluation`` from span -> 'AG' | 'FN'."""
+    return [(s, e, VERDICT_CODES[v]) for (s, e), v in sorted(verdicts.items())]
+
+
+def build_review_data(
+    predictions: Predictions, run: Run, anchors: Sequence[Anchor], n_frames: int, revision: int,
+    z: np.ndarray | None, z_train: np.ndarray | None, profiles: StoredProfiles | None,
+) -> ReviewData:
+    """Reference labels, mismatch spans and S̃ of a stored labelling (pure: no store, no files)."""
+    learned = list(predictions.codes)
+    unknown = sorted({a.label for a in anchors} - set(learned))
+    codes = learned + unknown
+    pred = np.asarray(predictions.label_index, np.int64)
+    if len(pred) != n_frames:
+        raise ReviewError(f"run {run.id} labelled {len(pred)} frames of video {predictions.video_id}: expected {n_frames}")
+    ref = reference_labels(anchors, n_frames, codes)
+    if z is not None and len(z) == n_frames:
+        s_tilde = category_similarity_matrix(np.asarray(z, np.float32), ref, len(codes))
+    else:
+        s_tilde = np.full((len(codes), len(codes)), np.nan)
+    return ReviewData(
+        run, predictions.video_id, revision, tuple(codes), len(learned), pred, ref, np.asarray(predictions.divergences),
+        tuple(a.frame for a in anchors), tuple(mismatch_spans(pred, ref)), s_tilde, z, z_train, profiles,
+    )
+
+
+def load_review_data(store: Store, data, run: Run, video_id: int) -> ReviewData | None:
+    """The run's review data for a video from the store and run folder (None: no predictions there)."""
+    revision = store.anchor_revision(video_id)
+    predictions = store.predictions(run.id, video_id)
+    if predictions is None:
+        return None
+    video = store.get_video(video_id)
+    z = z_train = profiles = None
+    try:
+        # Read whole (a few MB): torch wants writable arrays, and a DS query per frame reads all of z_train.
+        z = np.load(embeddings_path(data, run.id, video_id))
+        z_train = z if run.video_id == video_id else np.load(embeddings_path(data, run.id, run.video_id))
+        profiles = load_profiles(data.run_dir(run.id) / "profiles.npz")
+    except (OSError, ValueError, KeyError) as exc:  # a run folder removed by hand: labels still reviewable
+        log.warning("run %d: embeddings or profiles unreadable (%s); no DS plot", run.id, exc)
+        z = z_train = profiles = None
+    return build_review_data(predictions, run, store.anchors(video_id), video.frame_count, revision, z, z_train, profiles)
+
+
+def frame_ds(data: ReviewData, frame: int) -> np.ndarray | None:
+    """DS of one frame against the run's training frames, (bins,) (None without embeddings)."""
+    if data.z is None or data.z_train is None or data.profiles is None:
+        return None
+    query = np.ascontiguousarray(data.z[frame : frame + 1], np.float32)
+    return ds_histograms(query, np.asarray(data.z_train, np.float32), bins=data.profiles.bins)[0]
+
+
+# ----------------------------------------------------------------------------- the hub (one per app)
+
+
+@dataclass
+class ReviewHub:
+    """What every browser's review shares: the job manager, review data and the job being watched."""
+
+    app: "AnnotatorApp"
+    jobs: JobManager
+    train_overrides: dict[str, Any] = field(default_factory=dict)  # TrainConfig overrides (tests: steps=2)
+    progress: JobProgress | None = None  # the newest or last job on the app's video
+    _watched_job: int | None = None
+    _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
+    _verdicts: dict[tuple[int, int], dict[tuple[int, int], Verdict]] = field(default_factory=dict, repr=False)
+    _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+
+    @property
+    def store(self) -> Store:
+        return self.app.store
+
+    def panels(self) -> list["ReviewPanel"]:
+        """The review panel of every open browser."""
+        return [s.panels["review"] for s in list(self.app.sessions.values()) if "review" in s.panels]
+
+    # ------------------------------------------------------------------ data
+
+    def review_data(self, run: Run, video_id: int) -> ReviewData | None:
+        """Cached review data of ``run`` on ``video_id`` at the video's current anchor revision."""
+        key = (run.id, video_id, self.store.anchor_revision(video_id))
+        with self._lock:
+            if key not in self._data:
+                # Older revisions of this pair are no longer shown anywhere.
+                for old in [k for k in self._data if k[:2] == key[:2]]:
+                    del self._data[old]
+                loaded = load_review_data(self.store, self.app.data, run, video_id)
+                if loaded is None:
+                    return None  # not cached: a labelling job may store predictions any moment
+                self._data[key] = loaded
+            return self._data[key]
+
+    def verdicts(self, run_id: int, video_id: int) -> dict[tuple[int, int], Verdict]:
+        """The stored verdicts of a run on a video, span -> Verdict (cached until one changes)."""
+        with self._lock:
+            if (run_id, video_id) not in self._verdicts:
+                self._verdicts[(run_id, video_id)] = {
+                    (v.start_frame, v.end_frame): v for v in self.store.verdicts(run_id, video_id)
+                }
+            return self._verdicts[(run_id, video_id)]
+
+    def set_verdict(self, run_id: int, video_id: int, span: tuple[int, int], verdict: str, note: str) -> Verdict:
+        """Store a verdict (committed before this returns) and show it in every browser reviewing the run."""
+        stored = self.store.set_verdict(run_id, video_id, span[0], span[1], verdict, note, self.app.author)
+        self._verdicts_changed(run_id, video_id)
+        return stored
+
+    def clear_verdict(self, run_id: int, video_id: int, span: tuple[int, int]) -> None:
+        """Remove the verdict on a span; ReviewError when there is none."""
+        if not self.store.clear_verdict(run_id, video_id, span[0], span[1]):
+            raise ReviewError(f"mismatch {span[0]}–{span[1]} of run {run_id} has no verdict to clear")
+        self._verdicts_changed(run_id, video_id)
+
+    def _verdicts_changed(self, run_id: int, video_id: int) -> None:
+        with self._lock:
+            self._verdicts.pop((run_id, video_id), None)
+        for panel in self.panels():
+            if panel.run is not None and panel.run.id == run_id and self.app.video.id == video_id:
+                panel.show_review()
+
+    # ------------------------------------------------------------------ runs
+
+    def run_options(self) -> list[str]:
+        """Run dropdown options for the app's video: finished runs, newest first (or the no-model placeholder)."""
+        video_id = self.app.video.id
+        names = {v.id: v.name for v in self.store.list_videos()}
+        runs = self.store.list_runs(status="done")
+        options = [run_option(r, video_id in self.store.predicted_videos(r.id), names.get(r.video_id, f"video {r.video_id}"))
+                   for r in runs]
+        return options or [NO_RUN_OPTION]
+
+    def default_run(self) -> Run | None:
+        """The run a page opens on: the newest finished run with labels for the app's video, else the
+        newest finished run (the page then offers to label this video with it), else None."""
+        video_id = self.app.video.id
+        done = self.store.list_runs(status="done")
+        return next((r for r in done if video_id in self.store.predicted_videos(r.id)), done[0] if done else None)
+
+    # ------------------------------------------------------------------ jobs
+
+    def start_training(self, preset: str) -> Run:
+        """Start a background training run on the app's video; ReviewError while a job runs there."""
+        video = self.app.video
+        active = self.jobs.active_job(video.id)
+        if active is not None:
+            raise ReviewError(f"a job is already running on this video ({progress_text(active)}): wait for it or press Cancel")
+        run = self.jobs.start(video.id, preset, **self.train_overrides)
+        self._watch(self.jobs.progress(run.id))
+        return run
+
+    def label_video(self, run: Run | None) -> JobProgress:
+        """Label the app's video with ``run`` in the background (the paper's part II)."""
+        if run is None:
+            raise ReviewError("no model to label this video with: train one first (or pick a run)")
+        video = self.app.video
+        active = self.jobs.active_job(video.id)
+        if active is not None:
+            raise ReviewError(f"a job is already running on this video ({progress_text(active)}): wait for it")
+        progress = self.jobs.predict(run.id, video.id)
+        self._watch(progress)
+        return progress
+
+    def cancel(self) -> JobProgress:
+        """Cancel the job running on the app's video; ReviewError when none runs."""
+        active = self.jobs.active_job(self.app.video.id)
+        if active is None:
+            raise ReviewError("no job is running on this video: nothing to cancel")
+        progress = self.jobs.cancel_job(active.job_id)
+        self._watch(progress)
+        return progress
+
+    def _watch(self, progress: JobProgress) -> None:
+        with self._lock:
+            self._watched_job = progress.job_id
+            self.progress = progress
+        for panel in self.panels():
+            panel.show_progress(progress)
+
+    def latest_progress(self) -> JobProgress | None:
+        """The active job on the app's video, else its most recent job (the truth after a restart)."""
+        active = self.jobs.active_job(self.app.video.id)
+        if active is not None:
+            return active
+        jobs = self.store.list_jobs(self.app.video.id)
+        return self.jobs.job_progress(jobs[0].id) if jobs else None
+
+    def reset_for_video(self) -> None:
+        """The app switched video: watch that video's jobs from now on."""
+        with self._lock:
+            self.progress = self.latest_progress()
+            self._watched_job = self.progress.job_id if self.progress is not None and self.progress.active else None
+
+    def tick(self) -> None:
+        """One store poll: show job progress; when the watched job finishes, switch pages to its run."""
+        with self._lock:
+            watched = self._watched_job
+            active = self.jobs.active_job(self.app.video.id)
+            if active is not None:
+                current, finished = active, None
+                self._watched_job = active.job_id
+            elif watched is not None:
+                current = finished = self.jobs.job_progress(watched)
+                self._watched_job = None
+            else:
+                return
+            changed = current != self.progress
+            self.progress = current
+        if changed:
+            for panel in self.panels():
+                panel.show_progress(current)
+        if finished is not None:
+            self._finished(finished)
+
+    def _finished(self, progress: JobProgress) -> None:
+        run = self.store.get_run(progress.run_id)
+        for panel in self.panels():
+            panel.refresh_runs()
+            if progress.status == "done":
+                panel.session.set_review_run(run)
+                panel.notify(f"run {run.id} finished", "its predictions are on the page", "green")
+            else:
+                panel.notify(f"run {run.id} {progress.status}", progress.error or "", "red" if progress.status == "failed" else "yellow")
+
+    def on_snapshot(self, snapshot: VideoSnapshot) -> None:
+        """Anchors changed: reference labels, mismatch spans and the stale message follow."""
+        for panel in self.panels():
+            panel.show_review()
+
+

@@ -1,0 +1,440 @@
+"""One browser's annotator: its player, and the public interface every panel builds on.
+
+A ``ClientSession`` owns one browser's GUI (built with ``client.gui``, so each browser has its own
+current frame, playback and speed), its ``RenderLoop`` thread and the player panel. Every other
+panel (anchors, import/export, train and review, trajectory, live labelling) is installed by
+whoever builds the app (``AnnotatorApp.panel_builders``) and talks to the session only through
+the public members below:
+
+- state: ``app``, ``gui``, ``client``, ``frame``, ``n_frames``, ``snapshot``, ``review_run``,
+  ``player_tab`` (to add folders under the player), ``status``;
+- actions: ``seek``, ``step``, ``set_review_run``, ``set_lower_strip``, ``set_status``,
+  ``commit`` (after a store write: every browser refreshes, this one says what happened),
+  ``deliver`` (a file download);
+- wiring: ``attempt`` (run a user action: a ``UserError`` becomes a message), ``add_button``,
+  ``add_hotkey``, ``writing()`` (GUI writes under the session's lock, as the app's own, sent at
+  once), and the listener lists ``frame_listeners``, ``run_listeners``, ``snapshot_listeners``,
+  ``close_listeners``;
+- for tests and benchmarks: ``buttons`` and ``commands`` by the label a user reads, ``panels`` by
+  name, ``wait_shown``, ``wait_listeners``, ``last_download``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Callable, Iterator
+
+import numpy as np
+import viser
+
+from annotator.core.errors import UserError
+from store import Run
+
+from . import gui as adapter
+from .player import SPEEDS, FrameNotifier, RenderLoop, format_frame_time
+from .snapshot import VideoSnapshot
+from .timeline import DEFAULT_WIDTH as TIMELINE_WIDTH
+from .timeline import TimelineRenderer, draw_cursor, stack_strips
+
+if TYPE_CHECKING:
+    from .app import AnnotatorApp
+
+log = logging.getLogger(__name__)
+
+READY_TEXT = "scenemark ready"
+PLAYER_PANEL_WIDTH = 680
+SEEK_OPTIONS = ("Start", "-10", "-1", "+1", "+10", "End")
+SEEK_DELTAS = {"-10": -10, "-1": -1, "+1": 1, "+10": 10}
+SPEED_OPTIONS = tuple(f"{s:g}x" for s in SPEEDS)
+
+
+class AppError(UserError):
+    """A user action the page refuses (bad input, nothing to act on); nothing was changed."""
+
+
+def status_markdown(message: str, error: bool) -> str:
+    """The status line's markdown; an error's (possibly multi-line) message is shown as code."""
+    if not error:
+        return message
+    body = message.replace("```", "'''")
+    return f"**Not done:**\n\n```\n{body}\n```"
+
+
+@dataclass(frozen=True)
+class PlayerHandles:
+    """The player panel's widgets."""
+
+    panel: viser.PanelHandle
+    tab: viser.GuiTabHandle  # other panels add folders under the player here
+    image: viser.GuiImageHandle
+    timeline: viser.GuiImageHandle
+    slider: viser.GuiSliderHandle
+    frame_box: viser.GuiNumberHandle
+    time: viser.GuiMarkdownHandle
+    seek: viser.GuiButtonGroupHandle
+    play: viser.GuiButtonHandle
+    speed: viser.GuiDropdownHandle
+    status: viser.GuiMarkdownHandle
+
+
+@dataclass
+class ClientSession:
+    """One browser's annotator: its player, current frame and playback, and the panels' interface."""
+
+    app: "AnnotatorApp" = field(repr=False)
+    gui: viser.GuiApi = field(repr=False)
+    client: viser.ClientHandle | None = field(repr=False)
+    speed: float = 1.0
+    status: str = ""
+    last_download: tuple[str, bytes] | None = None
+    # Other panels by name ("anchors", "transfer", "review", "trajectory", "live"), and the
+    # buttons and hotkeys of every panel by the label a user reads (tests press them).
+    panels: dict[str, Any] = field(default_factory=dict, repr=False)
+    buttons: dict[str, viser.GuiButtonHandle] = field(default_factory=dict, repr=False)
+    commands: dict[str, viser.CommandHandle] = field(default_factory=dict, repr=False)
+    # Hooks: a newly shown frame (on a notifier thread, newest wins, off the render path), the
+    # reviewed run, every new snapshot of the video's state, and the session's close.
+    frame_listeners: list[Callable[[int], None]] = field(default_factory=list, repr=False)
+    run_listeners: list[Callable[[Run | None], None]] = field(default_factory=list, repr=False)
+    snapshot_listeners: list[Callable[[VideoSnapshot], None]] = field(default_factory=list, repr=False)
+    close_listeners: list[Callable[[], None]] = field(default_factory=list, repr=False)
+    player: PlayerHandles | None = field(default=None, repr=False)
+    _target: int = 0
+    _seek_source: str = "other"  # the control behind the newest seek
+    _seek_lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+    _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+    _snapshot: VideoSnapshot | None = field(default=None, repr=False)
+    _closed: bool = field(default=False, repr=False)
+    _review_run: Run | None = field(default=None, repr=False)
+    _lower_strip: np.ndarray | None = field(default=None, repr=False)  # static strip under the timeline
+
+    def __post_init__(self) -> None:
+        cache = self.app.cache
+        self.clips = self.app.store.clips(self.app.video.id)  # a joined video's clips: cuts drawn on the strip
+        self.timeline = TimelineRenderer(cache.n_frames, TIMELINE_WIDTH, cuts=tuple(c.start_frame for c in self.clips[1:]))
+        self.loop = RenderLoop(self._show, cache.n_frames, cache.fps, on_stop=self._playback_ended)
+        self.frame_notifier = FrameNotifier(self.frame_listeners)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def n_frames(self) -> int:
+        """Frames in the video."""
+        return self.app.cache.n_frames
+
+    @property
+    def frame(self) -> int:
+        """The current frame: the newest one asked for, or the one playback shows."""
+        return self._target
+
+    @property
+    def shown_frame(self) -> int | None:
+        """The frame the player image shows now (None before the first)."""
+        return self.loop.last_shown
+
+    @property
+    def playing(self) -> bool:
+        """True while this browser plays the video."""
+        return self.loop.playing
+
+    @property
+    def snapshot(self) -> VideoSnapshot:
+        """The anchors, categories and counts this browser shows."""
+        assert self._snapshot is not None
+        return self._snapshot
+
+    @property
+    def player_tab(self) -> viser.GuiTabHandle:
+        """The player's tab: panels that belong beside the video (review) add their folders here."""
+        assert self.player is not None
+        return self.player.tab
+
+    @property
+    def review_run(self) -> Run | None:
+        """The run this browser reviews (None before the first model)."""
+        return self._review_run
+
+    def set_review_run(self, run: Run | None) -> None:
+        """Review ``run`` from now on; every run listener is told (its errors are logged, not raised)."""
+        self._review_run = run
+        for listener in list(self.run_listeners):
+            try:
+                listener(run)
+            except Exception:
+                log.exception("run listener failed for run %s", None if run is None else run.id)
+
+    def set_lower_strip(self, strip: np.ndarray | None) -> None:
+        """Show ``strip`` (same width as the timeline; e.g. the predicted labels) under the timeline strip."""
+        self._lower_strip = strip
+        self._refresh_timeline()
+
+    def _timeline_image(self, frame: int) -> np.ndarray:
+        """The reference strip, and under it the lower strip (if any), both with the cursor at ``frame``."""
+        reference = self.timeline.render(frame)
+        lower = self._lower_strip
+        if lower is None:
+            return reference
+        return stack_strips(reference, draw_cursor(lower, frame, self.n_frames))
+
+    def _refresh_timeline(self) -> None:
+        shown = self.loop.last_shown
+        if shown is not None:
+            image = self._timeline_image(shown)
+            with self.writing() as open_:
+                if open_:
+                    self.player.timeline.image = image
+
+    def wait_shown(self, timeout: float = 5.0) -> bool:
+        """Wait until the newest requested frame is on screen (tests and benchmarks)."""
+        return self.loop.wait_idle(timeout)
+
+    def wait_listeners(self, timeout: float = 5.0) -> bool:
+        """Wait until every frame listener has seen the newest shown frame (tests)."""
+        return self.wait_shown(timeout) and self.frame_notifier.wait_idle(timeout)
+
+    # ------------------------------------------------------------------ the interface for panels
+
+    @contextmanager
+    def writing(self) -> Iterator[bool]:
+        """GUI writes under the session's lock, marked as the app's own and sent at once; yields
+        False (write nothing) once the session is closed."""
+        with self._lock, adapter.programmatic():
+            if self._closed:
+                yield False
+                return
+            target = self.client if self.client is not None else self.app.server
+            with target.atomic():
+                yield True
+            target.flush()  # no wait for viser's batch tick
+
+    def attempt(self, action: Callable[[], None]) -> None:
+        """Run a user action: a ``UserError`` becomes the status message (and a notification) and
+        changes nothing; any other exception is a bug: logged with its traceback, and the page says
+        so briefly."""
+        try:
+            action()
+        except (UserError, ValueError) as exc:  # TEMP until the error classes are reparented
+            self.set_status(str(exc), error=True)
+        except Exception as exc:
+            log.exception("internal error in a page action")
+            self.set_status(f"internal error ({type(exc).__name__}: {exc}); the server log has the traceback", error=True)
+
+    def guarded(self, action: Callable[[], None]) -> Callable[[Any], None]:
+        """A widget callback for ``action``: ignores the app's own writes (echoes), else ``attempt``s it."""
+        return lambda _: None if adapter.is_echo() else self.attempt(action)
+
+    def add_button(self, label: str, action: Callable[[], None], **kwargs: Any) -> viser.GuiButtonHandle:
+        """A button whose click ``attempt``s ``action``; kept in ``buttons`` under its label."""
+        button = self.gui.add_button(label, **kwargs)
+        button.on_click(lambda _: self.attempt(action))
+        self.buttons[label] = button
+        return button
+
+    def add_hotkey(self, label: str, key: str, action: Callable[[], None], modifier: str | None = None) -> viser.CommandHandle:
+        """A keyboard command listed under ``label``; kept in ``commands``."""
+        command = self.gui.add_command(label, hotkey=key, modifier=modifier)
+        command.on_trigger(lambda _: self.attempt(action))
+        self.commands[label] = command
+        return command
+
+    def set_status(self, message: str, error: bool = False) -> None:
+        """The status line under the player (an error also as a notification in this browser)."""
+        self.status = message
+        with self._lock:
+            if not self._closed and self.player is not None:
+                self.player.status.content = status_markdown(message, error)
+        if error and self.client is not None:
+            self.client.add_notification("Not done", message, color="red", auto_close_seconds=8.0)
+
+    def notify(self, title: str, body: str, color: str) -> None:
+        """A notification in this browser (none in tests without one)."""
+        if self.client is not None:
+            self.client.add_notification(title, body, color=color, auto_close_seconds=8.0)
+
+    def commit(self, message: str) -> None:
+        """After a committed write: every browser gets the new state, this one a status line."""
+        self.app.publish()
+        self.set_status(message)
+
+    def deliver(self, name: str, content: bytes) -> None:
+        """Send a file download to this browser (kept in ``last_download`` for tests)."""
+        self.last_download = (name, content)
+        if self.client is not None:
+            # Saved at once, as a download button should; viser's default only offers a link.
+            self.client.send_file_download(name, content, save_immediately=True)
+
+    # ------------------------------------------------------------------ building
+
+    def build(self) -> "ClientSession":
+        """Create this browser's player and installed panels, show frame 0 and start its render loop."""
+        with self._lock, adapter.programmatic():
+            self._snapshot = self.app.snapshot
+            self.player = self._build_player_panel()
+            self._build_player_hotkeys()
+            for builder in self.app.panel_builders:
+                builder(self)
+            self._apply_snapshot(self.snapshot)
+        self.frame_notifier.start()
+        self.loop.start()
+        self.seek(0)
+        joined = (f"; joined from {len(self.clips)} clips, cuts at frames "
+                  + ", ".join(str(c.start_frame) for c in self.clips[1:]) if len(self.clips) > 1 else "")
+        self.set_status(f"{READY_TEXT}: {self.app.video.name}, {self.n_frames} frames at {self.app.cache.fps:g} fps{joined}")
+        return self
+
+    def _build_player_panel(self) -> PlayerHandles:
+        gui, cache = self.gui, self.app.cache
+        panel = gui.add_panel()
+        tab = panel.add_tab("Player", viser.Icon.MOVIE)
+        with tab:
+            blank = np.zeros((cache.display_size[1], cache.display_size[0], 3), np.uint8)
+            image = gui.add_image(blank, label=None, format="jpeg")
+            timeline = gui.add_image(self.timeline.render(0), label=None, format="png")
+            slider = gui.add_slider("Frame", min=0, max=max(self.n_frames - 1, 1), step=1, initial_value=0)
+            slider.on_update(self.guarded(lambda: self._seek_to_control("slider")))
+            box = gui.add_number("Go to frame", initial_value=0, min=0, max=self.n_frames - 1, step=1)
+            box.on_update(self.guarded(lambda: self._seek_to_control("frame_box")))
+            time = gui.add_markdown(format_frame_time(0, cache.fps))
+            seek = gui.add_button_group("Seek", SEEK_OPTIONS)
+            seek.on_click(lambda _: self.attempt(lambda: self._seek_option(seek.value)))
+            play = self.add_button("Play / pause", self.toggle_play, icon=viser.Icon.PLAYER_PLAY, hint="Space or K")
+            speed = gui.add_dropdown("Speed", SPEED_OPTIONS, initial_value="1x")
+            speed.on_update(self.guarded(lambda: self.set_speed(float(speed.value[:-1]))))
+        panel.dock_left()
+        panel.set_width(PLAYER_PANEL_WIDTH)
+        status = gui.add_markdown("Loading…")
+        return PlayerHandles(panel, tab, image, timeline, slider, box, time, seek, play, speed, status)
+
+    def _build_player_hotkeys(self) -> None:
+        keys: list[tuple[str, str, str | None, Callable[[], None]]] = [
+            ("Play / pause", "space", None, self.toggle_play),
+            ("Play / pause (K)", "K", None, self.toggle_play),
+            ("Back 1 frame", "J", None, lambda: self.step(-1)),
+            ("Forward 1 frame", "L", None, lambda: self.step(1)),
+            ("Back 10 frames", "J", "shift", lambda: self.step(-10)),
+            ("Forward 10 frames", "L", "shift", lambda: self.step(10)),
+            ("Back 10 frames (U)", "U", None, lambda: self.step(-10)),
+            ("Forward 10 frames (O)", "O", None, lambda: self.step(10)),
+            ("First frame", "home", None, lambda: self.seek(0)),
+            ("Last frame", "end", None, lambda: self.seek(self.n_frames - 1)),
+        ]
+        for label, key, modifier, action in keys:
+            self.add_hotkey(label, key, action, modifier)
+
+    # ------------------------------------------------------------------ showing state
+
+    def _show(self, frame: int) -> None:
+        """Put ``frame`` on screen (called only by the render loop thread)."""
+        jpeg = self.app.cache.display_jpeg(frame)
+        strip = self._timeline_image(frame)
+        with self.writing() as open_:
+            if not open_:
+                return
+            if self.loop.playing:
+                self._target = frame
+            p = self.player
+            adapter.show_jpeg(p.image, jpeg)  # the cached JPEG bytes go out as they are
+            p.timeline.image = strip
+            # The control the user is moving is not written back: its value is already newer
+            # than this frame, and an echo would drag it back (and lose the newer request).
+            driver = None if self.loop.playing else self._seek_source
+            for name, control in (("slider", p.slider), ("frame_box", p.frame_box)):
+                if name != driver:
+                    control.value = frame
+            p.time.content = format_frame_time(frame, self.app.cache.fps)
+        self.frame_notifier.notify(frame)
+
+    def apply_snapshot(self, snapshot: VideoSnapshot) -> None:
+        """Show new anchors, categories and counts (called after every change, from any thread)."""
+        with self._lock, adapter.programmatic():
+            if self._closed:
+                return
+            self._apply_snapshot(snapshot)
+        self._refresh_timeline()
+
+    def _apply_snapshot(self, snapshot: VideoSnapshot) -> None:
+        self._snapshot = snapshot
+        self.timeline.set_anchors(snapshot.anchors, snapshot.colors)
+        # Anchor ticks on the slider itself: aligned with the seek control by construction (the
+        # strip above spans the full panel width, the slider's track does not).
+        adapter.set_slider_marks(self.player.slider, snapshot.anchors, self.n_frames)
+        for listener in list(self.snapshot_listeners):
+            listener(snapshot)
+
+    def _playback_ended(self, frame: int) -> None:
+        self._target = frame
+        self.set_status(f"playback reached the last frame ({frame})")
+
+    def close(self, wait: bool = True) -> None:
+        """Stop this browser's render loop (its GUI goes with its connection)."""
+        with self._lock:
+            self._closed = True
+        self.loop.stop(timeout=2.0 if wait else 0.0)
+        self.frame_notifier.stop(timeout=2.0 if wait else 0.0)
+        for listener in list(self.close_listeners):
+            try:
+                listener()
+            except Exception:  # one panel's cleanup must not keep the others from theirs
+                log.exception("close listener failed")
+
+    # ------------------------------------------------------------------ player actions
+
+    def seek(self, frame: int, source: str = "other") -> None:
+        """Make ``frame`` the current frame (shown as soon as the render loop gets to it).
+
+        ``source`` names the control that asked ('slider', 'frame_box'); that control is not
+        written back when the frame is shown.
+        """
+        if isinstance(frame, bool) or not isinstance(frame, (int, np.integer)):
+            raise AppError(f"frame {frame!r}: expected an integer frame 0..{self.n_frames - 1}")
+        if not 0 <= frame < self.n_frames:
+            raise AppError(f"frame {frame}: expected 0..{self.n_frames - 1} (the video has {self.n_frames} frames)")
+        self._target = int(frame)
+        self._seek_source = source
+        self.loop.request(int(frame))
+
+    def _seek_to_control(self, name: str) -> None:
+        """Seek to the value a control holds now. viser runs callbacks on a thread pool, possibly out
+        of order: reading the value and requesting the frame under one lock keeps the requests in
+        the order the values were read, so the last request is always the newest value."""
+        control = self.player.slider if name == "slider" else self.player.frame_box
+        with self._seek_lock:
+            self.seek(int(control.value), source=name)
+
+    def step(self, delta: int) -> None:
+        """Move ``delta`` frames from the current one, stopping at the first and last frame."""
+        with self._seek_lock:  # two quick key presses on two pool threads must both count
+            self.seek(min(self.n_frames - 1, max(0, self.frame + delta)))
+
+    def _seek_option(self, option: str) -> None:
+        if option == "Start":
+            self.seek(0)
+        elif option == "End":
+            self.seek(self.n_frames - 1)
+        else:
+            self.step(SEEK_DELTAS[option])
+
+    def toggle_play(self) -> None:
+        """Play from the current frame, or pause where playback is."""
+        if self.loop.playing:
+            self.loop.pause()
+            self.loop.wait_idle(1.0)  # let a frame being shown finish, so the pause frame is the one on screen
+            shown = self.loop.last_shown
+            self._target = self._target if shown is None else shown
+            self.set_status(f"paused at frame {self._target}")
+        else:
+            start = 0 if self.frame >= self.n_frames - 1 else self.frame
+            self.loop.play(start, self.speed)
+            self.set_status(f"playing at {self.speed:g}x from frame {start}")
+
+    def set_speed(self, speed: float) -> None:
+        """Playback speed, one of 0.25, 0.5, 1, 2, 4 times real time."""
+        if speed not in SPEEDS:
+            raise AppError(f"speed {speed}: expected one of {', '.join(SPEED_OPTIONS)}")
+        self.speed = speed
+        self.loop.set_speed(speed, self.frame)
+        with self._lock, adapter.programmatic():
+            self.player.speed.value = f"{speed:g}x"
