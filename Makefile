@@ -34,7 +34,7 @@ test: $(STAMP) chromium
 
 bench: $(STAMP)
 	$(PY) bench/frames.py
-	$(PY) bench/profile.py
+	$(PY) bench/ds_bench.py
 	$(PY) bench/quality.py
 
 clean:
