@@ -129,7 +129,7 @@ def main() -> int:
         pipeline.predict_video(store, data, run.id, part2.video.id)
         out["seconds"]["predict_part2"] = round(time.perf_counter() - t, 1)
 
-        stored = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz")
+        stored = pipeline.load_profiles(pipeline.profiles_path(data, run.id))
         codes = stored.codes
         demo_dir = data.demo
         z1 = np.load(pipeline.embeddings_path(data, run.id, part1.video.id))

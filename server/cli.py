@@ -381,7 +381,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     with store, progress_bar("embedding") as update:
         video = video_ref(store, args.video)
         labels = pipeline.predict_video(store, data, args.run, video.id, progress=update)
-    counts = {code: int((labels == i).sum()) for i, code in enumerate(pipeline.load_profiles(data.run_dir(args.run) / "profiles.npz").codes)}
+    counts = {code: int((labels == i).sum()) for i, code in enumerate(pipeline.load_profiles(pipeline.profiles_path(data, args.run)).codes)}
     print(f"run {args.run} on video {video.id} ({video.name}): {len(labels)} frames labelled " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return 0
 

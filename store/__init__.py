@@ -4,6 +4,7 @@ from .database import BUSY_TIMEOUT_S, DEFAULT_DB_PATH, Store, open_store, utc_no
 from .errors import JobConflictError, MigrationError, StoreError
 from .records import (
     ACTIVE_JOB_STATUSES,
+    ACTIVE_RUN_STATUSES,
     JOB_KINDS,
     RUN_STATUSES,
     VERDICTS,
@@ -24,6 +25,7 @@ from .schema import MIGRATIONS, Migration, migrate, sql_migration, user_version
 
 __all__ = [
     "ACTIVE_JOB_STATUSES",
+    "ACTIVE_RUN_STATUSES",
     "BUSY_TIMEOUT_S",
     "DEFAULT_DB_PATH",
     "MIGRATIONS",

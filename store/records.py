@@ -8,9 +8,11 @@ from typing import Any
 import numpy as np
 
 from annotator.core.anchors import Anchor
+from annotator.core.verdicts import VERDICT_CODES
 
 VIDEO_KINDS = ("file", "images")
 RUN_STATUSES = ("queued", "running", "done", "failed", "cancelled")
+ACTIVE_RUN_STATUSES = ("queued", "running")
 FINISHED_RUN_STATUSES = ("done", "failed", "cancelled")
 # Allowed status changes of a run (and of a job); a status given equal to the current one is
 # refused, so that two processes cannot both move one queued run to 'running'.
@@ -21,7 +23,7 @@ RUN_TRANSITIONS: dict[str, tuple[str, ...]] = {
     "failed": (),
     "cancelled": (),
 }
-VERDICTS = ("FN", "AG")  # paper Sec. IV-C: False Negative (wrong) / Arguable (reasonable) mismatch
+VERDICTS = VERDICT_CODES  # paper Sec. IV-C: False Negative (wrong) / Arguable (reasonable) mismatch
 EDIT_ACTIONS = ("add", "relabel", "move", "delete", "import")
 HISTORY_TARGETS = ("anchor", "typical")
 
@@ -180,7 +182,7 @@ class TrainingSnapshot:
 
 
 JOB_KINDS = ("train", "predict")
-ACTIVE_JOB_STATUSES = ("queued", "running")
+ACTIVE_JOB_STATUSES = ACTIVE_RUN_STATUSES  # a job's status is its run's (store.jobs)
 
 
 @dataclass(frozen=True)

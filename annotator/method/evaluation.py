@@ -21,10 +21,14 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from ..core import verdicts as verdict_codes
+
 VERDICT_NONE = 0  # not reviewed
 VERDICT_AG = 1  # arguable: a reasonable reading of the single frame
 VERDICT_FN = 2  # wrong
 VERDICTS = (VERDICT_NONE, VERDICT_AG, VERDICT_FN)
+# The stored verdict codes (annotator.core.verdicts: "AG", "FN") as the ints above.
+VERDICT_FROM_CODE = {verdict_codes.VERDICT_AG: VERDICT_AG, verdict_codes.VERDICT_FN: VERDICT_FN}
 DEFAULT_BOUNDARY_TOLERANCE = 15  # frames: half a second at 30 fps
 
 

@@ -28,10 +28,10 @@ from typing import Callable
 
 from annotator.core.atomic import pid_alive
 from annotator.method.train import TrainConfig
-from store import Job, Run, Store, StoreError, open_store
+from store import ACTIVE_JOB_STATUSES, Job, Run, Store, StoreError, open_store
 
 from .paths import DataDir
-from .pipeline import PipelineError, ProfileConfig, profile_config_for, train_config_for, video_cache
+from .pipeline import PipelineError, ProfileConfig, check_anchor_count, profile_config_for, train_config_for, video_cache
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,6 @@ HEARTBEAT_INTERVAL_S = 2.0  # the worker beats this often, whatever its main thr
 HEARTBEAT_STALE_S = 60.0
 WORKER_NICE = 5  # the worker yields the CPU to the UI process when both want it
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-MIN_ANCHORS = 3  # execute_run's own minimum, checked here too so the refusal is immediate
 
 
 class JobError(ValueError):
@@ -78,7 +77,7 @@ class JobProgress:
     @property
     def active(self) -> bool:
         """Queued or running."""
-        return self.status in ("queued", "running")
+        return self.status in ACTIVE_JOB_STATUSES
 
     @property
     def fraction(self) -> float:
@@ -200,11 +199,7 @@ class JobManager:
             if unknown:
                 raise PipelineError(f"training option {unknown[0]!r}: expected one of {', '.join(known)}")
             config = train_config_for(preset, video.fps, **overrides)
-            anchors = self.store.anchors(video.id)
-            if len(anchors) < MIN_ANCHORS:
-                raise PipelineError(
-                    f"video {video.id} ({video.name}) has {len(anchors)} anchors; training needs at least {MIN_ANCHORS}"
-                )
+            check_anchor_count(video, self.store.anchors(video.id))  # execute_run checks it too; refused now
             video_cache(self.data, video)  # PipelineError naming the ingest command when it is missing
             profile = profile or profile_config_for(preset)
             settings = {"train": asdict(config), "profile": asdict(profile)}  # as create_training_run

@@ -24,7 +24,7 @@ from annotator.core.atomic import write_atomically
 from annotator.media.framecache import FrameCache, open_cache
 from annotator.method.ds import DEFAULT_BINS, ds_histograms
 from annotator.method.embed import embed_frames, load_model, save_embeddings
-from annotator.method.evaluation import evaluate
+from annotator.method.evaluation import VERDICT_FROM_CODE, evaluate
 from annotator.method.labelling import (
     DEFAULT_MIN_MEMBERS,
     DEFAULT_SIGMA,
@@ -38,6 +38,7 @@ from annotator.method.labelling import (
     labels_from_scores,
     smoothing_window,
 )
+from annotator.method.sampling import MIN_ANCHORS
 from annotator.method.train import TrainConfig, config_from_dict, train
 from store import Run, Store, Video
 
@@ -145,6 +146,17 @@ def embeddings_path(data: DataDir, run_id: int, video_id: int) -> Path:
     return data.run_dir(run_id) / f"embeddings-v{video_id:04d}.npy"
 
 
+def profiles_path(data: DataDir, run_id: int) -> Path:
+    """The run's profiles.npz (see ``save_profiles``)."""
+    return data.run_dir(run_id) / "profiles.npz"
+
+
+def check_anchor_count(video: Video, anchors) -> None:
+    """PipelineError unless the video has the MIN_ANCHORS anchors training needs."""
+    if len(anchors) < MIN_ANCHORS:
+        raise PipelineError(f"video {video.id} ({video.name}) has {len(anchors)} anchors; training needs at least {MIN_ANCHORS}")
+
+
 def create_training_run(store: Store, video: Video, preset: str, config: TrainConfig, profile: ProfileConfig) -> Run:
     """A queued run row holding the configuration and the anchor revision it will train on."""
     return store.create_run(
@@ -165,10 +177,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
     snapshot = store.training_snapshot(video.id)
     store.update_run(run.id, status="running", anchor_revision=snapshot.anchor_revision)
     try:
-        if len(snapshot.anchors) < 3:
-            raise PipelineError(
-                f"video {video.id} ({video.name}) has {len(snapshot.anchors)} anchors; training needs at least 3"
-            )
+        check_anchor_count(video, snapshot.anchors)
         cache = video_cache(data, video)
         codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
         out_dir = data.run_dir(run.id)
@@ -210,7 +219,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         typical = {i: snapshot.typical_frames.get(code) for i, code in enumerate(codes)}
         profiles = build_profiles(ds, typical, ref, sigma=profile.sigma, min_members=profile.min_members)
         centroids = class_centroids(z, ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
-        save_profiles(out_dir / "profiles.npz", profiles, centroids, codes, profile)
+        save_profiles(profiles_path(data, run.id), profiles, centroids, codes, profile)
         if profile.rule == "ds_scp":
             scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
         else:
@@ -298,7 +307,7 @@ def predict_video(
     """Label every frame of a stored video with a finished run (DS against the run's training frames)."""
     run = finished_run(store, run_id)
     video = store.get_video(video_id)
-    stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
+    stored = load_profiles(profiles_path(data, run.id))
     z_train = np.load(embeddings_path(data, run.id, run.video_id), mmap_mode="r")
     z = video_embeddings(store, data, run, video, progress=progress, device=device)
     scores = stored.scores(z, np.asarray(z_train))
@@ -316,7 +325,7 @@ def video_embeddings(
         return np.load(path)
     cache = video_cache(data, video)
     model = load_model(run.checkpoint_path, device=device)
-    mirror = load_profiles(data.run_dir(run.id) / "profiles.npz").mirror_average
+    mirror = load_profiles(profiles_path(data, run.id)).mirror_average
     z = embed_frames(model, cache.model_frames, progress=progress, device=device, mirror_average=mirror)
     save_embeddings(path, z)
     return z
@@ -335,7 +344,7 @@ def report(store: Store, data: DataDir, run_id: int, video_id: int | None = None
     # Reference labels of categories the run never learned count as mismatches of their own index.
     all_codes = codes + unknown
     ref = reference_labels(anchors, video.frame_count, all_codes)
-    spans = [(v.start_frame, v.end_frame, 1 if v.verdict == "AG" else 2) for v in store.verdicts(run.id, video.id)]
+    spans = [(v.start_frame, v.end_frame, VERDICT_FROM_CODE[v.verdict]) for v in store.verdicts(run.id, video.id)]
     result = evaluate(
         np.asarray(pred.label_index), ref, len(all_codes), codes=all_codes, verdicts=spans, anchor_frames=[a.frame for a in anchors]
     )
@@ -361,7 +370,7 @@ def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None 
     from annotator.method.online import OnlineLabeler
 
     run = finished_run(store, run_id)
-    stored = load_profiles(data.run_dir(run.id) / "profiles.npz")
+    stored = load_profiles(profiles_path(data, run.id))
     z_train = np.load(embeddings_path(data, run.id, run.video_id))
     model = load_model(run.checkpoint_path, device=device)
     labeler = OnlineLabeler(

@@ -26,7 +26,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from store import Job, Store, open_store
+from store import ACTIVE_RUN_STATUSES, Job, Store, open_store
 
 from . import pipeline
 from .jobs import HEARTBEAT_INTERVAL_S, process_start_ticks
@@ -161,7 +161,7 @@ def run_training(store: Store, data: DataDir, job: Job, writer: ProgressWriter) 
     except BaseException as exc:
         # execute_run marks the run failed for errors inside its work; not for those before it (a bad config row).
         run = store.get_run(job.run_id)
-        if run.status in ("queued", "running"):
+        if run.status in ACTIVE_RUN_STATUSES:
             store.update_run(run.id, status="failed", error=f"{type(exc).__name__}: {exc}")
         raise
     run = outcome.run
