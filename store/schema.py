@@ -2,7 +2,9 @@
 
 The file's version is ``PRAGMA user_version``: the number of migrations applied. Migrations are an
 ordered list; version N is reached by applying migration N to a file at version N-1. A later schema
-change appends a migration (never edits an old one) so that old files upgrade without loss.
+change appends a migration (never edits an old one) so that old files upgrade without loss. For the
+same reason a migration holds its own literals (tables, seed rows) rather than reading constants the
+code may change later.
 """
 
 from __future__ import annotations
@@ -10,8 +12,6 @@ from __future__ import annotations
 import sqlite3
 from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence
-
-from annotator.core.categories import DEFAULT_CATEGORIES
 
 from .errors import MigrationError
 
@@ -174,14 +174,21 @@ CREATE INDEX anchor_history_video_group ON anchor_history (video_id, group_id);
 """
 
 
+# The categories a new database starts with: the paper's three (annotator.core.categories'
+# DEFAULT_CATEGORIES when this migration was written), frozen here so that a later change to that
+# constant cannot change what migration 1 does.
+V1_SEED_CATEGORIES = (
+    ("SR", "straight road", "#3b82f6", 0),
+    ("TR", "turn road", "#f59e0b", 1),
+    ("AT", "alerting traffic", "#ef4444", 2),
+)
+
+
 def _v1_initial(conn: sqlite3.Connection) -> None:
     for statement in sql_statements(_V1_TABLES):
         conn.execute(statement)
     # Seeded once, here: a later rename of a default survives reopening.
-    conn.executemany(
-        "INSERT INTO categories (code, name, color, position) VALUES (?, ?, ?, ?)",
-        [(c.code, c.name, c.color, i) for i, c in enumerate(DEFAULT_CATEGORIES)],
-    )
+    conn.executemany("INSERT INTO categories (code, name, color, position) VALUES (?, ?, ?, ?)", V1_SEED_CATEGORIES)
 
 
 # Background jobs (issue 5): one row per training or prediction job, with the worker process that

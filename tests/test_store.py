@@ -81,6 +81,23 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
     assert db_path.is_file()
 
 
+def test_migration_one_seeds_its_own_frozen_rows_whatever_the_defaults_are(db_path: Path, monkeypatch) -> None:
+    """Editing DEFAULT_CATEGORIES must not change what an old migration does to a new file."""
+    import annotator.core.categories
+    import store.schema
+
+    changed = (Category("XX", "something else", "#000000"),)
+    monkeypatch.setattr(annotator.core.categories, "DEFAULT_CATEGORIES", changed)
+    monkeypatch.setattr(store.schema, "DEFAULT_CATEGORIES", changed, raising=False)
+    with open_store(db_path) as s:
+        rows = s.db.conn.execute("SELECT code, name, color, position FROM categories ORDER BY position").fetchall()
+    assert rows == [
+        ("SR", "straight road", "#3b82f6", 0),
+        ("TR", "turn road", "#f59e0b", 1),
+        ("AT", "alerting traffic", "#ef4444", 2),
+    ]
+
+
 def counting(migration: Migration, calls: list[int]) -> Migration:
     def apply(conn: sqlite3.Connection) -> None:
         calls.append(migration.version)
