@@ -15,18 +15,30 @@ from typing import Iterator, Sequence
 
 from tqdm import tqdm
 
+from annotator.core.errors import UserError
 from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
-from store import Store, Video, open_store
+from store import Store, StoreError, Video, open_store
 
 from .runs.ingest import import_anchors, ingest, read_anchor_file
 from .runs.paths import DEFAULT_DB, DataDir
 
 
-class CliError(ValueError):
+class CliError(UserError):
     """A user error the CLI reports as one line."""
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+@contextmanager
+def named_path() -> Iterator[None]:
+    """Around an open, read or write of a path named on the command line (an output file, the --db
+    folder, an output folder): its OSError (missing folder, a file in the way, no permission) is the
+    user's input, reported as CliError with the OSError's own message."""
+    try:
+        yield
+    except OSError as exc:
+        raise CliError(str(exc)) from exc
 
 
 @contextmanager
@@ -55,14 +67,15 @@ def progress_bar(desc: str) -> Iterator:
 
 def open_data(args: argparse.Namespace) -> tuple[Store, DataDir]:
     data = DataDir(Path(args.db))
-    return open_store(data.db), data
+    with named_path():
+        return open_store(data.db), data
 
 
 def video_ref(store: Store, ref: str) -> Video:
     """A stored video by id, path or name; ingest it first if ``ref`` is an existing unknown path."""
     try:
         return store.get_video(ref)
-    except ValueError as exc:
+    except StoreError as exc:
         hint = "" if "expected one" in str(exc) else f" (ingest it first: scenemark ingest {ref})"
         raise CliError(f"{exc}{hint}") from exc
 
@@ -87,7 +100,8 @@ def anchor_set_of(store: Store, video: Video) -> AnchorSet:
 def cmd_synth(args: argparse.Namespace) -> int:
     from .runs.demo import render_drives
 
-    paths = render_drives(Path(args.outdir), seed=args.seed, minutes=args.minutes)
+    with named_path():
+        paths = render_drives(Path(args.outdir), seed=args.seed, minutes=args.minutes)
     for part, files in paths.items():
         print(f"{part}: " + ", ".join(str(p) for p in files.values()))
     return 0
@@ -139,7 +153,8 @@ def cmd_trajectory_estimate(args: argparse.Namespace) -> int:
 def cmd_join(args: argparse.Namespace) -> int:
     from annotator.media.joined import write_manifest
 
-    manifest = write_manifest(args.output, args.clips, fps=args.fps)
+    with named_path():
+        manifest = write_manifest(args.output, args.clips, fps=args.fps)
     print(f"wrote {manifest}", file=sys.stderr)
     store, data = open_data(args)
     with store, progress_bar(f"decoding {manifest.name}") as update:
@@ -185,7 +200,8 @@ def write_output(text: str, output: str | None) -> None:
     if output in (None, "-"):
         sys.stdout.write(text)
     else:
-        Path(output).write_text(text, encoding="utf-8")
+        with named_path():
+            Path(output).write_text(text, encoding="utf-8")
         print(f"wrote {output}", file=sys.stderr)
 
 
@@ -203,7 +219,8 @@ def cmd_anchors_export(args: argparse.Namespace) -> int:
         else:
             text = export_anchors(anchor_set_of(store, video), args.format)
         if args.labelstudio_config:
-            Path(args.labelstudio_config).write_text(labelstudio_config(store.categories()), encoding="utf-8")
+            with named_path():
+                Path(args.labelstudio_config).write_text(labelstudio_config(store.categories()), encoding="utf-8")
             print(f"wrote {args.labelstudio_config}", file=sys.stderr)
     write_output(text, args.output)
     return 0
@@ -302,7 +319,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     with store:
         try:
             video = store.get_video(args.video)
-        except ValueError:
+        except StoreError:
             if not Path(args.video).exists():
                 raise CliError(f"{args.video}: expected a stored video id, name or path, or a video file or image folder to ingest") from None
             video = None
@@ -587,7 +604,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as exc:  # user errors: bad input, missing file, unknown video …
+    except UserError as exc:  # bad input, missing file, unknown video …; anything else shows its traceback
         print(f"scenemark: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -23,7 +23,7 @@ import numpy as np
 from sqlite_utils import Database
 
 from annotator.core.anchors import Anchor
-from annotator.core.categories import Category, validate_category
+from annotator.core.categories import Category, CategoryError, validate_category
 
 from . import validate as check
 from .errors import StoreError
@@ -367,7 +367,7 @@ class Store(JobTable):
     def _validated_category(code: str, name: str, color: str) -> Category:
         try:
             return validate_category(code, name, color)
-        except ValueError as exc:
+        except CategoryError as exc:
             raise StoreError(str(exc)) from exc
 
     # ---------------------------------------------------------------- anchors (undoable edits)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from annotator.core.errors import UserError
 
-class StoreError(ValueError):
+
+class StoreError(UserError):
     """An input was invalid or conflicts with what is stored; nothing was changed."""
 
 

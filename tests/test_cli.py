@@ -269,3 +269,34 @@ def test_trajectory_estimate_by_visual_odometry_keeps_an_imported_track(env, cap
     assert run("trajectory", "estimate", "1", "--db", str(db)) == 1
     assert "already has a xy trajectory" in capsys.readouterr().err
     assert run("trajectory", "estimate", "1", "--replace", "--db", str(db)) == 0
+
+
+@pytest.mark.parametrize("error", [ValueError("a shape bug"), RuntimeError("a torch bug"), OSError(28, "No space left on device")])
+def test_an_error_that_is_not_the_users_shows_its_traceback(env, monkeypatch, capsys, error) -> None:
+    """Only a UserError is reported as "scenemark: error: ..."; a bug (even a ValueError or an OSError
+    from inside the work) propagates, so it is never shown as if the input were wrong."""
+    import server.cli
+
+    video, db, _ = env
+
+    def broken(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(server.cli, "ingest", broken)
+    with pytest.raises(type(error), match=str(error.args[-1])):
+        run("ingest", str(video), "--db", str(db))
+    assert "scenemark: error" not in capsys.readouterr().err
+
+
+def test_paths_named_on_the_command_line_fail_as_one_line_with_the_os_message(env, capsys) -> None:
+    video, db, tmp = env
+    missing = tmp / "no-such-folder" / "out.json"
+    assert run("ingest", str(video), "--trajectory", str(tmp / "gone.csv"), "--db", str(db)) == 1
+    assert capsys.readouterr().err.endswith(f"scenemark: error: [Errno 2] No such file or directory: '{tmp / 'gone.csv'}'\n")
+    run("ingest", str(video), "--db", str(db))
+    capsys.readouterr()
+    assert run("anchors", "export", "1", "-o", str(missing), "--db", str(db)) == 1
+    assert capsys.readouterr().err == f"scenemark: error: [Errno 2] No such file or directory: '{missing}'\n"
+    (tmp / "a-file").write_text("")
+    assert run("videos", "--db", str(tmp / "a-file" / "scenemark.db")) == 1
+    assert capsys.readouterr().err == f"scenemark: error: [Errno 17] File exists: '{tmp / 'a-file'}'\n"

@@ -12,7 +12,13 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from .errors import UserError
+
 NO_LABEL = -1  # reference label of frames before the first anchor
+
+
+class AnchorError(UserError):
+    """Anchors that do not fit a video: two at one frame, one outside it, or a label it does not know."""
 
 
 @dataclass(frozen=True, order=True)
@@ -37,11 +43,11 @@ class Segment:
 
 
 def sorted_anchors(anchors: Iterable[Anchor]) -> list[Anchor]:
-    """Anchors by frame; raises ValueError on two anchors at one frame."""
+    """Anchors by frame; raises AnchorError on two anchors at one frame."""
     out = sorted(anchors, key=lambda a: a.frame)
     for a, b in zip(out, out[1:]):
         if a.frame == b.frame:
-            raise ValueError(f"two anchors at frame {a.frame} ({a.label!r} and {b.label!r})")
+            raise AnchorError(f"two anchors at frame {a.frame} ({a.label!r} and {b.label!r})")
     return out
 
 
@@ -52,7 +58,7 @@ def segments_from_anchors(anchors: Iterable[Anchor], n_frames: int) -> list[Segm
     ordered = sorted_anchors(anchors)
     for a in ordered:
         if not 0 <= a.frame < n_frames:
-            raise ValueError(f"anchor at frame {a.frame} is outside the video (0..{n_frames - 1})")
+            raise AnchorError(f"anchor at frame {a.frame} is outside the video (0..{n_frames - 1})")
     ends = [a.frame - 1 for a in ordered[1:]] + [n_frames - 1]
     return [Segment(a.frame, end, a.label) for a, end in zip(ordered, ends)]
 
@@ -65,7 +71,7 @@ def reference_labels(
     out = np.full(n_frames, NO_LABEL, dtype=np.int64)
     for seg in segments_from_anchors(anchors, n_frames):
         if seg.label not in index:
-            raise ValueError(f"anchor at frame {seg.start}: unknown label {seg.label!r}; expected one of {list(codes)}")
+            raise AnchorError(f"anchor at frame {seg.start}: unknown label {seg.label!r}; expected one of {list(codes)}")
         out[seg.start : seg.end + 1] = index[seg.label]
     return out
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from .errors import UserError
+
 
 @dataclass(frozen=True)
 class Category:
@@ -26,20 +28,25 @@ DEFAULT_CATEGORIES: tuple[Category, ...] = (
 # the timeline strips and the trajectory view draw them alike.
 NO_LABEL_RGB = (160, 160, 160)
 
+
+class CategoryError(UserError):
+    """A category code, name or colour that is not valid."""
+
+
 _CODE_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,15}$")
 _COLOR_RE = re.compile(r"^#[0-9a-fA-F]{6}$")
 
 
 def validate_category(code: str, name: str, color: str) -> Category:
-    """Return a Category, or raise ValueError saying which field is wrong and what was expected."""
+    """Return a Category, or raise CategoryError saying which field is wrong and what was expected."""
     if not isinstance(code, str) or not _CODE_RE.match(code):
-        raise ValueError(
+        raise CategoryError(
             f"category code {code!r}: expected 1-16 letters, digits or '_', starting with a letter"
         )
     if not isinstance(name, str) or not name.strip() or len(name) > 80:
-        raise ValueError(f"category {code}: name {name!r}: expected 1-80 characters")
+        raise CategoryError(f"category {code}: name {name!r}: expected 1-80 characters")
     if not isinstance(color, str) or not _COLOR_RE.match(color):
-        raise ValueError(f"category {code}: colour {color!r}: expected '#rrggbb'")
+        raise CategoryError(f"category {code}: colour {color!r}: expected '#rrggbb'")
     return Category(code, name.strip(), color.lower())
 
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from ..core.anchors import Anchor, Segment
-from ..core.categories import Category, validate_category
+from ..core.categories import Category, CategoryError, validate_category
+from ..core.errors import ScenemarkError
 from .problems import AnchorFileError, FileProblem, describe_value
 from .scenemark import AnchorImport
 
@@ -37,7 +38,7 @@ VIA_TIME_DECIMALS = 6  # 1 µs: far below half a frame at any real frame rate
 NEW_CATEGORY_PALETTE = ("#10b981", "#8b5cf6", "#ec4899", "#14b8a6", "#f97316", "#6366f1", "#84cc16", "#06b6d4")
 
 
-class FormatError(ValueError):
+class FormatError(ScenemarkError, ValueError):
     """A caller passed an unknown format name or inconsistent arrays (not a file problem)."""
 
 
@@ -106,7 +107,7 @@ def _new_category(code: str, color: str) -> Category | None:
     """A category named after its code, or None when ``code`` is not a valid code."""
     try:
         return validate_category(code, code, color)
-    except ValueError:
+    except CategoryError:
         return None
 
 

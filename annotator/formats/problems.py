@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+from ..core.errors import UserError
+
 MAX_LISTED_PROBLEMS = 10  # the error message lists this many; .problems holds all of them
 # Number literals accepted in CSV cells: plain ASCII decimal, optionally with fraction/exponent.
 # (int()/float() alone would also take "1_000", " ١٢ " or "nan".)
@@ -36,7 +38,7 @@ class FileProblem:
         return f"{self.source}: {self.location}: {self.message}" if self.location else f"{self.source}: {self.message}"
 
 
-class InterchangeFileError(ValueError):
+class InterchangeFileError(UserError):
     """An imported file has problems; ``.problems`` lists all of them, the message the first few."""
 
     what = "file"

@@ -50,6 +50,7 @@ import numpy as np
 import simplejpeg
 
 from ..core.atomic import pid_alive
+from ..core.errors import ScenemarkError
 from .video import I420, DecodeStats, FrameSource, Size, VideoError, fingerprint, fit_within, rgb_from_i420
 
 CACHE_FORMAT_VERSION = 1
@@ -91,7 +92,7 @@ ProgressCallback = Callable[[int, "int | None"], None]
 the last call is ``progress(n, n)`` with the true count."""
 
 
-class FrameIndexError(IndexError, ValueError):
+class FrameIndexError(ScenemarkError, IndexError, ValueError):
     """A frame index outside ``0 .. n_frames - 1`` (or not an integer)."""
 
 

@@ -29,6 +29,8 @@ import cv2
 import numpy as np
 from av.video.reformatter import Interpolation, VideoReformatter
 
+from ..core.errors import UserError
+
 Size = tuple[int, int]
 """(width, height) in pixels."""
 
@@ -71,7 +73,7 @@ FrameFormat = Literal["rgb", "i420"]
 """How ``iter_resized`` delivers one size: an RGB (H, W, 3) array or an :class:`I420`."""
 
 
-class VideoError(ValueError):
+class VideoError(UserError):
     """A path that cannot be used as a frame source; the message names it and what was expected."""
 
 

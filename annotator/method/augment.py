@@ -23,8 +23,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..core.errors import ScenemarkError
 
-class AugmentError(ValueError):
+
+class AugmentError(ScenemarkError, ValueError):
     """Augmentation parameters outside their valid range."""
 
 

@@ -19,11 +19,12 @@ import cv2
 import numpy as np
 
 from ..core.anchors import Anchor, sorted_anchors, window_bounds
+from ..core.errors import ScenemarkError
 
 FEATURES = ("pixels", "hist")
 
 
-class BaselineInputError(ValueError):
+class BaselineInputError(ScenemarkError, ValueError):
     """Frames, anchors or options handed to a baseline are not what it expects."""
 
 

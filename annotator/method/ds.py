@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..core.errors import ScenemarkError
+
 DEFAULT_BINS = 50
 
 # CPU path (numba): each worker thread computes a small similarity tile with a single-threaded
@@ -44,7 +46,7 @@ MATMUL_DTYPES = ("float32", "bfloat16")
 BACKENDS = ("auto", "numba", "torch")
 
 
-class ProfilingError(ValueError):
+class ProfilingError(ScenemarkError, ValueError):
     """Bad input to a profiling function (shape, range, an impossible request)."""
 
 

@@ -22,6 +22,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from ..core import verdicts as verdict_codes
+from ..core.errors import ScenemarkError
 
 VERDICT_NONE = 0  # not reviewed
 VERDICT_AG = 1  # arguable: a reasonable reading of the single frame
@@ -32,7 +33,7 @@ VERDICT_FROM_CODE = {verdict_codes.VERDICT_AG: VERDICT_AG, verdict_codes.VERDICT
 DEFAULT_BOUNDARY_TOLERANCE = 15  # frames: half a second at 30 fps
 
 
-class EvaluationError(ValueError):
+class EvaluationError(ScenemarkError, ValueError):
     """Bad input to an evaluation function (shapes, label ranges, verdict codes)."""
 
 

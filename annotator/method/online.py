@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..core.errors import UserError
 from ..media.framecache import iter_model_frames
 from ..media.video import VideoError, downscale, open_source
 from .ds import unit_embeddings
@@ -33,7 +34,7 @@ from .train import autocast_for, resolve_device, resolve_precision
 MODEL_FRAME_SIZE = 224  # the frame cache's model resolution (annotator.media.framecache)
 
 
-class OnlineError(ValueError):
+class OnlineError(UserError):
     """A camera or source that cannot be read, or inputs that do not fit together."""
 
 

@@ -19,6 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from ..core.anchors import window_bounds
+from ..core.errors import UserError
 
 MIN_ANCHORS = 3  # with fewer there is no anchor with two neighbours and training collapses to one contrast
 DEFAULT_WINDOW_SECONDS = 0.5  # delta = round(0.5 s x fps); see default_delta for why
@@ -27,7 +28,7 @@ DEFAULT_GUARD_SECONDS = 0.6
 DEFAULT_NEGATIVES = 16  # paper Sec. IV-B.1: "one positive and n=16 negative samples"
 
 
-class SamplingError(ValueError):
+class SamplingError(UserError):
     """Anchors or sampling parameters that cannot produce a contrastive batch."""
 
 

@@ -38,6 +38,7 @@ import torch
 
 from ..core.anchors import Anchor
 from ..core.atomic import write_atomically
+from ..core.errors import UserError
 from .augment import Augmentation, augment_images
 from .model import (
     DEFAULT_TAU,
@@ -75,8 +76,12 @@ FAST_WINDOW_SECONDS = 10.0  # longer than any segment: the fast preset's windows
 ProgressFn = Callable[[int, int, float, float], None]  # (step, total, loss, eta_s)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint that is not ours, or does not belong to this run."""
+
+
+class TrainConfigError(UserError):
+    """A training setting out of range (a TrainConfig field such as --steps or --seed, or SCENEMARK_CPU_THREADS)."""
 
 
 @dataclass(frozen=True)
@@ -123,23 +128,23 @@ class TrainConfig:
             value = getattr(self, name)
             lowest = 0 if name in ("delta", "seed", "guard") else 1
             if int(value) != value or value < lowest:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= {lowest}, got {value!r}")
+                raise TrainConfigError(f"TrainConfig.{name} must be an integer >= {lowest}, got {value!r}")
         if not self.tau > 0:
-            raise ValueError(f"TrainConfig.tau must be > 0, got {self.tau!r}")
+            raise TrainConfigError(f"TrainConfig.tau must be > 0, got {self.tau!r}")
         if not self.lr > 0 or self.weight_decay < 0:
-            raise ValueError(f"TrainConfig.lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}")
+            raise TrainConfigError(f"TrainConfig.lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}")
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+            raise TrainConfigError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.pairing not in PAIRINGS:
-            raise ValueError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
+            raise TrainConfigError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
         if self.negatives not in NEGATIVES:
-            raise ValueError(f"TrainConfig.negatives must be one of {NEGATIVES}, got {self.negatives!r}")
+            raise TrainConfigError(f"TrainConfig.negatives must be one of {NEGATIVES}, got {self.negatives!r}")
         if self.negatives == "batch" and self.pairing != "category":
-            raise ValueError('TrainConfig.negatives "batch" needs pairing "category" (negatives are the other labels)')
+            raise TrainConfigError('TrainConfig.negatives "batch" needs pairing "category" (negatives are the other labels)')
         if self.precision not in PRECISIONS:
-            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+            raise TrainConfigError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0 < self.crop_scale_min <= 1 or not 0 <= self.jitter < 1:
-            raise ValueError(
+            raise TrainConfigError(
                 f"TrainConfig.crop_scale_min must be in (0, 1] and jitter in [0, 1), "
                 f"got {self.crop_scale_min!r}, {self.jitter!r}"
             )
@@ -215,7 +220,7 @@ def cpu_threads() -> int:
     if not raw:
         return os.cpu_count() or 1
     if not raw.isdigit() or int(raw) < 1:
-        raise ValueError(f"{CPU_THREADS_ENV}={raw!r}: expected a positive integer number of threads")
+        raise TrainConfigError(f"{CPU_THREADS_ENV}={raw!r}: expected a positive integer number of threads")
     return int(raw)
 
 

@@ -56,6 +56,8 @@ from typing import Callable, Iterator, Protocol, Sequence, runtime_checkable
 import cv2
 import numpy as np
 
+from ..core.errors import UserError
+
 DEFAULT_HFOV_DEG = 70.0
 WORK_WIDTH = 320
 MAX_CORNERS = 200
@@ -80,7 +82,7 @@ SCALE_UNIT = "camera heights (unknown scale: multiply by the camera's height abo
 Progress = Callable[[int, "int | None"], None]
 
 
-class OdometryError(ValueError):
+class OdometryError(UserError):
     """Inputs that visual odometry cannot work with (too few frames, bad shapes or settings)."""
 
 

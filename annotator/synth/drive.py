@@ -21,6 +21,7 @@ import numpy as np
 
 from ..core.anchors import Anchor, anchors_from_labels, segments_from_anchors
 from ..core.categories import DEFAULT_CATEGORIES
+from ..core.errors import UserError
 from ..formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json
 from ..media.videowrite import write_h264
 from .plan import CODES, driver_anchors
@@ -41,7 +42,7 @@ VIDEO_PRESET = "superfast"
 VIDEO_CRF = 26
 
 
-class SynthConfigError(ValueError):
+class SynthConfigError(UserError):
     """A synthetic-drive setting is out of range."""
 
 

@@ -13,6 +13,7 @@ from typing import Callable
 
 import numpy as np
 
+from annotator.core.errors import UserError
 from annotator.formats.common import FormatImport
 from annotator.formats.detection import read_format_file
 from annotator.formats.scenemark import AnchorImport
@@ -28,6 +29,14 @@ Progress = Callable[[int, int | None], None]
 
 # annotator.formats.trajectory's source kinds -> the store's trajectory source word
 _TRAJECTORY_SOURCE = {"xy": "xy", "latlon": "gps"}
+
+
+class IngestError(UserError):
+    """A file named for ingest that cannot be read, or a stored video whose frame cache is gone."""
+
+
+class TrajectoryExistsError(IngestError):
+    """The video already has an imported track, which wins over an estimate unless replaced."""
 
 
 @dataclass(frozen=True)
@@ -75,8 +84,13 @@ def clip_rows(store: Store, source: JoinedSource, fingerprint: str, built: bool)
 
 
 def read_trajectory(path: Path, n_frames: int) -> Trajectory:
-    """Parse a trajectory CSV for a video of ``n_frames`` frames (raises TrajectoryFileError)."""
-    return parse_trajectory_csv(Path(path).read_bytes(), source=str(path), n_frames=n_frames)
+    """Parse a trajectory CSV for a video of ``n_frames`` frames (raises TrajectoryFileError, or
+    IngestError with the OSError's message when the file cannot be read)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise IngestError(str(exc)) from exc
+    return parse_trajectory_csv(data, source=str(path), n_frames=n_frames)
 
 
 def read_anchor_file(
@@ -148,10 +162,6 @@ def ingest(
     return IngestResult(video, cache, built, points, n_anchors)
 
 
-class TrajectoryExistsError(ValueError):
-    """The video already has an imported track, which wins over an estimate unless replaced."""
-
-
 def estimate_trajectory_for(
     store: Store, data: DataDir, video: Video, *, step: int = 1, replace: bool = False, progress: Progress | None = None
 ) -> tuple[int, list[str]]:
@@ -171,7 +181,7 @@ def estimate_trajectory_for(
         )
     cache = open_cache(data.cache, video.fingerprint)
     if cache is None:
-        raise ValueError(f"video {video.id} ({video.name}): its frame cache is missing; run: scenemark ingest {video.path}")
+        raise IngestError(f"video {video.id} ({video.name}): its frame cache is missing; run: scenemark ingest {video.path}")
     result = estimate_trajectory(cache, cache.fps, step=step, progress=progress)
     frames = np.arange(result.n_frames)
     points = store.set_trajectory(video.id, frames, result.xy[:, 0], result.xy[:, 1], "vo")

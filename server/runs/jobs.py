@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Callable
 
 from annotator.core.atomic import pid_alive
+from annotator.core.errors import UserError
 from annotator.method.train import TrainConfig
 from store import ACTIVE_JOB_STATUSES, Job, Run, Store, StoreError, open_store
 
@@ -43,7 +44,7 @@ WORKER_NICE = 5  # the worker yields the CPU to the UI process when both want it
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
-class JobError(ValueError):
+class JobError(UserError):
     """A job request that cannot be done as asked (nothing to cancel, a run without a job …)."""
 
 

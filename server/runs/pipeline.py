@@ -21,6 +21,7 @@ import numpy as np
 
 from annotator.core.anchors import reference_labels
 from annotator.core.atomic import write_atomically
+from annotator.core.errors import UserError
 from annotator.media.framecache import FrameCache, open_cache
 from annotator.method.ds import DEFAULT_BINS, ds_histograms
 from annotator.method.embed import embed_frames, load_model, save_embeddings
@@ -49,7 +50,7 @@ FrameProgress = Callable[[int, int], None]  # done, total
 PRESETS = ("fast", "paper")
 
 
-class PipelineError(ValueError):
+class PipelineError(UserError):
     """A run or prediction that cannot be made as asked (no cache, too few anchors …)."""
 
 
@@ -286,7 +287,13 @@ class StoredProfiles:
 
 
 def load_profiles(path: Path) -> StoredProfiles:
-    with np.load(path) as f:
+    """A run's profiles.npz; PipelineError with the OSError's message when it cannot be read (a run
+    folder removed by hand)."""
+    try:
+        opened = np.load(path)
+    except OSError as exc:
+        raise PipelineError(str(exc)) from exc
+    with opened as f:
         extra = {}
         if "rule" in f:
             extra = {"centroids": f["centroids"], "rule": str(f["rule"]), "smooth_seconds": float(f["smooth_seconds"]),

@@ -26,6 +26,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from annotator.core.errors import UserError
 from store import ACTIVE_RUN_STATUSES, Job, Store, open_store
 
 from . import pipeline
@@ -38,7 +39,7 @@ PROGRESS_INTERVAL_S = 0.5  # at most two progress writes a second: the UI polls,
 LOSS_POINTS = 500  # the stored loss curve is decimated to this many points
 
 
-class WorkerError(ValueError):
+class WorkerError(UserError):
     """The worker was asked for a job that does not exist or is not waiting for a worker."""
 
 
