@@ -12,13 +12,8 @@ import pytest
 from annotator.core.anchors import anchors_from_labels
 from annotator.synth.drive import DriveConfig, SynthConfigError, generate_demo, label_shares, render_drive, write_drive
 from annotator.synth.plan import AT, CODES, TR, max_reaction_frames
-from annotator.synth.world import (
-    ALERT_Z_M,
-    DISTANT_TRAFFIC_M,
-    alert_frames,
-    in_view_on_carriageway,
-    lateral_profile,
-)
+from annotator.synth.traffic import lateral_profile
+from annotator.synth.world import ALERT_Z_M, DISTANT_TRAFFIC_M, alert_frames, in_view_on_carriageway
 
 SMALL = dict(width=128, height=72)
 

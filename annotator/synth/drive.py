@@ -24,10 +24,11 @@ from ..core.categories import DEFAULT_CATEGORIES
 from ..core.errors import UserError
 from ..formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json
 from ..media.videowrite import write_h264
+from .campus import build_world
 from .plan import CODES, driver_anchors
 from .render import Renderer
 from .styles import ZONE_STYLES
-from .world import World, build_world
+from .world import World
 
 # Routes: the zones driven through, in order. part2 is the paper's "new scenes": a new route and
 # new traffic through the same city (the teaching area revisited with facades part1 never showed).
