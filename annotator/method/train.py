@@ -166,20 +166,11 @@ class TrainConfig:
     def fast(cls, fps: float = 30.0, **overrides) -> "TrainConfig":
         """A CPU-friendly run: 112 px, an ensemble of 3 half-width AlexNets with 512-wide heads, 800 steps.
 
-        Unlike ``paper`` it trains on whole segments with category pairing (beyond the paper, see
-        docs/method.md section 2): delta = FAST_WINDOW_SECONDS (each window runs to the next anchor),
-        a guard of DEFAULT_GUARD_SECONDS before the next anchor, q+ from another anchor of the same
-        label, and horizontal flips. On the synthetic demo drives (with He init, model.init_weights)
-        strict accuracy against the truth went from 45 % / 36 % (parts I / II, the paper's 0.5 s
-        windows, 400 steps) to 84-87 % / 64-66 % at 400 steps and 85-91 % / 61-68 % at 800 (two seeds
-        each; 800 separates S~ better); the paper's pairing on the same windows got 58 % / 45 %.
-        lr peaks at 1e-4: 3e-4 ended 200 steps on the MetaDrive drive at loss 0.36, 1e-4 at 0.08, and
-        5e-4 on the demo drive collapsed every embedding onto one point (loss stuck at log(1 + n)).
-        It follows a cosine down to 0 over the run: with the fast labelling (server.runs.pipeline), two
-        training seeds went from 96.4 / 78.5 % and 94.4 / 75.7 % at a constant 1e-4 to 97.4 / 84.4 %
-        and 97.6 / 87.7 % (a third seed: 97.9 / 85.5 %). Three members of half the channels
-        (model.EncoderEnsemble, width 0.5) cost 1.14x a step of one full-width encoder and raised
-        the three seeds to 97.9 / 88.4, 97.7 / 87.6 and 97.8 / 87.0 % (docs/method.md section 5c).
+        Unlike ``paper`` it trains on whole segments with category pairing (beyond the paper):
+        delta = FAST_WINDOW_SECONDS (each window runs to the next anchor), a guard of
+        DEFAULT_GUARD_SECONDS before the next anchor, q+ from another anchor of the same label,
+        horizontal flips, and the lr on a cosine from 1e-4 down to 0. Why each choice, with the
+        measurements: docs/method.md sections 2 (sampling), 3 (lr), 5b (cosine) and 5c (ensemble).
         """
         base = cls(input_size=112, head_hidden=512, steps=800, delta=default_delta(fps, FAST_WINDOW_SECONDS),
                    guard=default_delta(fps, DEFAULT_GUARD_SECONDS), pairing="category", flip=0.5,
