@@ -1,4 +1,4 @@
-"""Categories, anchors and typical frames, and the edit history that undo and redo replay: methods mixed into Store.
+"""Categories, anchors, typical frames and their edit history (undo, redo): methods mixed into Store.
 
 Every anchor or typical-frame change goes through ``_record``, which applies it and logs it in
 ``anchor_history`` in the caller's transaction; one user action (an import included) is one group,
