@@ -38,6 +38,7 @@ import torch
 
 from ..core.anchors import Anchor
 from ..core.atomic import write_atomically
+from ..core.errors import UserError
 from .augment import Augmentation, augment_images
 from .model import (
     DEFAULT_TAU,
@@ -75,8 +76,12 @@ FAST_WINDOW_SECONDS = 10.0  # longer than any segment: the fast preset's windows
 ProgressFn = Callable[[int, int, float, float], None]  # (step, total, loss, eta_s)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint that is not ours, or does not belong to this run."""
+
+
+class TrainConfigError(UserError):
+    """A training setting out of range (a TrainConfig field such as --steps or --seed, or SCENEMARK_CPU_THREADS)."""
 
 
 @dataclass(frozen=True)
@@ -123,23 +128,23 @@ class TrainConfig:
             value = getattr(self, name)
             lowest = 0 if name in ("delta", "seed", "guard") else 1
             if int(value) != value or value < lowest:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= {lowest}, got {value!r}")
+                raise TrainConfigError(f"TrainConfig.{name} must be an integer >= {lowest}, got {value!r}")
         if not self.tau > 0:
-            raise ValueError(f"TrainConfig.tau must be > 0, got {self.tau!r}")
+            raise TrainConfigError(f"TrainConfig.tau must be > 0, got {self.tau!r}")
         if not self.lr > 0 or self.weight_decay < 0:
-            raise ValueError(f"TrainConfig.lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}")
+            raise TrainConfigError(f"TrainConfig.lr must be > 0 and weight_decay >= 0, got {self.lr!r}, {self.weight_decay!r}")
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+            raise TrainConfigError(f"TrainConfig.lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.pairing not in PAIRINGS:
-            raise ValueError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
+            raise TrainConfigError(f"TrainConfig.pairing must be one of {PAIRINGS}, got {self.pairing!r}")
         if self.negatives not in NEGATIVES:
-            raise ValueError(f"TrainConfig.negatives must be one of {NEGATIVES}, got {self.negatives!r}")
+            raise TrainConfigError(f"TrainConfig.negatives must be one of {NEGATIVES}, got {self.negatives!r}")
         if self.negatives == "batch" and self.pairing != "category":
-            raise ValueError('TrainConfig.negatives "batch" needs pairing "category" (negatives are the other labels)')
+            raise TrainConfigError('TrainConfig.negatives "batch" needs pairing "category" (negatives are the other labels)')
         if self.precision not in PRECISIONS:
-            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+            raise TrainConfigError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0 < self.crop_scale_min <= 1 or not 0 <= self.jitter < 1:
-            raise ValueError(
+            raise TrainConfigError(
                 f"TrainConfig.crop_scale_min must be in (0, 1] and jitter in [0, 1), "
                 f"got {self.crop_scale_min!r}, {self.jitter!r}"
             )
@@ -161,20 +166,11 @@ class TrainConfig:
     def fast(cls, fps: float = 30.0, **overrides) -> "TrainConfig":
         """A CPU-friendly run: 112 px, an ensemble of 3 half-width AlexNets with 512-wide heads, 800 steps.
 
-        Unlike ``paper`` it trains on whole segments with category pairing (beyond the paper, see
-        docs/method.md section 2): delta = FAST_WINDOW_SECONDS (each window runs to the next anchor),
-        a guard of DEFAULT_GUARD_SECONDS before the next anchor, q+ from another anchor of the same
-        label, and horizontal flips. On the synthetic demo drives (with He init, model.init_weights)
-        strict accuracy against the truth went from 45 % / 36 % (parts I / II, the paper's 0.5 s
-        windows, 400 steps) to 84-87 % / 64-66 % at 400 steps and 85-91 % / 61-68 % at 800 (two seeds
-        each; 800 separates S~ better); the paper's pairing on the same windows got 58 % / 45 %.
-        lr peaks at 1e-4: 3e-4 ended 200 steps on the MetaDrive drive at loss 0.36, 1e-4 at 0.08, and
-        5e-4 on the demo drive collapsed every embedding onto one point (loss stuck at log(1 + n)).
-        It follows a cosine down to 0 over the run: with the fast labelling (server.runs.pipeline), two
-        training seeds went from 96.4 / 78.5 % and 94.4 / 75.7 % at a constant 1e-4 to 97.4 / 84.4 %
-        and 97.6 / 87.7 % (a third seed: 97.9 / 85.5 %). Three members of half the channels
-        (model.EncoderEnsemble, width 0.5) cost 1.14x a step of one full-width encoder and raised
-        the three seeds to 97.9 / 88.4, 97.7 / 87.6 and 97.8 / 87.0 % (docs/method.md section 5c).
+        Unlike ``paper`` it trains on whole segments with category pairing (beyond the paper):
+        delta = FAST_WINDOW_SECONDS (each window runs to the next anchor), a guard of
+        DEFAULT_GUARD_SECONDS before the next anchor, q+ from another anchor of the same label,
+        horizontal flips, and the lr on a cosine from 1e-4 down to 0. Why each choice, with the
+        measurements: docs/method.md sections 2 (sampling), 3 (lr), 5b (cosine) and 5c (ensemble).
         """
         base = cls(input_size=112, head_hidden=512, steps=800, delta=default_delta(fps, FAST_WINDOW_SECONDS),
                    guard=default_delta(fps, DEFAULT_GUARD_SECONDS), pairing="category", flip=0.5,
@@ -215,7 +211,7 @@ def cpu_threads() -> int:
     if not raw:
         return os.cpu_count() or 1
     if not raw.isdigit() or int(raw) < 1:
-        raise ValueError(f"{CPU_THREADS_ENV}={raw!r}: expected a positive integer number of threads")
+        raise TrainConfigError(f"{CPU_THREADS_ENV}={raw!r}: expected a positive integer number of threads")
     return int(raw)
 
 
