@@ -2,6 +2,9 @@
 
 Errors a user can cause (bad file, unknown video, out-of-range frame …) exit with status 1 and one
 line ``scenemark: error: …``; anything else is a bug and shows its traceback.
+
+One file of ~600 lines on purpose: the parser and one short ``cmd_*`` per subcommand, each a thin
+wrapper over ``server.runs``, read together with the README's CLI table.
 """
 
 from __future__ import annotations

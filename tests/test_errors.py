@@ -1,4 +1,4 @@
-"""One error base: every exception class scenemark defines (outside the web page) is a ScenemarkError."""
+"""One error base: every exception class scenemark defines is a ScenemarkError."""
 
 from __future__ import annotations
 
@@ -8,13 +8,14 @@ import pkgutil
 
 import annotator
 import server.runs
+import server.web
 import store
 from annotator.core.errors import ScenemarkError, UserError
 
 
 def defined_error_classes() -> list[type]:
     modules = ["server.cli"]
-    for package in (annotator, store, server.runs):
+    for package in (annotator, store, server.runs, server.web):
         modules += [m.name for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")]
     found = []
     for name in modules:

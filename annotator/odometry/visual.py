@@ -45,6 +45,9 @@ principal point at the image centre. Both can be given when known.
 
 ``similarity_align`` (Umeyama) and ``shape_error`` compare a track to a true one after the best
 scale, rotation and translation; ``turn_agreement`` compares signed heading changes per turn.
+
+One file of ~600 lines on purpose: the steps above share the per-step state, and splitting them
+would scatter one algorithm.
 """
 
 from __future__ import annotations

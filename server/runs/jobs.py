@@ -32,7 +32,14 @@ from annotator.method.train import TrainConfig
 from store import ACTIVE_JOB_STATUSES, Job, Run, Store, StoreError, open_store
 
 from .paths import DataDir
-from .pipeline import PipelineError, ProfileConfig, check_anchor_count, profile_config_for, train_config_for, video_cache
+from .pipeline import (
+    PipelineError,
+    ProfileConfig,
+    check_anchor_count,
+    profile_config_for,
+    train_config_for,
+    video_cache,
+)
 
 log = logging.getLogger(__name__)
 

@@ -15,12 +15,14 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+from annotator.core.errors import UserError
+
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0)
 
 log = logging.getLogger(__name__)
 
 
-class PlayerError(ValueError):
+class PlayerError(UserError):
     """A playback setting outside what the player supports."""
 
 

@@ -20,12 +20,12 @@ import numpy as np
 from annotator.core.anchors import Anchor, reference_labels
 from annotator.core.errors import UserError
 from annotator.method.ds import ds_histograms
-from annotator.method.evaluation import VERDICT_AG, VERDICT_FN, TableOne, evaluate, mismatch_spans, table_one
+from annotator.method.evaluation import VERDICT_FROM_CODE, TableOne, evaluate, mismatch_spans, table_one
 from annotator.method.labelling import category_similarity_matrix
 from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
-from ..runs.pipeline import StoredProfiles, embeddings_path, load_profiles
+from ..runs.pipeline import StoredProfiles, embeddings_path, load_profiles, profiles_path
 from .review_text import NO_RUN_OPTION, progress_text, run_option
 from .snapshot import VideoSnapshot
 
@@ -35,7 +35,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-VERDICT_CODES = {"AG": VERDICT_AG, "FN": VERDICT_FN}
 class ReviewError(UserError):
     """A review action that cannot be done (no model, no mismatch selected, nothing to clear)."""
 
@@ -77,7 +76,7 @@ class ReviewData:
 
 def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:
     """(start, end, code) spans for ``annotator.method.evaluation`` from span -> 'AG' | 'FN'."""
-    return [(s, e, VERDICT_CODES[v]) for (s, e), v in sorted(verdicts.items())]
+    return [(s, e, VERDICT_FROM_CODE[v]) for (s, e), v in sorted(verdicts.items())]
 
 
 def build_review_data(
@@ -114,7 +113,7 @@ def load_review_data(store: Store, data, run: Run, video_id: int) -> ReviewData 
         # Read whole (a few MB): torch wants writable arrays, and a DS query per frame reads all of z_train.
         z = np.load(embeddings_path(data, run.id, video_id))
         z_train = z if run.video_id == video_id else np.load(embeddings_path(data, run.id, run.video_id))
-        profiles = load_profiles(data.run_dir(run.id) / "profiles.npz")
+        profiles = load_profiles(profiles_path(data, run.id))
     except (OSError, ValueError, KeyError) as exc:  # a run folder removed by hand: labels still reviewable
         log.warning("run %d: embeddings or profiles unreadable (%s); no DS plot", run.id, exc)
         z = z_train = profiles = None

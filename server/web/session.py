@@ -216,7 +216,7 @@ class ClientSession:
         so briefly."""
         try:
             action()
-        except (UserError, ValueError) as exc:  # TEMP until the error classes are reparented
+        except UserError as exc:
             self.set_status(str(exc), error=True)
         except Exception as exc:
             log.exception("internal error in a page action")

@@ -22,6 +22,7 @@ import numpy as np
 
 from annotator.core.anchors import Anchor, repeated_labels, sorted_anchors
 from annotator.core.categories import NO_LABEL_RGB, hex_to_rgb
+from annotator.core.errors import ScenemarkError
 
 DEFAULT_WIDTH = 1000
 DEFAULT_HEIGHT = 28
@@ -37,7 +38,7 @@ SEPARATOR_ROWS = 3
 SEPARATOR_RGB = (30, 30, 30)
 
 
-class TimelineError(ValueError):
+class TimelineError(ScenemarkError, ValueError):
     """A timeline size or frame that cannot be drawn."""
 
 
