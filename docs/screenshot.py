@@ -17,7 +17,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 from annotator.media.framecache import open_cache
 from server.runs.paths import DataDir
-from server.web.app import READY_TEXT, AnnotatorApp
+from server.web.app import AnnotatorApp
+from server.web.session import READY_TEXT
 from store import open_store
 from tests.browser import chromium_page, wait_for_clients
 

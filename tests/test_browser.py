@@ -20,7 +20,8 @@ import pytest
 from annotator.core.anchors import Anchor
 from server.runs.ingest import ingest
 from server.runs.paths import DataDir
-from server.web.app import READY_TEXT, AnnotatorApp
+from server.web.app import AnnotatorApp
+from server.web.session import READY_TEXT
 from store import open_store
 from tests.browser import chromium_page, wait_for_clients
 from tests.test_review import ANCHORS, fake_run

@@ -1,0 +1,311 @@
+"""Does a run label drives it never saw? Train on one drive's anchors, label other drives, score.
+
+Three groups of drives, each scored per preset and per new drive against its truth:
+
+- ``metadrive``: drives of the MetaDrive simulator (different maps, seeds >= 100 and traffic
+  densities; truth from the simulator's state, anchors from a simulated driver 0.3-0.6 s late,
+  see ../shared/tools/metadrive/README.md). They are read from ``bench/out/metadrive/`` and
+  rendered there first when missing and the simulator venv ``.mdvenv`` exists; without either
+  the group is skipped with a message. The first drive of ``METADRIVE_DRIVES`` trains.
+- ``synth``: the project's synthetic demo drives (part I trains, part II is new; both are the
+  same generated world, so this group says less than the others).
+- ``real``: real dashcam clips from ../shared/data with anchors marked by eye
+  (``bench/anchors/``, how they were marked in ``bench/anchors/MARKING.md``). The DAD clips
+  000478, 000487 and 000493 (20 fps) are joined into one training video; DAD 000512 and 000528,
+  nuScenes Boston A and the two Udacity clips are new. The reference of a new clip is its own
+  by-eye anchor segments. DAD 000540-000617 and nuScenes Boston B are never used here.
+
+Per new drive: strict accuracy, balanced accuracy (mean recall over the classes its truth has),
+per-class recall, and the majority baseline (the training drive's most common anchor label on
+every frame); beside them the training drive's own strict accuracy, the training seconds and the
+step time. ``--json`` prints one JSON object; the table goes to stderr then.
+
+    python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
+                               [--set FIELD=VALUE ...] [--keep DIR] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from annotator.core.anchors import Anchor, reference_labels
+from annotator.media.joined import write_manifest
+from annotator.method.train import TrainConfig
+from server.runs import pipeline
+from server.runs.demo import prepare_demo
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from store import Store, open_store
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("SCENEMARK_SHARED_DATA", ROOT.parent / "shared" / "data"))
+METADRIVE_TOOL = ROOT.parent / "shared" / "tools" / "metadrive" / "drive.py"
+METADRIVE_VENV = ROOT / ".mdvenv" / "bin" / "python"
+OUT = ROOT / "bench" / "out"
+ANCHORS = ROOT / "bench" / "anchors"
+CODES = ("SR", "TR", "AT")
+
+# name, map, seed, traffic density, steps (10 fps): the first one trains.
+METADRIVE_DRIVES = (
+    ("md_s101", "SXSCTSXSC", 101, 0.4, 1200),
+    ("md_s102", "SCXCTS", 102, 0.3, 1200),
+    ("md_s103", "CSXCSTC", 103, 0.5, 1200),
+    ("md_s104", "SOSCXS", 104, 0.3, 1200),
+    ("md_s105", "XSCTSCX", 105, 0.6, 1200),
+)
+REAL_TRAIN = ("dad/dad_000478.mp4", "dad/dad_000487.mp4", "dad/dad_000493.mp4")
+REAL_NEW = ("dad/dad_000512.mp4", "dad/dad_000528.mp4", "nuscenes/nuscenes_boston_a", "udacity/solidWhiteRight.mp4",
+            "udacity/test_video.mp4")
+
+
+@dataclass(frozen=True)
+class Drive:
+    """A video with per-frame truth codes and (for a training drive) the driver's anchors."""
+
+    name: str
+    path: Path
+    truth: list[str]
+    anchors: list[Anchor]
+    fps: float | None = None  # for image folders
+
+
+def cpu_description() -> dict:
+    """The CPU model and the flags that decide torch's speed here (bf16 fast with AMX, else emulated)."""
+    info = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    flags = set(info.get("flags", "").split())
+    wanted = ("amx_bf16", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f", "avx2")
+    return {"model": info.get("model name", platform.processor()), "flags": [f for f in wanted if f in flags],
+            "cores": os.cpu_count()}
+
+
+# ----------------------------------------------------------------------------- scores
+
+
+def drive_scores(pred: list[str], truth: list[str], majority: str) -> dict:
+    """Strict and balanced accuracy, per-class recall and the majority baseline of one drive."""
+    p, t = np.asarray(pred), np.asarray(truth)
+    if p.shape != t.shape:
+        raise ValueError(f"{len(pred)} predictions for {len(truth)} truth frames")
+    recall = {c: round(float((p[t == c] == c).mean()), 4) for c in CODES if (t == c).any()}
+    return {
+        "frames": int(t.size),
+        "strict": round(float((p == t).mean()), 4),
+        "balanced": round(float(np.mean(list(recall.values()))), 4),
+        "recall": recall,
+        "majority_baseline": round(float((t == majority).mean()), 4),
+        "truth_share": {c: round(float((t == c).mean()), 4) for c in CODES},
+    }
+
+
+def pooled_scores(per_drive: list[tuple[list[str], list[str]]], majority: str) -> dict:
+    """The same scores over the frames of several drives together."""
+    pred = [c for p, _ in per_drive for c in p]
+    truth = [c for _, t in per_drive for c in t]
+    return drive_scores(pred, truth, majority)
+
+
+# ----------------------------------------------------------------------------- drives
+
+
+def read_truth_csv(path: Path) -> list[str]:
+    with open(path, newline="") as f:
+        return [row["label"] for row in csv.DictReader(f)]
+
+
+def metadrive_drives(log) -> list[Drive] | None:
+    """The MetaDrive drives of METADRIVE_DRIVES, rendered into bench/out/metadrive when missing."""
+    folder = OUT / "metadrive"
+    folder.mkdir(parents=True, exist_ok=True)
+    drives = []
+    for name, map_, seed, density, steps in METADRIVE_DRIVES:
+        video, truth, anchors = (folder / f"{name}{s}" for s in (".mp4", "_truth.csv", "_anchors.json"))
+        if not (video.exists() and truth.exists() and anchors.exists()):
+            if not (METADRIVE_VENV.exists() and METADRIVE_TOOL.exists()):
+                log(f"metadrive: skipped: {video} is missing and there is no simulator venv at {METADRIVE_VENV} "
+                    f"(set it up as ../shared/tools/metadrive/README.md says)")
+                return None
+            log(f"metadrive: rendering {name} (map {map_}, seed {seed}, traffic {density}); 2-5 frames/s")
+            env = {**os.environ, "MAP": map_, "SEED": str(seed), "TD": str(density)}
+            done = subprocess.run([str(METADRIVE_VENV), str(METADRIVE_TOOL), str(steps), str(folder), name], env=env,
+                                  capture_output=True, text=True)
+            if f"{name} done" not in done.stdout:  # the simulator may abort at exit after writing (status 134)
+                log(f"metadrive: {name} failed to render:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
+                return None
+        pairs = json.loads(anchors.read_text())["anchors"]
+        drives.append(Drive(name, video, read_truth_csv(truth), [Anchor(int(f), str(c)) for f, c in pairs]))
+    return drives
+
+
+def synth_drives(store: Store, data: DataDir, minutes: float) -> tuple[Drive, list[Drive]]:
+    """The demo drives: part I (its simulated driver's anchors) trains, part II is new."""
+    part1, part2 = prepare_demo(store, data, minutes=minutes, seed=0)
+    demo = data.demo
+    return (Drive("synth_part1", Path(part1.video.path), read_truth_csv(demo / "part1.truth.csv"), store.anchors(part1.video.id)),
+            [Drive("synth_part2", Path(part2.video.path), read_truth_csv(demo / "part2.truth.csv"), [])])
+
+
+def by_eye_anchors(clip: str) -> tuple[list[Anchor], int]:
+    """A clip's anchors marked by eye (bench/anchors/NAME.anchors.json) and its frame count."""
+    name = clip.split("/")[-1].removesuffix(".mp4")
+    if clip.startswith("udacity/"):
+        name = f"udacity_{name}"
+    doc = json.loads((ANCHORS / f"{name}.anchors.json").read_text())
+    return [Anchor(a["frame"], a["label"]) for a in doc["anchors"]], int(doc["video"]["frames"])
+
+
+def segment_truth(anchors: list[Anchor], n_frames: int) -> list[str]:
+    index = reference_labels(anchors, n_frames, list(CODES))
+    return [CODES[i] if i >= 0 else "" for i in index]
+
+
+def real_drives(work: Path, log) -> tuple[Drive, list[Drive]] | None:
+    """The by-eye real clips: the DAD training clips joined into one video, and the new clips."""
+    if not SHARED.exists():
+        log(f"real: skipped: {SHARED} is absent")
+        return None
+    anchors, truth, offset = [], [], 0
+    for clip in REAL_TRAIN:
+        clip_anchors, n = by_eye_anchors(clip)
+        anchors += [Anchor(a.frame + offset, a.label) for a in clip_anchors]
+        truth += segment_truth(clip_anchors, n)
+        offset += n
+    manifest = write_manifest(work / "dad_train.join.json", [SHARED / c for c in REAL_TRAIN])
+    train = Drive("dad_478_487_493", manifest, truth, anchors)
+    new = []
+    for clip in REAL_NEW:
+        clip_anchors, n = by_eye_anchors(clip)
+        fps = 2.0 if clip.startswith("nuscenes/") else None
+        new.append(Drive(clip.split("/")[-1].removesuffix(".mp4"), SHARED / clip, segment_truth(clip_anchors, n), [], fps))
+    return train, new
+
+
+# ----------------------------------------------------------------------------- one group
+
+
+def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Drive], presets: list[str], steps: int | None,
+              overrides: dict, log) -> dict:
+    """Train each preset on ``train``'s anchors, label every new drive, score them all."""
+    videos = {}
+    for drive in [train, *new]:
+        video = ingest(store, data, drive.path, fps=drive.fps).video
+        if len(drive.truth) != video.frame_count:
+            raise SystemExit(f"{drive.name}: truth has {len(drive.truth)} frames, the video {video.frame_count}")
+        videos[drive.name] = video
+    video = videos[train.name]
+    if train.anchors and not store.anchors(video.id):
+        store.replace_anchors(video.id, train.anchors, None, "bench")
+    anchors = store.anchors(video.id)
+    segments = segment_truth(anchors, video.frame_count)
+    majority = max(CODES, key=lambda c: segments.count(c))
+    out = {"train_drive": train.name, "train_anchors": len(anchors), "new_drives": [d.name for d in new],
+           "majority_label": majority, "presets": {}}
+    for preset in presets:
+        t0 = time.perf_counter()
+        config = pipeline.train_config_for(preset, video.fps, steps=steps, **overrides)
+        run = pipeline.create_training_run(store, video, preset, config, pipeline.profile_config_for(preset))
+        outcome = pipeline.execute_run(store, data, run.id)
+        seconds = outcome.run.metrics["train_seconds"]
+        result = {"run": run.id, "steps": config.steps, "train_seconds": round(seconds, 1),
+                  "step_seconds": round(seconds / max(config.steps, 1), 3),
+                  "train_drive": drive_scores(list(store.predictions(run.id, video.id).labels), train.truth, majority),
+                  "new": {}}
+        pooled = []
+        for drive in new:
+            pipeline.predict_video(store, data, run.id, videos[drive.name].id)
+            pred = list(store.predictions(run.id, videos[drive.name].id).labels)
+            keep = [i for i, t in enumerate(drive.truth) if t]  # frames before a first by-eye anchor have no truth
+            pred, truth = [pred[i] for i in keep], [drive.truth[i] for i in keep]
+            result["new"][drive.name] = drive_scores(pred, truth, majority)
+            pooled.append((pred, truth))
+        result["new_pooled"] = pooled_scores(pooled, majority)
+        result["seconds"] = round(time.perf_counter() - t0, 1)
+        out["presets"][preset] = result
+        log(format_result(name, preset, result))
+    return out
+
+
+def format_result(group: str, preset: str, r: dict) -> str:
+    def row(name: str, s: dict) -> str:
+        rec = " ".join(f"{c} {100 * v:5.1f}" for c, v in s["recall"].items())
+        return (f"  {name:<22} strict {100 * s['strict']:5.1f}  balanced {100 * s['balanced']:5.1f}  "
+                f"majority {100 * s['majority_baseline']:5.1f}  recall {rec}")
+    lines = [f"{group} · {preset}: {r['steps']} steps, {r['train_seconds']} s training ({r['step_seconds']} s a step)",
+             row(f"(train) {r['train_drive']['frames']} f", r["train_drive"])]
+    lines += [row(name, s) for name, s in r["new"].items()]
+    lines.append(row("all new drives", r["new_pooled"]))
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--presets", default=",".join(pipeline.PRESETS))
+    ap.add_argument("--groups", default="metadrive,synth,real")
+    ap.add_argument("--steps", type=int, help="override every preset's training steps")
+    ap.add_argument("--minutes", type=float, default=3.0, help="length of the synthetic drives")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a TrainConfig field")
+    ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    presets = [p for p in args.presets.split(",") if p]
+    for p in presets:
+        if p not in pipeline.PRESETS:
+            raise SystemExit(f"--presets: {p!r}: expected some of {', '.join(pipeline.PRESETS)}")
+    overrides = {}
+    for pair in args.set:
+        name, _, raw = pair.partition("=")
+        kind = {f: t for f, t in TrainConfig.__annotations__.items()}.get(name)
+        if kind is None:
+            raise SystemExit(f"--set {pair!r}: no TrainConfig field {name!r}")
+        overrides[name] = raw if "str" in str(kind) else (int(raw) if "int" in str(kind) else float(raw))
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
+    tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-generalise-")
+    work = Path(args.keep or tmp.name)
+    work.mkdir(parents=True, exist_ok=True)
+    data = DataDir(work / "scenemark.db")
+    report = {"cpu": cpu_description(), "load_average_start": [round(x, 2) for x in os.getloadavg()], "groups": {}}
+    log(f"CPU: {report['cpu']['model']} · {', '.join(report['cpu']['flags']) or 'no AVX2/AVX-512/AMX'} · "
+        f"{report['cpu']['cores']} cores · load {report['load_average_start']}")
+    with open_store(data.db) as store:
+        for group in args.groups.split(","):
+            if group == "metadrive":
+                drives = metadrive_drives(log)
+                if drives is None:
+                    report["groups"][group] = {"skipped": True}
+                    continue
+                train, new = drives[0], drives[1:]
+            elif group == "synth":
+                train, new = synth_drives(store, data, args.minutes)
+            elif group == "real":
+                found = real_drives(work, log)
+                if found is None:
+                    report["groups"][group] = {"skipped": True}
+                    continue
+                train, new = found
+            else:
+                raise SystemExit(f"--groups: {group!r}: expected some of metadrive, synth, real")
+            report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""The generalisation yardstick (bench/generalise.py): its scores, exact on tiny inputs, and the
+by-eye anchor files it trains and scores with."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from annotator.core.anchors import Anchor
+from annotator.core.categories import DEFAULT_CATEGORIES
+from annotator.formats.scenemark import parse_anchor_json
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("bench_generalise", ROOT / "bench" / "generalise.py")
+generalise = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = generalise  # its dataclasses look their module up there
+_spec.loader.exec_module(generalise)
+
+
+def test_drive_scores_strict_balanced_recall_and_majority() -> None:
+    truth = ["SR", "SR", "SR", "SR", "TR", "TR", "AT", "AT"]
+    pred = ["SR", "SR", "SR", "TR", "TR", "SR", "SR", "SR"]
+    s = generalise.drive_scores(pred, truth, majority="SR")
+    assert s["strict"] == 0.5  # 4 of 8
+    assert s["recall"] == {"SR": 0.75, "TR": 0.5, "AT": 0.0}
+    assert s["balanced"] == round((0.75 + 0.5 + 0.0) / 3, 4)
+    assert s["majority_baseline"] == 0.5
+    assert s["truth_share"] == {"SR": 0.5, "TR": 0.25, "AT": 0.25}
+
+
+def test_balanced_accuracy_averages_only_the_classes_the_truth_has() -> None:
+    s = generalise.drive_scores(["SR", "AT", "SR"], ["SR", "SR", "SR"], majority="AT")
+    assert s["recall"] == {"SR": round(2 / 3, 4)} and s["balanced"] == round(2 / 3, 4)
+    assert s["majority_baseline"] == 0.0
+
+
+def test_pooled_scores_count_every_frame_of_every_drive() -> None:
+    pooled = generalise.pooled_scores([(["SR"], ["SR"]), (["SR", "SR", "SR"], ["AT", "AT", "SR"])], majority="SR")
+    assert pooled["frames"] == 4 and pooled["strict"] == 0.5 and pooled["recall"] == {"SR": 1.0, "AT": 0.0}
+
+
+def test_mismatched_lengths_are_refused() -> None:
+    with pytest.raises(ValueError, match="2 predictions for 3 truth frames"):
+        generalise.drive_scores(["SR", "SR"], ["SR", "SR", "SR"], majority="SR")
+
+
+def test_segment_truth_follows_the_anchors() -> None:
+    assert generalise.segment_truth([Anchor(1, "TR"), Anchor(3, "AT")], 5) == ["", "TR", "TR", "AT", "AT"]
+
+
+@pytest.mark.parametrize("clip", generalise.REAL_TRAIN + generalise.REAL_NEW)
+def test_by_eye_anchor_files_are_valid_scenemark_files(clip: str) -> None:
+    anchors, n_frames = generalise.by_eye_anchors(clip)
+    name = clip.split("/")[-1].removesuffix(".mp4")
+    path = generalise.ANCHORS / f"{'udacity_' if clip.startswith('udacity/') else ''}{name}.anchors.json"
+    parsed = parse_anchor_json(path.read_text(), source=str(path), n_frames=n_frames,
+                               known_labels=[c.code for c in DEFAULT_CATEGORIES])
+    assert parsed.anchors == anchors and anchors[0].frame == 0
+    assert json.loads(path.read_text())["video"]["frames"] == n_frames
+
+
+def test_held_out_clips_are_never_named() -> None:
+    text = (ROOT / "bench" / "generalise.py").read_text()
+    for clip in ("000540", "000550", "000556", "000597", "000617", "nuscenes_boston_b"):
+        assert clip not in text.replace("000540-000617", "")
