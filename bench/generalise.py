@@ -58,12 +58,13 @@ ANCHORS = ROOT / "bench" / "anchors"
 CODES = ("SR", "TR", "AT")
 
 # name, map, seed, traffic density, steps (10 fps): the first one trains.
+# md_s105 trains: of these it has the most alerting traffic (155 of 657 frames; md_s103 has none).
 METADRIVE_DRIVES = (
+    ("md_s105", "XSCTSCX", 105, 0.6, 1200),
     ("md_s101", "SXSCTSXSC", 101, 0.4, 1200),
     ("md_s102", "SCXCTS", 102, 0.3, 1200),
     ("md_s103", "CSXCSTC", 103, 0.5, 1200),
     ("md_s104", "SOSCXS", 104, 0.3, 1200),
-    ("md_s105", "XSCTSCX", 105, 0.6, 1200),
 )
 REAL_TRAIN = ("dad/dad_000478.mp4", "dad/dad_000487.mp4", "dad/dad_000493.mp4")
 REAL_NEW = ("dad/dad_000512.mp4", "dad/dad_000528.mp4", "nuscenes/nuscenes_boston_a", "udacity/solidWhiteRight.mp4",

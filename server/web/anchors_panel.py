@@ -289,19 +289,19 @@ class AnchorPanel:
 
     def undo(self) -> None:
         """Revert the video's most recent anchor or typical-frame edit (from the stored history)."""
-        store, video_id, author = self._edit
-        step = store.undo(video_id, author)
-        if step is None:
-            raise AppError("nothing to undo")
-        self._commit(f"undid {step.reverted_action} ({len(step.changes)} change{'s' if len(step.changes) != 1 else ''})")
+        self._history_step("undo", "undid")
 
     def redo(self) -> None:
         """Re-apply the most recently undone edit."""
+        self._history_step("redo", "redid")
+
+    def _history_step(self, direction: str, verb: str) -> None:
         store, video_id, author = self._edit
-        step = store.redo(video_id, author)
+        step = getattr(store, direction)(video_id, author)
         if step is None:
-            raise AppError("nothing to redo")
-        self._commit(f"redid {step.reverted_action} ({len(step.changes)} change{'s' if len(step.changes) != 1 else ''})")
+            raise AppError(f"nothing to {direction}")
+        changes = len(step.changes)
+        self._commit(f"{verb} {step.reverted_action} ({changes} change{'s' if changes != 1 else ''})")
 
     # ------------------------------------------------------------------ typical frames and categories
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from annotator.core.categories import NO_LABEL_RGB, hex_to_rgb
 from annotator.method.evaluation import TableOne
+from annotator.method.sampling import MIN_ANCHORS
 from store import Run
 
 from ..runs.jobs import JobProgress
@@ -25,7 +26,7 @@ log = logging.getLogger(__name__)
 NO_RUN_OPTION = "(no model yet)"
 PICK_RUN_OPTION = "(choose a run)"
 NO_SPAN_OPTION = "(no mismatches)"
-NO_MODEL_TEXT = "No model yet: mark at least 3 anchors, then press **Train**."
+NO_MODEL_TEXT = f"No model yet: mark at least {MIN_ANCHORS} anchors, then press **Train**."
 # The Predictions as dropdown: what the driver reads -> the annotator.formats name.
 PREDICTION_EXPORTS = {"CSV, one row a frame (with scores)": "csv", "Label Studio (TimelineLabels JSON)": "labelstudio",
                       "CVAT (tags JSON)": "cvat", "VIA 3 (temporal segments CSV)": "via"}
