@@ -30,7 +30,6 @@ import argparse
 import csv
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -41,8 +40,10 @@ from pathlib import Path
 import numpy as np
 
 from annotator.core.anchors import Anchor, reference_labels
+from annotator.core.machine import cpu_description, machine_line
 from annotator.media.joined import write_manifest
 from annotator.method.train import TrainConfig
+from annotator.method.transfer import TransferConfig
 from server.runs import pipeline
 from server.runs.demo import prepare_demo
 from server.runs.ingest import ingest
@@ -55,6 +56,7 @@ METADRIVE_TOOL = ROOT.parent / "shared" / "tools" / "metadrive" / "drive.py"
 METADRIVE_VENV = ROOT / ".mdvenv" / "bin" / "python"
 OUT = ROOT / "bench" / "out"
 ANCHORS = ROOT / "bench" / "anchors"
+DRIVES = ROOT / "bench" / "drives" / "metadrive"  # the recorded drives, committed (see its README)
 CODES = ("SR", "TR", "AT")
 
 # name, map, seed, traffic density, steps (10 fps): the first one trains.
@@ -63,8 +65,9 @@ METADRIVE_DRIVES = (
     ("md_s105", "XSCTSCX", 105, 0.6, 1200),
     ("md_s101", "SXSCTSXSC", 101, 0.4, 1200),
     ("md_s102", "SCXCTS", 102, 0.3, 1200),
-    ("md_s103", "CSXCSTC", 103, 0.5, 1200),
     ("md_s104", "SOSCXS", 104, 0.3, 1200),
+    ("md_s106", "XSOSXCT", 106, 0.6, 1200),
+    ("md_s107", "SXOXSTX", 107, 0.6, 1200),
 )
 REAL_TRAIN = ("dad/dad_000478.mp4", "dad/dad_000487.mp4", "dad/dad_000493.mp4")
 REAL_NEW = ("dad/dad_000512.mp4", "dad/dad_000528.mp4", "nuscenes/nuscenes_boston_a", "udacity/solidWhiteRight.mp4",
@@ -80,21 +83,6 @@ class Drive:
     truth: list[str]
     anchors: list[Anchor]
     fps: float | None = None  # for image folders
-
-
-def cpu_description() -> dict:
-    """The CPU model and the flags that decide torch's speed here (bf16 fast with AMX, else emulated)."""
-    info = {}
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            info.setdefault(key.strip(), value.strip())
-    except OSError:
-        pass
-    flags = set(info.get("flags", "").split())
-    wanted = ("amx_bf16", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f", "avx2")
-    return {"model": info.get("model name", platform.processor()), "flags": [f for f in wanted if f in flags],
-            "cores": os.cpu_count()}
 
 
 # ----------------------------------------------------------------------------- scores
@@ -131,27 +119,47 @@ def read_truth_csv(path: Path) -> list[str]:
         return [row["label"] for row in csv.DictReader(f)]
 
 
+def read_drive_anchors(path: Path) -> list[Anchor]:
+    """Anchors of drive.py's ``[frame, label]`` pairs, or of a scenemark anchors JSON."""
+    doc = json.loads(path.read_text())
+    return [Anchor(int(a[0]), str(a[1])) if isinstance(a, list) else Anchor(int(a["frame"]), str(a["label"]))
+            for a in doc["anchors"]]
+
+
+def metadrive_drive_files(name: str) -> tuple[Path, Path, Path] | None:
+    """A drive's video, truth and anchors: committed (bench/drives), else rendered (bench/out)."""
+    for folder in (DRIVES, OUT / "metadrive"):
+        files = tuple(folder / f"{name}{s}" for s in (".mp4", "_truth.csv", "_anchors.json"))
+        if all(f.exists() for f in files):
+            return files
+    return None
+
+
 def metadrive_drives(log) -> list[Drive] | None:
-    """The MetaDrive drives of METADRIVE_DRIVES, rendered into bench/out/metadrive when missing."""
+    """The MetaDrive drives of METADRIVE_DRIVES (rendered into bench/out/metadrive when missing),
+    then the shared development drive md_dev (new, when ../shared/data has it)."""
     folder = OUT / "metadrive"
-    folder.mkdir(parents=True, exist_ok=True)
     drives = []
     for name, map_, seed, density, steps in METADRIVE_DRIVES:
-        video, truth, anchors = (folder / f"{name}{s}" for s in (".mp4", "_truth.csv", "_anchors.json"))
-        if not (video.exists() and truth.exists() and anchors.exists()):
+        if metadrive_drive_files(name) is None:
             if not (METADRIVE_VENV.exists() and METADRIVE_TOOL.exists()):
-                log(f"metadrive: skipped: {video} is missing and there is no simulator venv at {METADRIVE_VENV} "
-                    f"(set it up as ../shared/tools/metadrive/README.md says)")
+                log(f"metadrive: skipped: {name} is in neither {DRIVES} nor {folder} and there is no simulator venv at "
+                    f"{METADRIVE_VENV} (set it up as ../shared/tools/metadrive/README.md says)")
                 return None
-            log(f"metadrive: rendering {name} (map {map_}, seed {seed}, traffic {density}); 2-5 frames/s")
+            folder.mkdir(parents=True, exist_ok=True)
+            log(f"metadrive: rendering {name} (map {map_}, seed {seed}, traffic {density}); 1-5 frames/s")
             env = {**os.environ, "MAP": map_, "SEED": str(seed), "TD": str(density)}
             done = subprocess.run([str(METADRIVE_VENV), str(METADRIVE_TOOL), str(steps), str(folder), name], env=env,
                                   capture_output=True, text=True)
             if f"{name} done" not in done.stdout:  # the simulator may abort at exit after writing (status 134)
                 log(f"metadrive: {name} failed to render:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
                 return None
-        pairs = json.loads(anchors.read_text())["anchors"]
-        drives.append(Drive(name, video, read_truth_csv(truth), [Anchor(int(f), str(c)) for f, c in pairs]))
+        video, truth, anchors = metadrive_drive_files(name)
+        drives.append(Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors)))
+    shared = SHARED / "metadrive"
+    if (shared / "md_dev.mp4").exists():
+        drives.append(Drive("md_dev", shared / "md_dev.mp4", read_truth_csv(shared / "md_dev_truth.csv"),
+                            read_drive_anchors(shared / "md_dev_anchors.json")))
     return drives
 
 
@@ -220,12 +228,15 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
            "majority_label": majority, "presets": {}}
     for preset in presets:
         t0 = time.perf_counter()
-        config = pipeline.train_config_for(preset, video.fps, steps=steps, **overrides)
+        cls = pipeline.config_class_for(preset)
+        config = pipeline.train_config_for(preset, video.fps, steps=steps if cls is TrainConfig else None,
+                                           **{k: v for k, v in overrides.items() if k in cls.__dataclass_fields__})
         run = pipeline.create_training_run(store, video, preset, config, pipeline.profile_config_for(preset))
         outcome = pipeline.execute_run(store, data, run.id)
         seconds = outcome.run.metrics["train_seconds"]
-        result = {"run": run.id, "steps": config.steps, "train_seconds": round(seconds, 1),
-                  "step_seconds": round(seconds / max(config.steps, 1), 3),
+        n_steps = getattr(config, "steps", 0)  # a transfer run trains no network
+        result = {"run": run.id, "steps": n_steps, "train_seconds": round(seconds, 1),
+                  "step_seconds": round(seconds / n_steps, 3) if n_steps else None,
                   "train_drive": drive_scores(list(store.predictions(run.id, video.id).labels), train.truth, majority),
                   "new": {}}
         pooled = []
@@ -248,7 +259,9 @@ def format_result(group: str, preset: str, r: dict) -> str:
         rec = " ".join(f"{c} {100 * v:5.1f}" for c, v in s["recall"].items())
         return (f"  {name:<22} strict {100 * s['strict']:5.1f}  balanced {100 * s['balanced']:5.1f}  "
                 f"majority {100 * s['majority_baseline']:5.1f}  recall {rec}")
-    lines = [f"{group} · {preset}: {r['steps']} steps, {r['train_seconds']} s training ({r['step_seconds']} s a step)",
+    work = f"{r['steps']} steps, {r['train_seconds']} s training ({r['step_seconds']} s a step)" if r["steps"] else \
+        f"no network trained, {r['train_seconds']} s for features and fit"
+    lines = [f"{group} · {preset}: {work}",
              row(f"(train) {r['train_drive']['frames']} f", r["train_drive"])]
     lines += [row(name, s) for name, s in r["new"].items()]
     lines.append(row("all new drives", r["new_pooled"]))
@@ -261,7 +274,8 @@ def main() -> int:
     ap.add_argument("--groups", default="metadrive,synth,real")
     ap.add_argument("--steps", type=int, help="override every preset's training steps")
     ap.add_argument("--minutes", type=float, default=3.0, help="length of the synthetic drives")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a TrainConfig field")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a TrainConfig or TransferConfig field (each preset takes the fields it has)")
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -272,9 +286,9 @@ def main() -> int:
     overrides = {}
     for pair in args.set:
         name, _, raw = pair.partition("=")
-        kind = {f: t for f, t in TrainConfig.__annotations__.items()}.get(name)
+        kind = {**TransferConfig.__annotations__, **TrainConfig.__annotations__}.get(name)
         if kind is None:
-            raise SystemExit(f"--set {pair!r}: no TrainConfig field {name!r}")
+            raise SystemExit(f"--set {pair!r}: no TrainConfig or TransferConfig field {name!r}")
         overrides[name] = raw if "str" in str(kind) else (int(raw) if "int" in str(kind) else float(raw))
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-generalise-")
@@ -282,8 +296,7 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     data = DataDir(work / "scenemark.db")
     report = {"cpu": cpu_description(), "load_average_start": [round(x, 2) for x in os.getloadavg()], "groups": {}}
-    log(f"CPU: {report['cpu']['model']} · {', '.join(report['cpu']['flags']) or 'no AVX2/AVX-512/AMX'} · "
-        f"{report['cpu']['cores']} cores · load {report['load_average_start']}")
+    log(machine_line(report["cpu"]))
     with open_store(data.db) as store:
         for group in args.groups.split(","):
             if group == "metadrive":

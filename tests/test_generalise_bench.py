@@ -67,3 +67,23 @@ def test_held_out_clips_are_never_named() -> None:
     text = (ROOT / "bench" / "generalise.py").read_text()
     for clip in ("000540", "000550", "000556", "000597", "000617", "nuscenes_boston_b"):
         assert clip not in text.replace("000540-000617", "")
+
+
+@pytest.mark.parametrize("name", [d[0] for d in generalise.METADRIVE_DRIVES])
+def test_the_metadrive_drives_are_committed_with_truth_and_anchors(name: str) -> None:
+    video, truth, anchors = generalise.metadrive_drive_files(name)
+    assert video.parent == generalise.DRIVES  # committed, so every session scores the same drives
+    labels = generalise.read_truth_csv(truth)
+    drive_anchors = generalise.read_drive_anchors(anchors)
+    assert set(labels) <= set(generalise.CODES) and len(labels) == json.loads(anchors.read_text())["frames"]
+    assert [a.frame for a in drive_anchors] == sorted(a.frame for a in drive_anchors)
+    assert all(0 <= a.frame < len(labels) and a.label in generalise.CODES for a in drive_anchors)
+    assert name in (generalise.DRIVES / "README.md").read_text()
+
+
+def test_drive_anchors_read_both_the_recorders_pairs_and_scenemark_json(tmp_path) -> None:
+    (tmp_path / "pairs.json").write_text(json.dumps({"anchors": [[0, "SR"], [12, "TR"]]}))
+    (tmp_path / "scenemark.json").write_text(json.dumps({"anchors": [{"frame": 0, "label": "SR"}, {"frame": 12, "label": "TR"}]}))
+    expected = [Anchor(0, "SR"), Anchor(12, "TR")]
+    assert generalise.read_drive_anchors(tmp_path / "pairs.json") == expected
+    assert generalise.read_drive_anchors(tmp_path / "scenemark.json") == expected
