@@ -39,6 +39,7 @@ import torch
 
 from annotator.method import labelling
 from annotator.method.ds import DEFAULT_BINS, MATMUL_DTYPES, ds_histograms, numba_available
+from annotator.core.machine import cpu_description, machine_line
 
 RSS_PAGE = 4096
 FLOOR_CHUNK_ROWS = 512  # 51 MB of fp32 similarities per chunk at 25,000 training frames
@@ -326,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
         and report["speedup_vs_loop"] >= 5.0
         and report["peak_extra_rss_mib"] < 1024
     )
+    report["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(report["cpu"]))
     if args.json:
         print(json.dumps(report))
     else:

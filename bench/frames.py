@@ -39,6 +39,7 @@ import numpy as np
 from annotator.media.framecache import DISPLAY_FILE, FrameCache, build_cache, open_cache
 from annotator.media.video import open_source
 from annotator.media.videowrite import write_h264
+from annotator.core.machine import cpu_description, machine_line
 
 OUT_DIR = Path(__file__).resolve().parent / "out"
 WIDTH, HEIGHT = 1280, 720
@@ -326,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeks > args.fetches:
         parser.error("--seeks cannot exceed --fetches (the seeks reuse the fetched frames)")
     result = run(args.seconds, args.reps, args.fetches, args.seeks)
+    result["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(result["cpu"]))
     if args.json:
         print(json.dumps(result))
     else:

@@ -36,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 from annotator.odometry.visual import VoResult, estimate_trajectory, shape_error, turn_agreement
+from annotator.core.machine import cpu_description, machine_line
 
 METADRIVE = ROOT.parent / "shared" / "data" / "metadrive"
 
@@ -170,9 +171,11 @@ def main(argv: list[str] | None = None) -> int:
     md = metadrive_row()
     if md is not None:
         rows.append(md)
+    cpu = cpu_description()  # figures from different boxes are never compared blind
     if args.json:
-        print(json.dumps({"minutes": args.minutes, "seed": args.seed, "target_shape_error": 0.10, "rows": rows}))
+        print(json.dumps({"minutes": args.minutes, "seed": args.seed, "target_shape_error": 0.10, "rows": rows, "cpu": cpu}))
         return 0
+    print(machine_line(cpu))
     header = f"{'drive':40s} {'frames':>6s} {'shape err':>9s} {'turns ok':>8s} {'turn ratio':>10s} {'held':>5s} {'VO fps':>7s}"
     print(header)
     for r in rows:

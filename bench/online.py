@@ -31,6 +31,7 @@ from annotator.method.model import build_encoder
 from annotator.method.online import OnlineLabeler, file_model_frames, label_stream, summarize
 from annotator.method.train import TrainConfig
 from server.runs.pipeline import profile_config_for
+from annotator.core.machine import cpu_description, machine_line
 
 BINS, CATEGORIES = 50, 3
 
@@ -67,6 +68,9 @@ def main() -> int:
         out["presets"][name] = {"input": config.input_size, "members": config.members, "rule": profile.rule, "mirror_average": profile.mirror_average,
                                 "smoothing_frames": window, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
                                 "label_ms_p95": round(s.label_ms_p95, 1), "decode_wait_ms_p50": round(s.wait_ms_p50, 2)}
+    out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(out["cpu"]))
     if args.json:
         print(json.dumps(out, indent=2))
     else:

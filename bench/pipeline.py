@@ -36,6 +36,7 @@ from annotator.method.embed import embed_frames
 from annotator.method.labelling import build_profiles, label_frames
 from annotator.method.model import build_encoder
 from annotator.method.train import TrainConfig, train
+from annotator.core.machine import cpu_description, machine_line
 
 # The 720p test-pattern drive of bench/frames.py (textured scroll, lane dashes, a car, sensor noise).
 _spec = importlib.util.spec_from_file_location("bench_frames", ROOT / "bench" / "frames.py")
@@ -121,6 +122,9 @@ def main() -> int:
     out["frames_per_second"] = {k: n / v for k, v in out["stages"].items()}
     out["target_seconds"] = TARGET_SECONDS
     out["meets_target"] = total <= TARGET_SECONDS
+    out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(out["cpu"]))
     if args.json:
         print(json.dumps(out, indent=2))
     else:

@@ -45,6 +45,7 @@ from server.runs import pipeline
 from server.runs.demo import prepare_demo
 from server.runs.paths import DataDir
 from store import open_store
+from annotator.core.machine import cpu_description, machine_line
 
 TARGETS = {"part1_accuracy": 0.97, "part2_accuracy": 0.85, "s_tilde_margin": 0.2, "baseline_gap": 0.15}
 
@@ -193,6 +194,9 @@ def main() -> int:
         "baseline_gap_part1": p1["truth_accuracy"] - best_base(p1) >= TARGETS["baseline_gap"],
         "baseline_gap_part2": p2["truth_accuracy"] - best_base(p2) >= TARGETS["baseline_gap"],
     }
+    out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(out["cpu"]))
     if args.json:
         print(json.dumps(out, indent=2))
     else:

@@ -27,6 +27,7 @@ from server.runs.demo import prepare_demo
 from server.runs.paths import DataDir
 from server.web.app import AnnotatorApp
 from store import open_store
+from annotator.core.machine import cpu_description, machine_line
 
 TARGET_S, TARGET_SCRUB_P95_MS = 300.0, 100.0
 
@@ -83,6 +84,9 @@ def main() -> int:
         store.close()
     out["targets_met"] = {"train_to_screen": out["seconds_to_predictions_on_screen"] <= TARGET_S,
                           "scrub_p95": out["scrub_while_training_ms"]["p95"] <= TARGET_SCRUB_P95_MS}
+    out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(out["cpu"]))
     if args.json:
         print(json.dumps(out, indent=2))
     else:

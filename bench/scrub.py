@@ -57,6 +57,7 @@ from server.web.app import AnnotatorApp
 from server.web.gui import handle_id, jpeg_of, last_update_time
 from server.web.session import ClientSession
 from store import Store, open_store
+from annotator.core.machine import cpu_description, machine_line
 
 _spec = importlib.util.spec_from_file_location("bench_frames", ROOT / "bench" / "frames.py")
 bench_frames = importlib.util.module_from_spec(_spec)
@@ -439,6 +440,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--requests, --play-seconds and --seconds must be positive")
     result = run(args.mode, args.seconds, args.requests, args.interval_ms, args.play_seconds, args.seed, args.chromium,
                  with_training=args.with_training)
+    result["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(result["cpu"]))
     if args.json:
         print(json.dumps(result))
     else:

@@ -8,6 +8,8 @@ configured precision and, as the baseline measured in the same process, in fp32.
 Embedding: images/s at 224 and at the fast size in fp32 and bf16 autocast, with the smallest
 cosine between the two precisions' embeddings of the same frames. ``--compile`` adds
 torch.compile (inductor, frozen weights): compile seconds and the compiled throughput.
+The transfer preset's frozen backbone (EfficientNet-Lite0, 224 px, pretrained): frames/s in fp32
+and bf16 and the smallest cosine between them; "auto" picks bf16 only where it is fast.
 Synthetic random frames and random weights: this measures speed, not quality.
 """
 
@@ -26,7 +28,15 @@ import torch
 from annotator.method.embed import embed_frames
 from annotator.method.model import build_encoder
 from annotator.method.sampling import anchor_windows
-from annotator.method.train import TrainConfig, make_optimizer, resolve_device, resolve_precision, train_step
+from annotator.method.train import (
+    TrainConfig,
+    autocast_for,
+    make_optimizer,
+    resolve_device,
+    resolve_precision,
+    train_step,
+)
+from annotator.core.machine import cpu_description, machine_line
 
 
 def synthetic_frames(n: int, size: int = 224, seed: int = 0) -> np.ndarray:
@@ -86,6 +96,31 @@ def time_embedding(config: TrainConfig, frames: np.ndarray, device: torch.device
     return out
 
 
+def time_backbone(frames: np.ndarray, device: torch.device, repeats: int = 3) -> dict:
+    """The transfer preset's frozen EfficientNet-Lite0 at 224 px: frames/s in fp32 and bf16 autocast,
+    and how far bf16 features stray (min cosine to fp32)."""
+    from annotator.method.backbone import backbone_features, load_backbone
+
+    model = load_backbone(device)
+    small = np.ascontiguousarray(frames)
+    out, feats = {}, {}
+    for precision in ("fp32", "bf16"):
+        with autocast_for(device, precision):
+            backbone_features(model, small[:8], device=device)  # warm-up
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                feats[precision] = backbone_features(model, small, device=device)
+                times.append(time.perf_counter() - start)
+        out[f"{precision}_img_per_s"] = round(len(small) / statistics.median(times), 1)
+    a, b = feats["fp32"], feats["bf16"]
+    cos = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    out["bf16_speedup"] = round(out["bf16_img_per_s"] / out["fp32_img_per_s"], 2)
+    out["bf16_vs_fp32_min_cosine"] = round(float(cos.min()), 4)
+    out["auto_picks"] = resolve_precision(device, "auto")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print a table (or JSON with --json)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -120,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
         report["train_step"][name] = row
         report["embed"][f"{name}_{config.input_size}"] = time_embedding(
             config, frames[: args.embed_frames], device, repeats=3, compile_too=args.compile)
+    report["backbone_lite0_224"] = time_backbone(synthetic_frames(64), device)
+    report["cpu"] = cpu_description()  # figures from different boxes are never compared blind
+    if not args.json:
+        print(machine_line(report["cpu"]))
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
@@ -132,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
                     if "compile_s" in row else "")
         print(f"embed {name:10s}: fp32 {row['fp32_img_per_s']:.0f} img/s  bf16 {row['bf16_img_per_s']:.0f} img/s "
               f"({row['bf16_speedup']}x, min cosine {row['bf16_vs_fp32_min_cosine']}){compiled}")
+    b = report["backbone_lite0_224"]
+    print(f"transfer backbone (EfficientNet-Lite0, 224 px): fp32 {b['fp32_img_per_s']:.0f} img/s  bf16 {b['bf16_img_per_s']:.0f} "
+          f"img/s ({b['bf16_speedup']}x, min cosine {b['bf16_vs_fp32_min_cosine']}); auto picks {b['auto_picks']}")
     return 0
 
 
