@@ -280,6 +280,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+PRESET_CHOICES = ("fast", "paper", "transfer")  # = server.runs.pipeline.PRESETS, without importing torch to parse
 
 
 def check_serve_host(host: str, allow_remote: bool) -> None:
@@ -361,10 +362,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         config = pipeline.train_config_for(args.preset, video.fps, steps=args.steps, seed=args.seed)
         profile = pipeline.profile_config_for(args.preset, rule=args.rule, smooth_seconds=args.smooth)
         run = pipeline.create_training_run(store, video, args.preset, config, profile)
-        print(f"run {run.id}: training {args.preset} preset on video {video.id} ({video.name}), {config.steps} steps, "
+        steps = getattr(config, "steps", 0)  # a transfer run trains no network
+        work = f"{steps} steps" if steps else "features once per video, then a fit in seconds"
+        print(f"run {run.id}: training {args.preset} preset on video {video.id} ({video.name}), {work}, "
               f"labelling by {profile.rule}" + (f" smoothed over {profile.smooth_seconds:g} s" if profile.smooth_seconds else ""),
               file=sys.stderr)
-        bar = tqdm(total=config.steps, desc=f"run {run.id} training", unit="step", dynamic_ncols=True, file=sys.stderr)
+        bar = tqdm(total=steps, desc=f"run {run.id} training", unit="step", dynamic_ncols=True, file=sys.stderr)
 
         def on_step(step: int, total: int, loss: float, eta_s: float) -> None:
             bar.set_postfix(loss=f"{loss:.3f}", eta=f"{eta_s:.0f}s", refresh=False)
@@ -575,7 +578,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", parents=[db], help="train an encoder from a video's anchors and label it")
     p.add_argument("video", help="video id, path or name")
-    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--preset", choices=PRESET_CHOICES, default="fast",
+                   help="fast or paper: an encoder trained on the anchors; transfer: a frozen ImageNet backbone and the "
+                        "odometry's motion, fitted in seconds (README: what each costs and scores)")
     p.add_argument("--steps", type=int, help="training steps (default: the preset's)")
     p.add_argument("--seed", type=int)
     p.add_argument("--rule", choices=["ds_scp", "centroid"],

@@ -22,13 +22,12 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
 from annotator.core.atomic import pid_alive
 from annotator.core.errors import UserError
-from annotator.method.train import TrainConfig
 from store import ACTIVE_JOB_STATUSES, Job, Run, Store, StoreError, open_store
 
 from .paths import DataDir
@@ -202,11 +201,7 @@ class JobManager:
         with self._lock:
             self._reconcile_jobs(self.store.list_jobs(video_id, active_only=True))  # a dead job must not block
             video = self.store.get_video(video_id)
-            known = [f.name for f in fields(TrainConfig)]
-            unknown = sorted(set(overrides) - set(known))
-            if unknown:
-                raise PipelineError(f"training option {unknown[0]!r}: expected one of {', '.join(known)}")
-            config = train_config_for(preset, video.fps, **overrides)
+            config = train_config_for(preset, video.fps, **overrides)  # PipelineError for an option it lacks
             check_anchor_count(video, self.store.anchors(video.id))  # execute_run checks it too; refused now
             video_cache(self.data, video)  # PipelineError naming the ingest command when it is missing
             profile = profile or profile_config_for(preset)

@@ -1,10 +1,13 @@
 """Training runs and predictions: wires the method (``annotator``) to the store.
 
 A run trains an encoder on one video's frame cache from its anchors, then embeds every frame,
-computes DS against the training frames, builds one SCP per category and stores the labels.
-Everything a later prediction needs lives in the run folder:
+computes DS against the training frames, builds one SCP per category and stores the labels. A
+``transfer`` run trains no encoder: it fits a feature space on the video's cached backbone and
+odometry features (annotator.method.transfer) and embeds with that. Everything a later
+prediction needs lives in the run folder:
 
-    runs/run-NNNN/checkpoint.pt           encoder (atomic, written every epoch)
+    cache/<fingerprint>/features-strideS.npz  a video's transfer features (any run reuses them)
+    runs/run-NNNN/checkpoint.pt           encoder (atomic, written every epoch), or the fitted space
     runs/run-NNNN/embeddings-vVVV.npy     z of every frame of video VVV (training video first)
     runs/run-NNNN/profiles.npz            scp(c) rows, class centroids, typical frames, codes,
                                           bins, sigma, labelling rule, smoothing seconds
@@ -13,7 +16,8 @@ Everything a later prediction needs lives in the run folder:
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+import time
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable
 
@@ -40,14 +44,27 @@ from annotator.method.labelling import (
     smoothing_window,
 )
 from annotator.method.sampling import MIN_ANCHORS
-from annotator.method.train import TrainConfig, config_from_dict, train
+from annotator.method.train import TrainConfig, TrainResult, config_from_dict, resolve_device, train
+from annotator.method.transfer import (
+    RawFeatures,
+    TransferConfig,
+    fit_transfer,
+    is_transfer_checkpoint,
+    load_raw_features,
+    load_transfer_checkpoint,
+    raw_features,
+    save_raw_features,
+    save_transfer_checkpoint,
+)
+from annotator.method.features import feature_stride
 from store import Run, Store, Video
 
 from .paths import DataDir
 
 StepProgress = Callable[[int, int, float, float], None]  # step, total, loss, eta_s
 FrameProgress = Callable[[int, int], None]  # done, total
-PRESETS = ("fast", "paper")
+PRESETS = ("fast", "paper", "transfer")
+TRANSFER_PRESET = "transfer"  # a frozen backbone and the odometry's motion (annotator.method.transfer)
 
 
 class PipelineError(UserError):
@@ -94,7 +111,8 @@ class RunHooks:
     train_progress: StepProgress | None = None
     embed_progress: FrameProgress | None = None
     should_stop: Callable[[], bool] | None = None
-    stage: Callable[[str], None] | None = None  # "training", "embedding", "profiling", "storing"
+    # "training", "embedding", "profiling", "storing"; a transfer run: "features", "fitting", "profiling", "storing"
+    stage: Callable[[str], None] | None = None
 
     def say(self, stage: str) -> None:
         if self.stage is not None:
@@ -118,12 +136,26 @@ def video_cache(data: DataDir, video: Video) -> FrameCache:
     return cache
 
 
-def train_config_for(preset: str, fps: float, **overrides) -> TrainConfig:
-    """The preset's TrainConfig for a video at ``fps`` (delta derives from fps), with overrides."""
+def config_class_for(preset: str) -> type:
+    """The dataclass a preset's training settings are: TransferConfig for transfer, else TrainConfig."""
     if preset not in PRESETS:
         raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
+    return TransferConfig if preset == TRANSFER_PRESET else TrainConfig
+
+
+def train_config_for(preset: str, fps: float, **overrides) -> TrainConfig | TransferConfig:
+    """The preset's settings for a video at ``fps`` (delta derives from fps), with overrides
+    (those that are None are ignored; one the preset does not have is a PipelineError)."""
+    cls = config_class_for(preset)
+    given = {k: v for k, v in overrides.items() if v is not None}
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise PipelineError(f"the {preset} preset has no option {unknown[0]!r}; it has {', '.join(sorted(known))}")
+    if cls is TransferConfig:
+        return TransferConfig(**given)
     make = TrainConfig.paper if preset == "paper" else TrainConfig.fast
-    return make(fps=fps, **{k: v for k, v in overrides.items() if v is not None})
+    return make(fps=fps, **given)
 
 
 def profile_config_for(preset: str, **overrides) -> ProfileConfig:
@@ -133,7 +165,8 @@ def profile_config_for(preset: str, **overrides) -> ProfileConfig:
     if preset not in PRESETS:
         raise PipelineError(f"preset {preset!r}: expected one of {', '.join(PRESETS)}")
     fast = {"rule": FAST_RULE, "smooth_seconds": FAST_SMOOTH_SECONDS, "mirror_average": FAST_MIRROR_AVERAGE}
-    base = fast if preset == "fast" else {}
+    transfer = {"rule": FAST_RULE, "smooth_seconds": FAST_SMOOTH_SECONDS}  # a mirror would swap left for right: no
+    base = {"fast": fast, TRANSFER_PRESET: transfer}.get(preset, {})
     return ProfileConfig(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
 
 
@@ -173,7 +206,8 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
     hooks = hooks or RunHooks()
     run = store.get_run(run_id)
     video = store.get_video(run.video_id)
-    config = config_from_dict(run.config["train"])
+    transfer = run.preset == TRANSFER_PRESET
+    config = TransferConfig(**run.config["train"]) if transfer else config_from_dict(run.config["train"])
     profile = ProfileConfig(**run.config["profile"])
     snapshot = store.training_snapshot(video.id)
     store.update_run(run.id, status="running", anchor_revision=snapshot.anchor_revision)
@@ -182,16 +216,19 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         cache = video_cache(data, video)
         codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
         out_dir = data.run_dir(run.id)
-        hooks.say("training")
-        result = train(
-            cache.model_frames,
-            list(snapshot.anchors),  # Anchor objects: category pairing needs their labels
-            config,
-            out_dir=out_dir,
-            progress=hooks.train_progress,
-            should_stop=hooks.should_stop,
-            device=device,
-        )
+        if transfer:
+            result, z = _fit_transfer_run(data, video, cache, list(snapshot.anchors), config, out_dir, hooks, device)
+        else:
+            hooks.say("training")
+            result = train(
+                cache.model_frames,
+                list(snapshot.anchors),  # Anchor objects: category pairing needs their labels
+                config,
+                out_dir=out_dir,
+                progress=hooks.train_progress,
+                should_stop=hooks.should_stop,
+                device=device,
+            )
         if result.cancelled:
             run = store.update_run(run.id, status="cancelled", checkpoint_path=str(result.checkpoint_path))
             return RunOutcome(run, None, result.notes)
@@ -205,11 +242,12 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
 
         if (out := stopped()) is not None:
             return out
-        hooks.say("embedding")
-        model = load_model(result.checkpoint_path, device=device)
-        z = embed_frames(
-            model, cache.model_frames, progress=hooks.embed_progress, device=device, mirror_average=profile.mirror_average
-        )
+        if not transfer:
+            hooks.say("embedding")
+            model = load_model(result.checkpoint_path, device=device)
+            z = embed_frames(
+                model, cache.model_frames, progress=hooks.embed_progress, device=device, mirror_average=profile.mirror_average
+            )
         z_path = save_embeddings(embeddings_path(data, run.id, video.id), z)
 
         if (out := stopped()) is not None:
@@ -247,6 +285,41 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
     except BaseException as exc:
         store.update_run(run.id, status="failed", error=f"{type(exc).__name__}: {exc}")
         raise
+
+
+def features_path(data: DataDir, video: Video, stride: int) -> Path:
+    """Where a video's raw transfer features live: beside its frame cache, so they go with it."""
+    return data.cache / video.fingerprint / f"features-stride{stride}.npz"
+
+
+def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
+                   progress: FrameProgress | None = None, device: str | None = None) -> RawFeatures:
+    """The backbone and odometry features of every frame of ``video``, computed once and cached."""
+    cache = cache or video_cache(data, video)
+    stride = feature_stride(cache.fps)
+    path = features_path(data, video, stride)
+    raw = load_raw_features(path)
+    if raw is not None and raw.n_frames == cache.n_frames:
+        return raw
+    raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress, device=resolve_device(device))
+    save_raw_features(path, raw)
+    return raw
+
+
+def _fit_transfer_run(data: DataDir, video: Video, cache: FrameCache, anchors: list, config: TransferConfig,
+                      out_dir: Path, hooks: RunHooks, device: str | None) -> tuple[TrainResult, np.ndarray]:
+    """A transfer run's "training": the video's features (cached after the first run), the fitted
+    feature space as checkpoint.pt, and the training video's embeddings."""
+    started = time.perf_counter()
+    hooks.say("features")
+    raw = video_features(data, video, cache, progress=hooks.embed_progress, device=device)
+    if hooks.should_stop is not None and hooks.should_stop():
+        return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), np.zeros((0, 0))
+    hooks.say("fitting")
+    model = fit_transfer(raw, anchors, config)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = save_transfer_checkpoint(out_dir / "checkpoint.pt", model, anchors, raw.n_frames)
+    return TrainResult(path, [], 0, time.perf_counter() - started, False), model.embed(raw)
 
 
 def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig) -> None:
@@ -331,9 +404,12 @@ def video_embeddings(
     if path.exists():
         return np.load(path)
     cache = video_cache(data, video)
-    model = load_model(run.checkpoint_path, device=device)
-    mirror = load_profiles(profiles_path(data, run.id)).mirror_average
-    z = embed_frames(model, cache.model_frames, progress=progress, device=device, mirror_average=mirror)
+    if is_transfer_checkpoint(run.checkpoint_path):
+        z = load_transfer_checkpoint(run.checkpoint_path).embed(video_features(data, video, cache, progress=progress, device=device))
+    else:
+        model = load_model(run.checkpoint_path, device=device)
+        mirror = load_profiles(profiles_path(data, run.id)).mirror_average
+        z = embed_frames(model, cache.model_frames, progress=progress, device=device, mirror_average=mirror)
     save_embeddings(path, z)
     return z
 
@@ -377,6 +453,9 @@ def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None 
     from annotator.method.online import OnlineLabeler
 
     run = finished_run(store, run_id)
+    if run.preset == TRANSFER_PRESET:
+        raise PipelineError(f"run {run.id} is a {TRANSFER_PRESET} run: its motion features need the whole video, so it "
+                            "labels stored videos only (scenemark predict); live labelling takes a fast or paper run")
     stored = load_profiles(profiles_path(data, run.id))
     z_train = np.load(embeddings_path(data, run.id, run.video_id))
     model = load_model(run.checkpoint_path, device=device)

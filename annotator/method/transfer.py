@@ -1,0 +1,179 @@
+"""The ``transfer`` preset: a frozen ImageNet backbone and the car's motion, no network trained.
+
+Per video, once (and cached by ``server.runs.pipeline``): ``raw_features`` runs the backbone
+(``annotator.method.backbone``) on every ``stride``-th model frame and the visual odometry
+(``annotator.odometry.visual``) on the same frames, giving appearance (N, 2560) and motion
+(N, 2) rows for every frame.
+
+Per run, in well under a second: ``fit_transfer`` fits the training video's ``FeatureSpace``
+(``annotator.method.features``), and ``TransferModel.embed`` turns any video's raw features into
+unit vectors z, which the rest of the pipeline treats like an encoder's embeddings: class
+centroids from the anchor segments, nearest centroid, smoothing, S̃, similarity on the map.
+
+The checkpoint (``checkpoint.pt``, atomic) holds the config, the fitted axes and the anchors.
+Why not the paper's trained encoder: on a drive it never saw, the encoders trained from one drive's
+anchors label little better than a constant (issue 14), and they need ~20 minutes of training on
+a CPU without AMX; docs/method.md section 7 has the measurements.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from ..core.anchors import Anchor
+from ..core.atomic import write_atomically
+from ..core.errors import UserError
+from .backbone import FEATURE_DIM, backbone_features, load_backbone
+from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames
+
+CHECKPOINT_FORMAT = "scenemark.transfer-checkpoint"
+CHECKPOINT_VERSION = 1
+FEATURES_VERSION = 1  # bump when raw_features changes, so stale caches are not reused
+
+Progress = Callable[[int, int], None]  # done, total
+
+
+class TransferError(UserError):
+    """A transfer checkpoint or feature file that is not ours, or anchors it cannot be fitted on."""
+
+
+@dataclass(frozen=True)
+class RawFeatures:
+    """A video's anchor-independent features, one row per frame."""
+
+    appearance: np.ndarray  # (N, FEATURE_DIM) float32
+    motion: np.ndarray  # (N, 2) float32: heading rate (deg/s, left positive), speed (odometry units/s)
+    stride: int  # the backbone and odometry looked at every stride-th frame
+
+    @property
+    def n_frames(self) -> int:
+        """Frames covered."""
+        return int(self.appearance.shape[0])
+
+
+def raw_features(
+    model_frames: np.ndarray,
+    odometry_frames,
+    fps: float,
+    stride: int,
+    *,
+    progress: Progress | None = None,
+    device: str | torch.device = "cpu",
+    precision: str = "auto",
+) -> RawFeatures:
+    """Backbone features of uint8 (N, S, S, 3) ``model_frames`` at every ``stride``-th frame and the
+    odometry's motion over ``odometry_frames`` (anything ``estimate_trajectory`` reads: a FrameCache,
+    an array, frames), both filled in for every frame. ``progress`` counts backbone frames.
+    ``precision`` as in training: "auto" runs the backbone in bf16 where the CPU has AMX or
+    AVX512-BF16 (or on CUDA), fp32 elsewhere (bench/train_step.py measures both: 1.85x on an AMX
+    box, features agreeing to a cosine of 0.999)."""
+    from ..odometry.visual import estimate_trajectory  # cv2's tracker; only this preset needs it here
+    from .train import autocast_for
+
+    n = int(model_frames.shape[0])
+    picked = sample_frames(n, stride)
+    backbone = load_backbone(device)
+    appearance = np.empty((len(picked), FEATURE_DIM), np.float32)
+    batch = 32
+    for start in range(0, len(picked), batch):
+        rows = picked[start:start + batch]
+        with autocast_for(torch.device(device), precision):
+            appearance[start:start + len(rows)] = backbone_features(backbone, np.asarray(model_frames[rows]), device=device)
+        if progress is not None:
+            progress(start + len(rows), len(picked))
+    track = estimate_trajectory(odometry_frames, fps, step=stride)
+    if track.n_frames != n:
+        raise FeatureError(f"the odometry saw {track.n_frames} frames, the model frames are {n}")
+    motion = motion_features(track.heading, track.xy, fps)
+    return RawFeatures(interpolate_rows(picked, appearance, n), motion, int(stride))
+
+
+def save_raw_features(path: str | os.PathLike, raw: RawFeatures) -> Path:
+    """The raw features as .npz, written atomically."""
+    return write_atomically(Path(path), lambda f: np.savez(
+        f, version=FEATURES_VERSION, appearance=raw.appearance, motion=raw.motion, stride=raw.stride))
+
+
+def load_raw_features(path: str | os.PathLike) -> RawFeatures | None:
+    """Features saved by ``save_raw_features``; None when absent or of another version (recompute)."""
+    try:
+        with np.load(path) as f:
+            if int(f["version"]) != FEATURES_VERSION:
+                return None
+            return RawFeatures(f["appearance"], f["motion"], int(f["stride"]))
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+@dataclass(frozen=True)
+class TransferConfig:
+    """What a transfer run fits (stored in its checkpoint)."""
+
+    components: int = 32  # principal axes of the training video's appearance kept
+    motion_weight: float = 3.0  # weight of |heading rate| / 8 deg/s and speed / median against them
+
+
+@dataclass(frozen=True)
+class TransferModel:
+    """A fitted transfer run: it embeds any video's raw features."""
+
+    config: TransferConfig
+    space: FeatureSpace
+
+    def embed(self, raw: RawFeatures) -> np.ndarray:
+        """Unit vectors (N, dim) float32 of a video, comparable with those of the training video."""
+        v = self.space.vectors(raw.appearance, raw.motion)
+        norms = np.linalg.norm(v, axis=1, keepdims=True)
+        return (v / np.where(norms > 1e-12, norms, 1.0)).astype(np.float32)
+
+
+def fit_transfer(raw: RawFeatures, anchors: Sequence[Anchor], config: TransferConfig) -> TransferModel:
+    """The training video's feature space. The anchors are checked (two labels at least) but the
+    axes come from all its frames: they describe the video, the anchors only name its parts."""
+    if len({a.label for a in anchors}) < 2:
+        raise TransferError("the transfer preset needs anchors of at least two labels")
+    if any(not 0 <= a.frame < raw.n_frames for a in anchors):
+        raise TransferError(f"an anchor lies outside the video's {raw.n_frames} frames")
+    components = min(config.components, raw.n_frames - 1, raw.appearance.shape[1])
+    return TransferModel(config, FeatureSpace.fit(raw.appearance, components, config.motion_weight))
+
+
+def save_transfer_checkpoint(path: str | os.PathLike, model: TransferModel, anchors: Sequence[Anchor],
+                             n_frames: int) -> Path:
+    """checkpoint.pt of a transfer run (torch.save through a temporary file)."""
+    payload = {
+        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": asdict(model.config),
+        "axes": torch.from_numpy(np.ascontiguousarray(model.space.axes)), "motion_weight": model.space.motion_weight,
+        "anchors": [[int(a.frame), str(a.label)] for a in anchors], "n_frames": int(n_frames),
+    }
+    return write_atomically(Path(path), lambda f: torch.save(payload, f))
+
+
+def is_transfer_checkpoint(path: str | os.PathLike) -> bool:
+    """Whether ``path`` holds a transfer run (rather than an encoder's weights)."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError):
+        return False
+    return isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT
+
+
+def load_transfer_checkpoint(path: str | os.PathLike) -> TransferModel:
+    """The TransferModel saved by ``save_transfer_checkpoint``."""
+    if not os.path.isfile(path):
+        raise TransferError(f"checkpoint {str(path)!r} does not exist")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise TransferError(f"{str(path)!r} is not a scenemark transfer checkpoint")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise TransferError(f"{str(path)!r} has transfer checkpoint version {payload.get('version')!r}, "
+                            f"expected {CHECKPOINT_VERSION}")
+    space = FeatureSpace(payload["axes"].numpy().astype(np.float64), float(payload["motion_weight"]))
+    return TransferModel(TransferConfig(**payload["config"]), space)
+

@@ -1,0 +1,154 @@
+"""The transfer preset: the pretrained backbone, the fitted space, and a run end to end on a
+generated drive (ingest -> features -> fit -> labels -> predict a new drive)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from annotator.core.anchors import Anchor
+from annotator.method.backbone import FEATURE_DIM, INPUT_SIZE, backbone_features, load_backbone, to_input, weights_path
+from annotator.method.features import feature_stride
+from annotator.method.transfer import (
+    RawFeatures,
+    TransferConfig,
+    TransferError,
+    fit_transfer,
+    is_transfer_checkpoint,
+    load_raw_features,
+    load_transfer_checkpoint,
+    save_raw_features,
+    save_transfer_checkpoint,
+)
+from server.runs import pipeline
+from server.runs.demo import prepare_demo
+from server.runs.paths import DataDir
+from store import open_store
+
+
+@pytest.fixture(scope="module")
+def backbone():
+    return load_backbone()
+
+
+def test_every_pretrained_weight_finds_its_place(backbone) -> None:
+    state = torch.load(weights_path(), map_location="cpu", weights_only=True)
+    assert set(backbone.state_dict()) == set(state)  # load_backbone loads strictly; this names the count
+    assert len(state) == 296
+
+
+def test_features_have_the_documented_shape_and_are_deterministic(backbone) -> None:
+    frames = np.random.default_rng(0).integers(0, 256, (3, INPUT_SIZE, INPUT_SIZE, 3), dtype=np.uint8)
+    a = backbone_features(backbone, frames, batch_size=2)
+    b = backbone_features(backbone, frames[::-1].copy())[::-1]
+    assert a.shape == (3, FEATURE_DIM) and a.dtype == np.float32
+    assert np.allclose(a, b, atol=1e-4)  # batch composition does not change a frame's features (eval mode)
+    assert (a[:, :1280] >= 0).all()  # ReLU6 head, averaged
+
+
+def test_inputs_are_scaled_to_minus_one_one() -> None:
+    x = to_input(np.array([[[[0, 255, 127]]]], dtype=np.uint8))
+    assert x.shape == (1, 3, 1, 1)
+    assert np.allclose(x.flatten().numpy(), [-1.0, 1.0, -0.5 / 127.5])
+
+
+def _raw(n: int = 30, seed: int = 0) -> RawFeatures:
+    rng = np.random.default_rng(seed)
+    motion = np.stack([np.where(np.arange(n) % 10 < 5, 20.0, 0.0), np.full(n, 3.0)], 1).astype(np.float32)
+    return RawFeatures(rng.normal(size=(n, 12)).astype(np.float32), motion, 1)
+
+
+def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
+    raw = _raw()
+    anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
+    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0))
+    z = model.embed(raw)
+    assert z.shape == (30, 6) and np.allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-6)
+    path = save_transfer_checkpoint(tmp_path / "checkpoint.pt", model, anchors, raw.n_frames)
+    assert is_transfer_checkpoint(path) and not is_transfer_checkpoint(tmp_path / "missing.pt")
+    again = load_transfer_checkpoint(path)
+    assert again.config == model.config
+    assert np.allclose(again.embed(raw), z, atol=1e-6)
+    (tmp_path / "other.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(TransferError, match="does not exist"):
+        load_transfer_checkpoint(tmp_path / "missing.pt")
+
+
+def test_fitting_needs_two_labels_and_anchors_inside_the_video() -> None:
+    with pytest.raises(TransferError, match="at least two labels"):
+        fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(9, "SR")], TransferConfig())
+    with pytest.raises(TransferError, match="outside the video's 30 frames"):
+        fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(30, "TR")], TransferConfig())
+
+
+def test_raw_features_round_trip_and_a_stale_file_is_recomputed(tmp_path) -> None:
+    raw = _raw()
+    path = save_raw_features(tmp_path / "f.npz", raw)
+    again = load_raw_features(path)
+    assert np.array_equal(again.appearance, raw.appearance) and np.array_equal(again.motion, raw.motion)
+    np.savez(tmp_path / "old.npz", version=0, appearance=raw.appearance, motion=raw.motion, stride=1)
+    assert load_raw_features(tmp_path / "old.npz") is None
+    assert load_raw_features(tmp_path / "absent.npz") is None
+
+
+@pytest.fixture(scope="module")
+def transfer_run(tmp_path_factory):
+    data = DataDir(tmp_path_factory.mktemp("transfer") / "scenemark.db")
+    store = open_store(data.db)
+    part1, part2 = prepare_demo(store, data, minutes=0.5, seed=4)
+    config = pipeline.train_config_for("transfer", part1.video.fps)
+    run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
+    outcome = pipeline.execute_run(store, data, run.id)
+    yield store, data, part1, part2, outcome
+    store.close()
+
+
+def _truth(data: DataDir, name: str, codes: list[str]) -> np.ndarray:
+    with open(data.demo / f"{name}.truth.csv", newline="") as f:
+        return np.asarray([codes.index(r["label"]) for r in csv.DictReader(f)])
+
+
+@pytest.mark.slow
+def test_a_transfer_run_labels_its_drive_and_a_new_one_better_than_the_majority(transfer_run) -> None:
+    store, data, part1, part2, outcome = transfer_run
+    run = outcome.run
+    assert run.status == "done" and is_transfer_checkpoint(run.checkpoint_path)
+    codes = run.metrics["codes"]
+    for part, labels in ((part1, outcome.labels), (part2, pipeline.predict_video(store, data, run.id, part2.video.id))):
+        truth = _truth(data, "part1" if part is part1 else "part2", codes)
+        majority = np.bincount(truth).max() / len(truth)
+        accuracy = float((labels == truth).mean())
+        assert accuracy > majority + 0.05, (part.video.name, accuracy, majority)
+    z = np.load(run.embeddings_path)
+    assert z.shape[0] == part1.video.frame_count and np.allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_features_are_computed_once_per_video_and_reused_by_the_next_run(transfer_run) -> None:
+    store, data, part1, _, _ = transfer_run
+    path = pipeline.features_path(data, part1.video, feature_stride(part1.video.fps))
+    assert path.exists()
+    before = path.stat().st_mtime_ns
+    config = pipeline.train_config_for("transfer", part1.video.fps, components=8)
+    run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
+    outcome = pipeline.execute_run(store, data, run.id)
+    assert outcome.run.status == "done" and path.stat().st_mtime_ns == before
+    assert outcome.run.metrics["train_seconds"] < 5  # a fit, no network: seconds even on a slow box
+    assert np.load(outcome.run.embeddings_path).shape[1] == 8 + 2
+
+
+@pytest.mark.slow
+def test_live_labelling_refuses_a_transfer_run_with_the_reason(transfer_run) -> None:
+    store, data, _, _, outcome = transfer_run
+    with pytest.raises(pipeline.PipelineError, match="transfer run: its motion features need the whole video"):
+        pipeline.online_labeler(store, data, outcome.run.id)
+
+
+def test_the_cli_offers_every_preset() -> None:
+    from server.cli import PRESET_CHOICES
+
+    assert PRESET_CHOICES == pipeline.PRESETS
