@@ -344,13 +344,19 @@ def save_checkpoint(path: Path, payload: dict) -> Path:
 
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """Load a checkpoint written by :func:`train` (onto the CPU), checking its format."""
+    return read_versioned(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "encoder", CheckpointError)
+
+
+def read_versioned(path: str | os.PathLike, fmt: str, version: int, what: str, error: type[Exception]) -> dict:
+    """A torch.save'd dict (onto the CPU, weights only) whose "format" is ``fmt`` and "version"
+    ``version``; ``error`` naming the file otherwise."""
     if not os.path.isfile(path):
-        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+        raise error(f"checkpoint {str(path)!r} does not exist")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{str(path)!r} is not a scenemark encoder checkpoint")
-    if ckpt.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{str(path)!r} has checkpoint version {ckpt.get('version')!r}, expected {CHECKPOINT_VERSION}")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
+        raise error(f"{str(path)!r} is not a scenemark {what} checkpoint")
+    if ckpt.get("version") != version:
+        raise error(f"{str(path)!r} has {what} checkpoint version {ckpt.get('version')!r}, expected {version}")
     return ckpt
 
 

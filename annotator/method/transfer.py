@@ -31,6 +31,7 @@ from ..core.atomic import write_atomically
 from ..core.errors import UserError
 from .backbone import FEATURE_DIM, backbone_features, load_backbone
 from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames
+from .train import autocast_for, read_versioned, save_checkpoint
 
 CHECKPOINT_FORMAT = "scenemark.transfer-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -74,7 +75,6 @@ def raw_features(
     AVX512-BF16 (or on CUDA), fp32 elsewhere (bench/train_step.py measures both: 1.85x on an AMX
     box, features agreeing to a cosine of 0.999)."""
     from ..odometry.visual import estimate_trajectory  # cv2's tracker; only this preset needs it here
-    from .train import autocast_for
 
     n = int(model_frames.shape[0])
     picked = sample_frames(n, stride)
@@ -152,7 +152,7 @@ def save_transfer_checkpoint(path: str | os.PathLike, model: TransferModel, anch
         "axes": torch.from_numpy(np.ascontiguousarray(model.space.axes)), "motion_weight": model.space.motion_weight,
         "anchors": [[int(a.frame), str(a.label)] for a in anchors], "n_frames": int(n_frames),
     }
-    return write_atomically(Path(path), lambda f: torch.save(payload, f))
+    return save_checkpoint(Path(path), payload)
 
 
 def is_transfer_checkpoint(path: str | os.PathLike) -> bool:
@@ -166,14 +166,7 @@ def is_transfer_checkpoint(path: str | os.PathLike) -> bool:
 
 def load_transfer_checkpoint(path: str | os.PathLike) -> TransferModel:
     """The TransferModel saved by ``save_transfer_checkpoint``."""
-    if not os.path.isfile(path):
-        raise TransferError(f"checkpoint {str(path)!r} does not exist")
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise TransferError(f"{str(path)!r} is not a scenemark transfer checkpoint")
-    if payload.get("version") != CHECKPOINT_VERSION:
-        raise TransferError(f"{str(path)!r} has transfer checkpoint version {payload.get('version')!r}, "
-                            f"expected {CHECKPOINT_VERSION}")
+    payload = read_versioned(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "transfer", TransferError)
     space = FeatureSpace(payload["axes"].numpy().astype(np.float64), float(payload["motion_weight"]))
     return TransferModel(TransferConfig(**payload["config"]), space)
 
