@@ -152,3 +152,13 @@ def test_the_cli_offers_every_preset() -> None:
     from server.cli import PRESET_CHOICES
 
     assert PRESET_CHOICES == pipeline.PRESETS
+
+
+@pytest.mark.slow
+def test_a_cancelled_transfer_run_stops_before_its_fit_and_points_at_no_checkpoint(transfer_run) -> None:
+    store, data, part1, _, _ = transfer_run
+    config = pipeline.train_config_for("transfer", part1.video.fps)
+    run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
+    outcome = pipeline.execute_run(store, data, run.id, pipeline.RunHooks(should_stop=lambda: True))
+    assert outcome.run.status == "cancelled" and outcome.labels is None
+    assert outcome.run.checkpoint_path is None and not (data.run_dir(run.id) / "checkpoint.pt").exists()

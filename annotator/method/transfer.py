@@ -70,10 +70,10 @@ def raw_features(
 ) -> RawFeatures:
     """Backbone features of uint8 (N, S, S, 3) ``model_frames`` at every ``stride``-th frame and the
     odometry's motion over ``odometry_frames`` (anything ``estimate_trajectory`` reads: a FrameCache,
-    an array, frames), both filled in for every frame. ``progress`` counts backbone frames.
-    ``precision`` as in training: "auto" runs the backbone in bf16 where the CPU has AMX or
-    AVX512-BF16 (or on CUDA), fp32 elsewhere (bench/train_step.py measures both: 1.85x on an AMX
-    box, features agreeing to a cosine of 0.999)."""
+    an array, frames), both filled in for every frame. ``progress(done, total)`` counts the
+    backbone's frames, then the odometry's. ``precision`` as in training: "auto" runs the backbone
+    in bf16 where the CPU has AMX or AVX512-BF16 (or on CUDA), fp32 elsewhere (bench/train_step.py
+    measures both: about 2x on an AMX box, features agreeing to a cosine of 0.999)."""
     from ..odometry.visual import estimate_trajectory  # cv2's tracker; only this preset needs it here
 
     n = int(model_frames.shape[0])
@@ -86,8 +86,13 @@ def raw_features(
         with autocast_for(torch.device(device), precision):
             appearance[start:start + len(rows)] = backbone_features(backbone, np.asarray(model_frames[rows]), device=device)
         if progress is not None:
-            progress(start + len(rows), len(picked))
-    track = estimate_trajectory(odometry_frames, fps, step=stride)
+            progress(start + len(rows), len(picked) + n)
+
+    def odometry_progress(done: int, total: int | None) -> None:
+        if progress is not None:
+            progress(len(picked) + min(done, n), len(picked) + n)
+
+    track = estimate_trajectory(odometry_frames, fps, step=stride, progress=odometry_progress)
     if track.n_frames != n:
         raise FeatureError(f"the odometry saw {track.n_frames} frames, the model frames are {n}")
     motion = motion_features(track.heading, track.xy, fps)

@@ -30,6 +30,7 @@ from annotator.media.framecache import FrameCache, open_cache
 from annotator.method.ds import DEFAULT_BINS, ds_histograms
 from annotator.method.embed import embed_frames, load_model, save_embeddings
 from annotator.method.evaluation import VERDICT_FROM_CODE, evaluate
+from annotator.method.features import feature_stride
 from annotator.method.labelling import (
     DEFAULT_MIN_MEMBERS,
     DEFAULT_SIGMA,
@@ -56,7 +57,6 @@ from annotator.method.transfer import (
     save_raw_features,
     save_transfer_checkpoint,
 )
-from annotator.method.features import feature_stride
 from store import Run, Store, Video
 
 from .paths import DataDir
@@ -230,7 +230,9 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
                 device=device,
             )
         if result.cancelled:
-            run = store.update_run(run.id, status="cancelled", checkpoint_path=str(result.checkpoint_path))
+            # A transfer run cancelled before its fit has no checkpoint to point at.
+            saved = str(result.checkpoint_path) if result.checkpoint_path.exists() else None
+            run = store.update_run(run.id, status="cancelled", checkpoint_path=saved)
             return RunOutcome(run, None, result.notes)
 
         def stopped() -> RunOutcome | None:
