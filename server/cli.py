@@ -373,15 +373,17 @@ def cmd_train(args: argparse.Namespace) -> int:
             bar.set_postfix(loss=f"{loss:.3f}", eta=f"{eta_s:.0f}s", refresh=False)
             bar.update(step - bar.n)
 
+        def on_stage(name: str) -> None:  # "training", "embedding" …; a transfer run: "features", "fitting" …
+            bar.set_description_str(f"run {run.id} {name}", refresh=False)
+
         def on_frames(done: int, total: int) -> None:
-            if bar.desc != f"run {run.id} embedding":
+            if bar.unit != "frame" or bar.total != total:  # a new pass over the frames: restart the bar once
                 bar.reset(total=total)
-                bar.set_description(f"run {run.id} embedding")
                 bar.unit = "frame"
             bar.update(done - bar.n)
 
         try:
-            outcome = pipeline.execute_run(store, data, run.id, pipeline.RunHooks(on_step, on_frames))
+            outcome = pipeline.execute_run(store, data, run.id, pipeline.RunHooks(on_step, on_frames, stage=on_stage))
         finally:
             bar.close()
     if outcome.run.status == "cancelled":
