@@ -1,7 +1,8 @@
 """Issue 5's loop on the demo: press Train (fast preset) in the page, wait for the predictions on
 screen; meanwhile measure slider -> frame on the page while the worker trains.
 
-    python bench/retrain.py [--minutes 3] [--preset fast] [--steps N] [--json] [--keep DIR]
+    python bench/retrain.py [--minutes 3] [--preset fast|paper|transfer] [--steps N] [--precision auto|bf16|fp32]
+                            [--json] [--keep DIR]
 
 Drives the page's own handles in-process (the same callbacks a browser fires). Prints seconds from
 the press to the prediction strip being shown, split into the job's stages, and the slider ->
@@ -37,6 +38,8 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=3.0)
     ap.add_argument("--preset", default="fast")
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
+    ap.add_argument("--precision", choices=("auto", "bf16", "fp32"),
+                    help="force one (fp32 on an AMX box stands in for a CPU without fast bf16)")
     ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -44,9 +47,10 @@ def main() -> int:
     data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
     store = open_store(data.db)
     part1, _ = prepare_demo(store, data, minutes=args.minutes)
-    overrides = {"steps": args.steps} if args.steps else None
+    overrides = {k: v for k, v in (("steps", args.steps), ("precision", args.precision)) if v} or None
     app = AnnotatorApp.start(store, data, part1.video, part1.cache, port=0, per_client=False, train_overrides=overrides)
-    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "load_before": os.getloadavg()[0]}
+    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "precision": args.precision or "auto",
+                 "load_before": os.getloadavg()[0]}
     try:
         page = app.open_session(app.server.gui, None)
         page.wait_shown()
@@ -90,7 +94,7 @@ def main() -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"demo part I, {out['frames']} frames, {args.preset} preset (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
+        print(f"demo part I, {out['frames']} frames, {args.preset} preset, precision {out['precision']} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
         print(f"  Train pressed -> predictions on screen: {out['seconds_to_predictions_on_screen']} s "
               f"(target <= {TARGET_S:.0f} s); stages began at {stages}")
         s = out["scrub_while_training_ms"]

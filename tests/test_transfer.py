@@ -78,6 +78,15 @@ def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
         load_transfer_checkpoint(tmp_path / "missing.pt")
 
 
+def test_transfer_settings_out_of_range_are_refused_with_the_field() -> None:
+    with pytest.raises(TransferError, match="components must be an integer >= 1, got 0"):
+        TransferConfig(components=0)
+    with pytest.raises(TransferError, match="motion_weight must be >= 0"):
+        TransferConfig(motion_weight=-1.0)
+    with pytest.raises(TransferError, match=r"precision must be one of \('auto', 'bf16', 'fp32'\), got 'fp16'"):
+        TransferConfig(precision="fp16")
+
+
 def test_fitting_needs_two_labels_and_anchors_inside_the_video() -> None:
     with pytest.raises(TransferError, match="at least two labels"):
         fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(9, "SR")], TransferConfig())

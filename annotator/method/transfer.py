@@ -31,7 +31,7 @@ from ..core.atomic import write_atomically
 from ..core.errors import UserError
 from .backbone import FEATURE_DIM, backbone_features, load_backbone
 from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames
-from .train import autocast_for, read_versioned, save_checkpoint
+from .train import PRECISIONS, autocast_for, read_versioned, save_checkpoint
 
 CHECKPOINT_FORMAT = "scenemark.transfer-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -122,6 +122,15 @@ class TransferConfig:
 
     components: int = 32  # principal axes of the training video's appearance kept
     motion_weight: float = 3.0  # weight of |heading rate| / 8 deg/s and speed / median against them
+    precision: str = "auto"  # the backbone's: bf16 where the CPU has it fast (train.resolve_precision), else fp32
+
+    def __post_init__(self) -> None:
+        if int(self.components) != self.components or self.components < 1:
+            raise TransferError(f"TransferConfig.components must be an integer >= 1, got {self.components!r}")
+        if not self.motion_weight >= 0:
+            raise TransferError(f"TransferConfig.motion_weight must be >= 0, got {self.motion_weight!r}")
+        if self.precision not in PRECISIONS:
+            raise TransferError(f"TransferConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
 
 
 @dataclass(frozen=True)

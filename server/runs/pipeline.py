@@ -295,15 +295,18 @@ def features_path(data: DataDir, video: Video, stride: int) -> Path:
 
 
 def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
-                   progress: FrameProgress | None = None, device: str | None = None) -> RawFeatures:
-    """The backbone and odometry features of every frame of ``video``, computed once and cached."""
+                   progress: FrameProgress | None = None, device: str | None = None,
+                   precision: str = "auto") -> RawFeatures:
+    """The backbone and odometry features of every frame of ``video``, computed once and cached
+    (whatever the precision asked later: bf16 and fp32 features agree to a cosine of 0.999)."""
     cache = cache or video_cache(data, video)
     stride = feature_stride(cache.fps)
     path = features_path(data, video, stride)
     raw = load_raw_features(path)
     if raw is not None and raw.n_frames == cache.n_frames:
         return raw
-    raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress, device=resolve_device(device))
+    raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress, device=resolve_device(device),
+                       precision=precision)
     save_raw_features(path, raw)
     return raw
 
@@ -314,7 +317,7 @@ def _fit_transfer_run(data: DataDir, video: Video, cache: FrameCache, anchors: l
     feature space as checkpoint.pt, and the training video's embeddings."""
     started = time.perf_counter()
     hooks.say("features")
-    raw = video_features(data, video, cache, progress=hooks.embed_progress, device=device)
+    raw = video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision)
     if hooks.should_stop is not None and hooks.should_stop():
         return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), np.zeros((0, 0))
     hooks.say("fitting")
@@ -407,7 +410,8 @@ def video_embeddings(
         return np.load(path)
     cache = video_cache(data, video)
     if is_transfer_checkpoint(run.checkpoint_path):
-        z = load_transfer_checkpoint(run.checkpoint_path).embed(video_features(data, video, cache, progress=progress, device=device))
+        model = load_transfer_checkpoint(run.checkpoint_path)
+        z = model.embed(video_features(data, video, cache, progress=progress, device=device, precision=model.config.precision))
     else:
         model = load_model(run.checkpoint_path, device=device)
         mirror = load_profiles(profiles_path(data, run.id)).mirror_average
