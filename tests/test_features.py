@@ -100,3 +100,18 @@ def test_the_space_refuses_what_it_cannot_fit() -> None:
     space = FeatureSpace.fit(_appearance(), 2, 1.0)
     with pytest.raises(FeatureError, match=r"expected \(N, 6\) appearance and \(N, 2\) motion"):
         space.vectors(_appearance()[:, :5], np.zeros((40, 2)))
+
+
+def test_large_matrices_get_the_same_principal_axes_from_the_randomized_svd() -> None:
+    from annotator.method.features import principal_axes
+
+    rng = np.random.default_rng(1)
+    latent = rng.normal(size=(600, 20)) * np.linspace(10, 1, 20)  # correlated columns, as real features are
+    x = standardise(latent @ rng.normal(size=(20, 500)) + 0.1 * rng.normal(size=(600, 500)))
+    assert min(x.shape) > 4 * 8 + 256  # the randomized branch
+    singular, axes = principal_axes(x, 8)
+    _, exact, vt = np.linalg.svd(x, full_matrices=False)
+    assert np.allclose(singular, exact[:8], rtol=1e-6)
+    assert np.allclose(np.abs(np.sum(axes * vt[:8].T, axis=0)), 1.0, atol=1e-6)  # the same axes, up to sign
+    again, _ = principal_axes(x, 8)
+    assert np.array_equal(again, singular)  # seeded: the same video always gets the same space
