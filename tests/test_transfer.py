@@ -74,6 +74,7 @@ def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     assert again.config == model.config
     assert np.allclose(again.embed(raw), z, atol=1e-6)
     (tmp_path / "other.pt").write_bytes(b"not a checkpoint")
+    assert not is_transfer_checkpoint(tmp_path / "other.pt")
     with pytest.raises(TransferError, match="does not exist"):
         load_transfer_checkpoint(tmp_path / "missing.pt")
 

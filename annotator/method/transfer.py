@@ -19,6 +19,7 @@ a CPU without AMX; docs/method.md section 7 has the measurements.
 from __future__ import annotations
 
 import os
+import pickle
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -173,7 +174,7 @@ def is_transfer_checkpoint(path: str | os.PathLike) -> bool:
     """Whether ``path`` holds a transfer run (rather than an encoder's weights)."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError):
+    except (OSError, RuntimeError, pickle.UnpicklingError):  # missing, truncated, or not a torch file at all
         return False
     return isinstance(payload, dict) and payload.get("format") == CHECKPOINT_FORMAT
 

@@ -50,7 +50,6 @@ from annotator.method.transfer import (
     RawFeatures,
     TransferConfig,
     fit_transfer,
-    is_transfer_checkpoint,
     load_raw_features,
     load_transfer_checkpoint,
     raw_features,
@@ -409,7 +408,7 @@ def video_embeddings(
     if path.exists():
         return np.load(path)
     cache = video_cache(data, video)
-    if is_transfer_checkpoint(run.checkpoint_path):
+    if run.preset == TRANSFER_PRESET:  # as execute_run decides; the checkpoint's own format says the same
         model = load_transfer_checkpoint(run.checkpoint_path)
         z = model.embed(video_features(data, video, cache, progress=progress, device=device, precision=model.config.precision))
     else:
