@@ -39,6 +39,7 @@ import torch
 from ..core.anchors import Anchor
 from ..core.atomic import write_atomically
 from ..core.errors import UserError
+from ..core.machine import bf16_allowed_by_isa_cap
 from .augment import Augmentation, augment_images
 from .model import (
     DEFAULT_TAU,
@@ -216,10 +217,11 @@ def cpu_threads() -> int:
 
 
 def bf16_is_fast(device: torch.device) -> bool:
-    """CUDA, or a CPU with AMX or AVX512-BF16 (elsewhere bf16 autocast is emulated and slower)."""
+    """CUDA, or a CPU with AMX or AVX512-BF16 (elsewhere bf16 autocast is emulated and slower) that
+    ``ONEDNN_MAX_CPU_ISA`` does not cap below them (see annotator.core.machine)."""
     if device.type == "cuda":
         return True
-    if device.type != "cpu":
+    if device.type != "cpu" or not bf16_allowed_by_isa_cap():
         return False
     checks = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
     return any(check is not None and check() for check in checks)
