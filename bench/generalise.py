@@ -6,7 +6,8 @@ Three groups of drives, each scored per preset and per new drive against its tru
   densities; truth from the simulator's state, anchors from a simulated driver 0.3-0.6 s late,
   see ../shared/tools/metadrive/README.md). They are read from ``bench/out/metadrive/`` and
   rendered there first when missing and the simulator venv ``.mdvenv`` exists; without either
-  the group is skipped with a message. The first drive of ``METADRIVE_DRIVES`` trains.
+  the group is skipped with a message. The first drive of ``METADRIVE_DRIVES`` trains unless
+  ``--train NAME`` names another; the rest (and md_dev) are new.
 - ``synth``: the project's synthetic demo drives (part I trains, part II is new; both are the
   same generated world, so this group says less than the others).
 - ``real``: real dashcam clips from ../shared/data with anchors marked by eye
@@ -21,7 +22,7 @@ every frame); beside them the training drive's own strict accuracy, the training
 step time. ``--json`` prints one JSON object; the table goes to stderr then.
 
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
-                               [--set FIELD=VALUE ...] [--keep DIR] [--json]
+                               [--train md_s107] [--set FIELD=VALUE ...] [--keep DIR] [--json]
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ class Drive:
     truth: list[str]
     anchors: list[Anchor]
     fps: float | None = None  # for image folders
+    at_causes: dict | None = None  # MetaDrive: what made its AT frames alerting (alerting_causes)
 
 
 # ----------------------------------------------------------------------------- scores
@@ -117,6 +119,24 @@ def pooled_scores(per_drive: list[tuple[list[str], list[str]]], majority: str) -
 def read_truth_csv(path: Path) -> list[str]:
     with open(path, newline="") as f:
         return [row["label"] for row in csv.DictReader(f)]
+
+
+def alerting_causes(path: Path) -> dict | None:
+    """What made each AT frame of a MetaDrive truth CSV alerting, by the recorder's rule: "ahead"
+    (the vehicle ahead within +-30 deg is under 1 s of headway or 6 m) or "beside" (the rest: some
+    vehicle under 4 m centre to centre, beside or behind and mostly out of a front camera's view, or
+    a frame the 0.5 s majority filter made AT).
+    Shares of the AT frames, and how many there are; None when the CSV has no distances."""
+    with open(path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["label"] == "AT"]
+    if not rows or "front_m" not in rows[0]:
+        return None
+    ahead = 0
+    for r in rows:
+        front = float(r["front_m"]) if r["front_m"] else float("inf")
+        speed = max(float(r["speed_kmh"]) / 3.6, 0.5)  # the recorder's floor
+        ahead += front / speed < 1.0 or front < 6
+    return {"at_frames": len(rows), "ahead": round(ahead / len(rows), 4), "beside": round(1 - ahead / len(rows), 4)}
 
 
 def read_drive_anchors(path: Path) -> list[Anchor]:
@@ -155,12 +175,22 @@ def metadrive_drives(log) -> list[Drive] | None:
                 log(f"metadrive: {name} failed to render:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
                 return None
         video, truth, anchors = metadrive_drive_files(name)
-        drives.append(Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors)))
+        drives.append(Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_causes=alerting_causes(truth)))
     shared = SHARED / "metadrive"
     if (shared / "md_dev.mp4").exists():
         drives.append(Drive("md_dev", shared / "md_dev.mp4", read_truth_csv(shared / "md_dev_truth.csv"),
                             read_drive_anchors(shared / "md_dev_anchors.json")))
     return drives
+
+
+def split_training_drive(drives: list[Drive], name: str | None) -> tuple[Drive, list[Drive]]:
+    """(the drive called ``name``, or the first one; the others in their order)."""
+    if name is None:
+        return drives[0], drives[1:]
+    names = [d.name for d in drives]
+    if name not in names:
+        raise SystemExit(f"--train {name!r}: expected one of {', '.join(names)}")
+    return drives[names.index(name)], [d for d in drives if d.name != name]
 
 
 def synth_drives(store: Store, data: DataDir, minutes: float) -> tuple[Drive, list[Drive]]:
@@ -226,6 +256,11 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
     majority = max(CODES, key=lambda c: segments.count(c))
     out = {"train_drive": train.name, "train_anchors": len(anchors), "new_drives": [d.name for d in new],
            "majority_label": majority, "presets": {}}
+    causes = {d.name: d.at_causes for d in [train, *new] if d.at_causes}
+    if causes:
+        out["alerting_causes"] = causes
+        log(f"{name}: AT frames caused by a vehicle ahead / only one beside: " + ", ".join(
+            f"{n} {c['at_frames']} AT, {100 * c['ahead']:.0f} / {100 * c['beside']:.0f} %" for n, c in causes.items()))
     for preset in presets:
         t0 = time.perf_counter()
         cls = pipeline.config_class_for(preset)
@@ -276,6 +311,7 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=3.0, help="length of the synthetic drives")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a TrainConfig or TransferConfig field (each preset takes the fields it has)")
+    ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES)")
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -304,7 +340,7 @@ def main() -> int:
                 if drives is None:
                     report["groups"][group] = {"skipped": True}
                     continue
-                train, new = drives[0], drives[1:]
+                train, new = split_training_drive(drives, args.train)
             elif group == "synth":
                 train, new = synth_drives(store, data, args.minutes)
             elif group == "real":

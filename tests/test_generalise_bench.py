@@ -87,3 +87,29 @@ def test_drive_anchors_read_both_the_recorders_pairs_and_scenemark_json(tmp_path
     expected = [Anchor(0, "SR"), Anchor(12, "TR")]
     assert generalise.read_drive_anchors(tmp_path / "pairs.json") == expected
     assert generalise.read_drive_anchors(tmp_path / "scenemark.json") == expected
+
+
+def test_alerting_causes_split_ahead_from_beside(tmp_path: Path) -> None:
+    truth = tmp_path / "d_truth.csv"
+    truth.write_text("frame,x,y,heading_deg,speed_kmh,front_m,nearest_m,label\n"
+                     "0,0,0,0,36,8.00,8.00,AT\n"     # 10 m/s: 0.8 s of headway -> ahead
+                     "1,0,0,0,36,5.50,5.50,AT\n"     # under 6 m -> ahead
+                     "2,0,0,0,36,,3.50,AT\n"         # nothing ahead, a vehicle beside
+                     "3,0,0,0,36,30.00,3.90,AT\n"    # far ahead, one beside
+                     "4,0,0,0,36,,,SR\n")
+    assert generalise.alerting_causes(truth) == {"at_frames": 4, "ahead": 0.5, "beside": 0.5}
+    slow = tmp_path / "slow_truth.csv"  # at a standstill the recorder floors the speed at 0.5 m/s
+    slow.write_text("frame,x,y,heading_deg,speed_kmh,front_m,nearest_m,label\n0,0,0,0,0,7.00,7.00,AT\n")
+    assert generalise.alerting_causes(slow) == {"at_frames": 1, "ahead": 0.0, "beside": 1.0}
+    plain = tmp_path / "plain_truth.csv"
+    plain.write_text("frame,label\n0,AT\n")
+    assert generalise.alerting_causes(plain) is None
+
+
+def test_split_training_drive_takes_the_named_drive_and_keeps_the_order() -> None:
+    drives = [generalise.Drive(n, Path(n), [], []) for n in ("a", "b", "c")]
+    assert [d.name for d in generalise.split_training_drive(drives, None)[1]] == ["b", "c"]
+    train, new = generalise.split_training_drive(drives, "b")
+    assert train.name == "b" and [d.name for d in new] == ["a", "c"]
+    with pytest.raises(SystemExit, match="--train 'x': expected one of a, b, c"):
+        generalise.split_training_drive(drives, "x")
