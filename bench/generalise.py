@@ -84,7 +84,7 @@ class Drive:
     truth: list[str]
     anchors: list[Anchor]
     fps: float | None = None  # for image folders
-    at_causes: dict | None = None  # MetaDrive: what made its AT frames alerting (alerting_causes)
+    at_ahead: np.ndarray | None = None  # MetaDrive: frames whose AT cause a front camera sees (alerting_ahead)
 
 
 # ----------------------------------------------------------------------------- scores
@@ -106,6 +106,15 @@ def drive_scores(pred: list[str], truth: list[str], majority: str) -> dict:
     }
 
 
+def ahead_recall(pred: list[str], truth: list[str], ahead: np.ndarray | None) -> float | None:
+    """Recall of AT on the AT frames whose cause a front camera sees (``alerting_ahead``), or None."""
+    if ahead is None:
+        return None
+    p, t = np.asarray(pred), np.asarray(truth)
+    seen = (t == "AT") & np.asarray(ahead, bool)
+    return round(float((p[seen] == "AT").mean()), 4) if seen.any() else None
+
+
 def pooled_scores(per_drive: list[tuple[list[str], list[str]]], majority: str) -> dict:
     """The same scores over the frames of several drives together."""
     pred = [c for p, _ in per_drive for c in p]
@@ -121,22 +130,28 @@ def read_truth_csv(path: Path) -> list[str]:
         return [row["label"] for row in csv.DictReader(f)]
 
 
-def alerting_causes(path: Path) -> dict | None:
-    """What made each AT frame of a MetaDrive truth CSV alerting, by the recorder's rule: "ahead"
-    (the vehicle ahead within +-30 deg is under 1 s of headway or 6 m) or "beside" (the rest: some
-    vehicle under 4 m centre to centre, beside or behind and mostly out of a front camera's view, or
-    a frame the 0.5 s majority filter made AT).
-    Shares of the AT frames, and how many there are; None when the CSV has no distances."""
+def alerting_ahead(path: Path) -> np.ndarray | None:
+    """Per frame of a MetaDrive truth CSV: whether the vehicle ahead (within +-30 deg) is under 1 s
+    of headway or 6 m, the part of the recorder's AT rule a front camera sees; None when the CSV
+    has no distances. The rest of the rule (any vehicle under 4 m centre to centre) is a car in the
+    next lane beside or behind, mostly outside a front camera's view."""
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["label"] == "AT"]
+        rows = list(csv.DictReader(f))
     if not rows or "front_m" not in rows[0]:
         return None
-    ahead = 0
-    for r in rows:
-        front = float(r["front_m"]) if r["front_m"] else float("inf")
-        speed = max(float(r["speed_kmh"]) / 3.6, 0.5)  # the recorder's floor
-        ahead += front / speed < 1.0 or front < 6
-    return {"at_frames": len(rows), "ahead": round(ahead / len(rows), 4), "beside": round(1 - ahead / len(rows), 4)}
+    front = np.array([float(r["front_m"]) if r["front_m"] else np.inf for r in rows])
+    speed = np.maximum(np.array([float(r["speed_kmh"]) for r in rows]) / 3.6, 0.5)  # the recorder's floor
+    return (front / speed < 1.0) | (front < 6)
+
+
+def alerting_causes(truth: list[str], ahead: np.ndarray | None) -> dict | None:
+    """What made the AT frames alerting: the share with a vehicle close "ahead" (``alerting_ahead``)
+    and the rest, "beside" (some vehicle under 4 m, or a frame the 0.5 s majority filter made AT)."""
+    at = np.asarray(truth) == "AT"
+    if ahead is None or not at.any():
+        return None
+    share = float(ahead[at].mean())
+    return {"at_frames": int(at.sum()), "ahead": round(share, 4), "beside": round(1 - share, 4)}
 
 
 def read_drive_anchors(path: Path) -> list[Anchor]:
@@ -175,7 +190,7 @@ def metadrive_drives(log) -> list[Drive] | None:
                 log(f"metadrive: {name} failed to render:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
                 return None
         video, truth, anchors = metadrive_drive_files(name)
-        drives.append(Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_causes=alerting_causes(truth)))
+        drives.append(Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_ahead=alerting_ahead(truth)))
     shared = SHARED / "metadrive"
     if (shared / "md_dev.mp4").exists():
         drives.append(Drive("md_dev", shared / "md_dev.mp4", read_truth_csv(shared / "md_dev_truth.csv"),
@@ -256,7 +271,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
     majority = max(CODES, key=lambda c: segments.count(c))
     out = {"train_drive": train.name, "train_anchors": len(anchors), "new_drives": [d.name for d in new],
            "majority_label": majority, "presets": {}}
-    causes = {d.name: d.at_causes for d in [train, *new] if d.at_causes}
+    causes = {d.name: c for d in [train, *new] if (c := alerting_causes(d.truth, d.at_ahead))}
     if causes:
         out["alerting_causes"] = causes
         log(f"{name}: AT frames caused by a vehicle ahead / only one beside: " + ", ".join(
@@ -274,15 +289,22 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
                   "step_seconds": round(seconds / n_steps, 3) if n_steps else None,
                   "train_drive": drive_scores(list(store.predictions(run.id, video.id).labels), train.truth, majority),
                   "new": {}}
-        pooled = []
+        pooled, ahead_masks = [], []
         for drive in new:
             pipeline.predict_video(store, data, run.id, videos[drive.name].id)
             pred = list(store.predictions(run.id, videos[drive.name].id).labels)
             keep = [i for i, t in enumerate(drive.truth) if t]  # frames before a first by-eye anchor have no truth
             pred, truth = [pred[i] for i in keep], [drive.truth[i] for i in keep]
             result["new"][drive.name] = drive_scores(pred, truth, majority)
+            ahead = None if drive.at_ahead is None else drive.at_ahead[keep]
+            result["new"][drive.name]["recall_at_ahead"] = ahead_recall(pred, truth, ahead)
             pooled.append((pred, truth))
+            ahead_masks.append(np.zeros(len(keep), bool) if ahead is None else ahead)
         result["new_pooled"] = pooled_scores(pooled, majority)
+        has_causes = any(d.at_ahead is not None for d in new)
+        result["new_pooled"]["recall_at_ahead"] = ahead_recall(
+            [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t],
+            np.concatenate(ahead_masks) if has_causes else None)
         result["seconds"] = round(time.perf_counter() - t0, 1)
         out["presets"][preset] = result
         log(format_result(name, preset, result))
@@ -292,6 +314,8 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
 def format_result(group: str, preset: str, r: dict) -> str:
     def row(name: str, s: dict) -> str:
         rec = " ".join(f"{c} {100 * v:5.1f}" for c, v in s["recall"].items())
+        if s.get("recall_at_ahead") is not None:
+            rec += f" (AT ahead {100 * s['recall_at_ahead']:5.1f})"
         return (f"  {name:<22} strict {100 * s['strict']:5.1f}  balanced {100 * s['balanced']:5.1f}  "
                 f"majority {100 * s['majority_baseline']:5.1f}  recall {rec}")
     work = f"{r['steps']} steps, {r['train_seconds']} s training ({r['step_seconds']} s a step)" if r["steps"] else \

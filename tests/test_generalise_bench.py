@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from annotator.core.anchors import Anchor
@@ -89,21 +90,30 @@ def test_drive_anchors_read_both_the_recorders_pairs_and_scenemark_json(tmp_path
     assert generalise.read_drive_anchors(tmp_path / "scenemark.json") == expected
 
 
-def test_alerting_causes_split_ahead_from_beside(tmp_path: Path) -> None:
+def test_alerting_ahead_and_its_causes_split_ahead_from_beside(tmp_path: Path) -> None:
     truth = tmp_path / "d_truth.csv"
     truth.write_text("frame,x,y,heading_deg,speed_kmh,front_m,nearest_m,label\n"
                      "0,0,0,0,36,8.00,8.00,AT\n"     # 10 m/s: 0.8 s of headway -> ahead
                      "1,0,0,0,36,5.50,5.50,AT\n"     # under 6 m -> ahead
                      "2,0,0,0,36,,3.50,AT\n"         # nothing ahead, a vehicle beside
                      "3,0,0,0,36,30.00,3.90,AT\n"    # far ahead, one beside
-                     "4,0,0,0,36,,,SR\n")
-    assert generalise.alerting_causes(truth) == {"at_frames": 4, "ahead": 0.5, "beside": 0.5}
-    slow = tmp_path / "slow_truth.csv"  # at a standstill the recorder floors the speed at 0.5 m/s
-    slow.write_text("frame,x,y,heading_deg,speed_kmh,front_m,nearest_m,label\n0,0,0,0,0,7.00,7.00,AT\n")
-    assert generalise.alerting_causes(slow) == {"at_frames": 1, "ahead": 0.0, "beside": 1.0}
+                     "4,0,0,0,0,7.00,7.00,SR\n")     # standing: the recorder floors speed at 0.5 m/s -> 14 s
+    ahead = generalise.alerting_ahead(truth)
+    assert ahead.tolist() == [True, True, False, False, False]
+    labels = generalise.read_truth_csv(truth)
+    assert generalise.alerting_causes(labels, ahead) == {"at_frames": 4, "ahead": 0.5, "beside": 0.5}
+    assert generalise.alerting_causes(["SR"] * 5, ahead) is None
     plain = tmp_path / "plain_truth.csv"
     plain.write_text("frame,label\n0,AT\n")
-    assert generalise.alerting_causes(plain) is None
+    assert generalise.alerting_ahead(plain) is None and generalise.alerting_causes(["AT"], None) is None
+
+
+def test_ahead_recall_counts_only_the_at_frames_a_front_camera_sees() -> None:
+    truth = ["AT", "AT", "AT", "SR"]
+    ahead = np.array([True, True, False, True])
+    assert generalise.ahead_recall(["AT", "SR", "AT", "AT"], truth, ahead) == 0.5
+    assert generalise.ahead_recall(["AT"] * 4, truth, None) is None
+    assert generalise.ahead_recall(["AT"] * 4, truth, np.zeros(4, bool)) is None
 
 
 def test_split_training_drive_takes_the_named_drive_and_keeps_the_order() -> None:
