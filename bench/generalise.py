@@ -311,6 +311,34 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
     return out
 
 
+def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
+    """Per preset, the mean over ``run_group`` results of their pooled new-drive strict, balanced,
+    majority baseline and per-class recall (a class no new drive of a group has is left out there)."""
+    mean = {}
+    for preset in presets:
+        pooled = [g["presets"][preset]["new_pooled"] for g in groups]
+        mean[preset] = {key: round(float(np.mean([p[key] for p in pooled])), 4) for key in ("strict", "balanced", "majority_baseline")}
+        mean[preset]["recall"] = {c: round(float(np.mean([p["recall"][c] for p in pooled if c in p["recall"]])), 4)
+                                  for c in CODES if any(c in p["recall"] for p in pooled)}
+    return mean
+
+
+def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str], steps: int | None, overrides: dict,
+             log) -> dict:
+    """Each drive trains in turn and labels all the others (``metadrive:NAME`` groups), then
+    ``metadrive:mean``: per preset, the mean over training drives of the pooled new-drive scores.
+    Says more than one training drive does: which drive trains moves the figures by 10 points."""
+    groups = {f"metadrive:{d.name}": run_group(store, data, f"metadrive:{d.name}", *split_training_drive(drives, d.name),
+                                               presets, steps, overrides, log) for d in drives}
+    mean = rotation_mean(list(groups.values()), presets)
+    for preset, m in mean.items():
+        log(f"metadrive, each of {len(drives)} drives training in turn · {preset}: mean of the pooled new drives: strict "
+            f"{100 * m['strict']:5.1f}  balanced {100 * m['balanced']:5.1f}  majority {100 * m['majority_baseline']:5.1f}  "
+            "recall " + " ".join(f"{c} {100 * v:5.1f}" for c, v in m["recall"].items()))
+    groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "presets": mean}
+    return groups
+
+
 def format_result(group: str, preset: str, r: dict) -> str:
     def row(name: str, s: dict) -> str:
         rec = " ".join(f"{c} {100 * v:5.1f}" for c, v in s["recall"].items())
@@ -335,7 +363,8 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=3.0, help="length of the synthetic drives")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a TrainConfig or TransferConfig field (each preset takes the fields it has)")
-    ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES)")
+    ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES), "
+                                    "or 'all': each drive in turn, with the mean over them")
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -363,6 +392,9 @@ def main() -> int:
                 drives = metadrive_drives(log)
                 if drives is None:
                     report["groups"][group] = {"skipped": True}
+                    continue
+                if args.train == "all":
+                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log))
                     continue
                 train, new = split_training_drive(drives, args.train)
             elif group == "synth":

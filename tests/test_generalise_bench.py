@@ -123,3 +123,13 @@ def test_split_training_drive_takes_the_named_drive_and_keeps_the_order() -> Non
     assert train.name == "b" and [d.name for d in new] == ["a", "c"]
     with pytest.raises(SystemExit, match="--train 'x': expected one of a, b, c"):
         generalise.split_training_drive(drives, "x")
+
+
+def test_the_rotation_mean_averages_each_training_drives_pooled_scores() -> None:
+    def group(strict: float, balanced: float, recall: dict) -> dict:
+        return {"presets": {"transfer": {"new_pooled": {"strict": strict, "balanced": balanced, "majority_baseline": 0.5,
+                                                        "recall": recall}}}}
+    mean = generalise.rotation_mean([group(0.6, 0.5, {"SR": 0.8, "AT": 0.2}), group(0.8, 0.7, {"SR": 0.6, "TR": 1.0})],
+                                    ["transfer"])
+    assert mean == {"transfer": {"strict": 0.7, "balanced": 0.6, "majority_baseline": 0.5,
+                                 "recall": {"SR": 0.7, "TR": 1.0, "AT": 0.2}}}

@@ -13,11 +13,17 @@ import torch
 from annotator.core.anchors import Anchor
 from annotator.method.backbone import FEATURE_DIM, INPUT_SIZE, backbone_features, load_backbone, to_input, weights_path
 from annotator.method.features import feature_stride
+from annotator.method.labelling import labels_from_scores
 from annotator.method.transfer import (
+    CHECKPOINT_FORMAT,
+    MotionGate,
     RawFeatures,
     TransferConfig,
     TransferError,
+    fit_motion_gate,
     fit_transfer,
+    gated_labels,
+    gated_scores,
     is_transfer_checkpoint,
     load_raw_features,
     load_transfer_checkpoint,
@@ -73,10 +79,68 @@ def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     again = load_transfer_checkpoint(path)
     assert again.config == model.config
     assert np.allclose(again.embed(raw), z, atol=1e-6)
+    # The TR anchors cover the turning frames (rate 20 on frames 0-4, 10-14, ...; SR from 5 to 9):
+    # a gate, kept in the checkpoint.
+    assert model.gate is not None and model.gate.label == "TR" and again.gate == model.gate
     (tmp_path / "other.pt").write_bytes(b"not a checkpoint")
     assert not is_transfer_checkpoint(tmp_path / "other.pt")
     with pytest.raises(TransferError, match="does not exist"):
         load_transfer_checkpoint(tmp_path / "missing.pt")
+
+
+def _motion(rates) -> np.ndarray:
+    return np.stack([np.asarray(rates, dtype=np.float64), np.ones(len(rates))], 1)
+
+
+def test_the_motion_gate_takes_the_category_a_turn_rate_threshold_separates() -> None:
+    # Frames 0-9 SR at 1 deg/s, 10-14 TR at 15 (one a -15 turn to the right), 15-19 AT at 2.
+    rates = [1.0] * 10 + [15.0, -15.0, 15.0, 15.0, 15.0] + [2.0] * 5
+    anchors = [Anchor(0, "SR"), Anchor(10, "TR"), Anchor(15, "AT")]
+    gate = fit_motion_gate(_motion(rates), anchors, min_balanced=0.75)
+    assert gate is not None and gate.label == "TR" and gate.balanced_accuracy == 1.0
+    assert 2.0 <= gate.min_rate < 15.0
+    assert gate.applies(_motion([1.0, 14.9, -16.0, 2.0])).tolist() == [False, True, True, False]
+
+
+def test_no_gate_when_no_threshold_reaches_the_balanced_accuracy() -> None:
+    rates = [5.0] * 20  # the rate says nothing about the category
+    anchors = [Anchor(0, "SR"), Anchor(10, "TR")]
+    assert fit_motion_gate(_motion(rates), anchors, min_balanced=0.75) is None
+    separable = [1.0] * 10 + [15.0] * 10
+    assert fit_motion_gate(_motion(separable), anchors, min_balanced=1.01) is None  # "> 1: never"
+    assert fit_motion_gate(_motion(separable), anchors, min_balanced=0.75).label == "TR"  # the fast one, not SR
+
+
+def test_gated_scores_let_the_gate_decide_its_category_and_the_rest_decide_the_others() -> None:
+    codes = ["SR", "TR", "AT"]
+    smoothed = np.array([[0.1, 0.0, 0.3], [0.4, 0.9, 0.2], [0.2, 0.05, 0.1]])
+    gate = MotionGate("TR", 8.0, 0.9)
+    out = gated_scores(smoothed, codes, _motion([10.0, -9.0, 3.0]), gate)
+    assert out.tolist() == [[0.1, 0.0, 0.3], [0.4, 0.0, 0.2], [0.2, 1.0, 0.1]]
+    assert smoothed[1, 1] == 0.9  # the caller's array is left alone
+    assert gated_scores(smoothed, codes, _motion([10.0] * 3), None) is smoothed
+    assert gated_scores(smoothed, ["SR", "AT", "XX"], _motion([10.0] * 3), gate) is smoothed  # a code the run lacks
+    labels, scores = gated_labels(smoothed, 1, codes, _motion([10.0, -9.0, 3.0]), gate)
+    assert labels.tolist() == [1, 1, 2] and scores.tolist() == out.tolist()
+    plain, plain_scores = gated_labels(smoothed, 3, codes, None, None)
+    expected, expected_scores = labels_from_scores(smoothed, 3)
+    assert plain.tolist() == expected.tolist() and np.array_equal(plain_scores, expected_scores)
+
+
+def test_a_version_1_checkpoint_reads_as_a_run_without_a_gate(tmp_path) -> None:
+    raw = _raw()
+    model = fit_transfer(raw, [Anchor(0, "TR"), Anchor(5, "SR")], TransferConfig(components=4))
+    payload = {"format": CHECKPOINT_FORMAT, "version": 1,
+               "config": {"components": 4, "motion_weight": 3.0, "precision": "auto"},
+               "axes": torch.from_numpy(np.ascontiguousarray(model.space.axes)), "motion_weight": 3.0,
+               "anchors": [[0, "TR"], [5, "SR"]], "n_frames": 30}
+    torch.save(payload, tmp_path / "v1.pt")
+    old = load_transfer_checkpoint(tmp_path / "v1.pt")
+    assert old.gate is None and old.config.motion_gate == float("inf")
+    assert np.allclose(old.embed(raw), model.embed(raw), atol=1e-6)
+    torch.save({**payload, "version": 7}, tmp_path / "v7.pt")
+    with pytest.raises(TransferError, match="transfer checkpoint version 7, expected 1 or 2"):
+        load_transfer_checkpoint(tmp_path / "v7.pt")
 
 
 def test_transfer_settings_out_of_range_are_refused_with_the_field() -> None:
@@ -86,6 +150,8 @@ def test_transfer_settings_out_of_range_are_refused_with_the_field() -> None:
         TransferConfig(motion_weight=-1.0)
     with pytest.raises(TransferError, match=r"precision must be one of \('auto', 'bf16', 'fp32'\), got 'fp16'"):
         TransferConfig(precision="fp16")
+    with pytest.raises(TransferError, match="motion_gate must be a balanced accuracy >= 0"):
+        TransferConfig(motion_gate=-0.5)
 
 
 def test_fitting_needs_two_labels_and_anchors_inside_the_video() -> None:

@@ -349,16 +349,19 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     return read_versioned(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "encoder", CheckpointError)
 
 
-def read_versioned(path: str | os.PathLike, fmt: str, version: int, what: str, error: type[Exception]) -> dict:
+def read_versioned(path: str | os.PathLike, fmt: str, version: int | tuple[int, ...], what: str,
+                   error: type[Exception]) -> dict:
     """A torch.save'd dict (onto the CPU, weights only) whose "format" is ``fmt`` and "version"
-    ``version``; ``error`` naming the file otherwise."""
+    ``version`` (or one of them); ``error`` naming the file otherwise."""
     if not os.path.isfile(path):
         raise error(f"checkpoint {str(path)!r} does not exist")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or ckpt.get("format") != fmt:
         raise error(f"{str(path)!r} is not a scenemark {what} checkpoint")
-    if ckpt.get("version") != version:
-        raise error(f"{str(path)!r} has {what} checkpoint version {ckpt.get('version')!r}, expected {version}")
+    versions = version if isinstance(version, tuple) else (version,)
+    if ckpt.get("version") not in versions:
+        expected = " or ".join(str(v) for v in versions)
+        raise error(f"{str(path)!r} has {what} checkpoint version {ckpt.get('version')!r}, expected {expected}")
     return ckpt
 
 

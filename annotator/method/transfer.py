@@ -10,6 +10,14 @@ Per run, in well under a second: ``fit_transfer`` fits the training video's ``Fe
 unit vectors z, which the rest of the pipeline treats like an encoder's embeddings: class
 centroids from the anchor segments, nearest centroid, smoothing, S̃, similarity on the map.
 
+The motion gate (``MotionGate``): where the anchors show one category to be about turning, i.e.
+a threshold on the odometry's |heading rate| tells that category's reference frames from the
+rest with a balanced accuracy of at least ``TransferConfig.motion_gate`` on the training video,
+the threshold decides that category alone and the centroids decide among the others
+(``gated_scores``, after the smoothing). Nothing names a category: the gate is learned from the
+anchors. On the MetaDrive yardstick, each of its 7 drives training in turn, it raised the pooled
+new-drive figures from 72.2 % strict / 61.6 % balanced to 76.7 % / 67.5 % (docs/method.md 5d).
+
 The checkpoint (``checkpoint.pt``, atomic) holds the config, the fitted axes and the anchors.
 Why not the paper's trained encoder: on a drive it never saw, the encoders trained from one drive's
 anchors label little better than a constant (issue 14), and they need ~20 minutes of training on
@@ -27,15 +35,17 @@ from typing import Callable, Sequence
 import numpy as np
 import torch
 
-from ..core.anchors import Anchor
+from ..core.anchors import Anchor, reference_labels
 from ..core.atomic import write_atomically
 from ..core.errors import UserError
 from .backbone import FEATURE_DIM, backbone_features, load_backbone
+from .labelling import labels_from_scores, smooth_over_time
 from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames
 from .train import PRECISIONS, autocast_for, read_versioned, save_checkpoint
 
 CHECKPOINT_FORMAT = "scenemark.transfer-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: the motion gate (a version-1 checkpoint reads as one without a gate)
+READABLE_VERSIONS = (1, 2)
 FEATURES_VERSION = 1  # bump when raw_features changes, so stale caches are not reused
 
 Progress = Callable[[int, int], None]  # done, total
@@ -124,8 +134,12 @@ class TransferConfig:
     components: int = 32  # principal axes of the training video's appearance kept
     motion_weight: float = 3.0  # weight of |heading rate| / 8 deg/s and speed / median against them
     precision: str = "auto"  # the backbone's: bf16 where the CPU has it fast (train.resolve_precision), else fp32
+    motion_gate: float = 0.75  # training balanced accuracy a |heading rate| threshold needs to decide a category; > 1: never
 
     def __post_init__(self) -> None:
+        if not 0 <= self.motion_gate:
+            raise TransferError(f"TransferConfig.motion_gate must be a balanced accuracy >= 0 (above 1 turns the gate off), "
+                                f"got {self.motion_gate!r}")
         if int(self.components) != self.components or self.components < 1:
             raise TransferError(f"TransferConfig.components must be an integer >= 1, got {self.components!r}")
         if not self.motion_weight >= 0:
@@ -135,11 +149,73 @@ class TransferConfig:
 
 
 @dataclass(frozen=True)
+class MotionGate:
+    """"|heading rate| above ``min_rate`` deg/s means ``label``", learned from a training video."""
+
+    label: str
+    min_rate: float  # deg/s, on the odometry's 1 s centred mean (RawFeatures.motion[:, 0])
+    balanced_accuracy: float  # of the threshold on the training video's reference frames
+
+    def applies(self, motion: np.ndarray) -> np.ndarray:
+        """(N,) bool: the frames whose |heading rate| exceeds the threshold."""
+        return np.abs(np.asarray(motion)[:, 0]) > self.min_rate
+
+
+GATE_THRESHOLDS = np.linspace(0.05, 0.95, 91)  # quantiles of the training video's |rate| tried
+GATE_MIN_FRAMES = 5  # a category needs this many reference frames to be gated
+
+
+def fit_motion_gate(motion: np.ndarray, anchors: Sequence[Anchor], min_balanced: float) -> MotionGate | None:
+    """The category and |heading rate| threshold that best tell that category's reference frames
+    (the anchor segments) from all others, by balanced accuracy; None when the best one stays
+    below ``min_balanced``. Ties go to the first label in sorted order and the lower threshold."""
+    rate = np.abs(np.asarray(motion, dtype=np.float64)[:, 0])
+    labels = sorted({a.label for a in anchors})
+    ref = reference_labels(list(anchors), len(rate), labels)
+    known = ref >= 0
+    if not known.any():
+        return None
+    thresholds = np.unique(np.quantile(rate[known], GATE_THRESHOLDS))
+    above = rate[known][:, None] > thresholds[None, :]  # (frames, thresholds)
+    best: MotionGate | None = None
+    for index, label in enumerate(labels):
+        member = ref[known] == index
+        if member.sum() < GATE_MIN_FRAMES or member.all():
+            continue
+        balanced = 0.5 * (above[member].mean(axis=0) + (~above[~member]).mean(axis=0))
+        k = int(np.argmax(balanced))
+        if best is None or balanced[k] > best.balanced_accuracy:
+            best = MotionGate(label, float(thresholds[k]), float(balanced[k]))
+    return best if best is not None and best.balanced_accuracy >= min_balanced else None
+
+
+def gated_scores(smoothed: np.ndarray, codes: Sequence[str], motion: np.ndarray, gate: MotionGate | None) -> np.ndarray:
+    """Per-frame scores (N, C), lower = closer, with the gate applied: its category scores 0 where
+    the gate holds and 1 (the centroid rule's worst) elsewhere, so the argmin is the gate's
+    category above the threshold and the best of the others below it. Apply after smoothing."""
+    if gate is None or gate.label not in codes:
+        return smoothed
+    out = np.array(smoothed, dtype=np.float64, copy=True)
+    out[:, list(codes).index(gate.label)] = np.where(gate.applies(motion), 0.0, 1.0)
+    return out
+
+
+def gated_labels(scores: np.ndarray, window: int, codes: Sequence[str], motion: np.ndarray,
+                 gate: MotionGate | None) -> tuple[np.ndarray, np.ndarray]:
+    """``labelling.labels_from_scores`` with the gate: (labels, the smoothed and gated scores)."""
+    if gate is None:
+        return labels_from_scores(scores, window)
+    smoothed = gated_scores(smooth_over_time(scores, window), codes, motion, gate)
+    return np.argmin(smoothed, axis=1).astype(np.int64), smoothed
+
+
+@dataclass(frozen=True)
 class TransferModel:
-    """A fitted transfer run: it embeds any video's raw features."""
+    """A fitted transfer run: it embeds any video's raw features, and its gate (if any) labels."""
 
     config: TransferConfig
     space: FeatureSpace
+    gate: MotionGate | None = None
 
     def embed(self, raw: RawFeatures) -> np.ndarray:
         """Unit vectors (N, dim) float32 of a video, comparable with those of the training video."""
@@ -156,7 +232,8 @@ def fit_transfer(raw: RawFeatures, anchors: Sequence[Anchor], config: TransferCo
     if any(not 0 <= a.frame < raw.n_frames for a in anchors):
         raise TransferError(f"an anchor lies outside the video's {raw.n_frames} frames")
     components = min(config.components, raw.n_frames - 1, raw.appearance.shape[1])
-    return TransferModel(config, FeatureSpace.fit(raw.appearance, components, config.motion_weight))
+    gate = fit_motion_gate(raw.motion, anchors, config.motion_gate)
+    return TransferModel(config, FeatureSpace.fit(raw.appearance, components, config.motion_weight), gate)
 
 
 def save_transfer_checkpoint(path: str | os.PathLike, model: TransferModel, anchors: Sequence[Anchor],
@@ -166,6 +243,7 @@ def save_transfer_checkpoint(path: str | os.PathLike, model: TransferModel, anch
         "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "config": asdict(model.config),
         "axes": torch.from_numpy(np.ascontiguousarray(model.space.axes)), "motion_weight": model.space.motion_weight,
         "anchors": [[int(a.frame), str(a.label)] for a in anchors], "n_frames": int(n_frames),
+        "gate": None if model.gate is None else asdict(model.gate),
     }
     return save_checkpoint(Path(path), payload)
 
@@ -181,7 +259,9 @@ def is_transfer_checkpoint(path: str | os.PathLike) -> bool:
 
 def load_transfer_checkpoint(path: str | os.PathLike) -> TransferModel:
     """The TransferModel saved by ``save_transfer_checkpoint``."""
-    payload = read_versioned(path, CHECKPOINT_FORMAT, CHECKPOINT_VERSION, "transfer", TransferError)
+    payload = read_versioned(path, CHECKPOINT_FORMAT, READABLE_VERSIONS, "transfer", TransferError)
     space = FeatureSpace(payload["axes"].numpy().astype(np.float64), float(payload["motion_weight"]))
-    return TransferModel(TransferConfig(**payload["config"]), space)
+    gate = payload.get("gate")
+    config = payload["config"] if payload["version"] > 1 else {**payload["config"], "motion_gate": float("inf")}
+    return TransferModel(TransferConfig(**config), space, None if gate is None else MotionGate(**gate))
 

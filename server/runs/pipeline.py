@@ -41,15 +41,16 @@ from annotator.method.labelling import (
     class_centroids,
     frame_scores,
     js_divergence_matrix,
-    labels_from_scores,
     smoothing_window,
 )
 from annotator.method.sampling import MIN_ANCHORS
 from annotator.method.train import TrainConfig, TrainResult, config_from_dict, resolve_device, train
 from annotator.method.transfer import (
+    MotionGate,
     RawFeatures,
     TransferConfig,
     fit_transfer,
+    gated_labels,
     load_raw_features,
     load_transfer_checkpoint,
     raw_features,
@@ -215,8 +216,9 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         cache = video_cache(data, video)
         codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
         out_dir = data.run_dir(run.id)
+        gate, motion = None, None
         if transfer:
-            result, z = _fit_transfer_run(data, video, cache, list(snapshot.anchors), config, out_dir, hooks, device)
+            result, z, gate, motion = _fit_transfer_run(data, video, cache, list(snapshot.anchors), config, out_dir, hooks, device)
         else:
             hooks.say("training")
             result = train(
@@ -264,7 +266,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
         else:
             scores = frame_scores(profile.rule, z, centroids=centroids)
-        labels, divergences = labels_from_scores(scores, smoothing_window(profile.smooth_seconds, video.fps))
+        labels, divergences = gated_labels(scores, smoothing_window(profile.smooth_seconds, video.fps), codes, motion, gate)
 
         hooks.say("storing")
         store.put_predictions(run.id, video.id, labels, divergences, codes=codes)
@@ -277,6 +279,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             "typical_auto_chosen": dict(zip(codes, profiles.auto_chosen)),
             "codes": codes,
             "s_tilde": _nan_to_none(category_similarity_matrix(z, ref, len(codes))),
+            "motion_gate": None if gate is None else asdict(gate),
             "training_video": evaluate(labels, ref, len(codes), codes=codes, anchor_frames=[a.frame for a in snapshot.anchors]),
         }
         run = store.update_run(
@@ -311,19 +314,20 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
 
 
 def _fit_transfer_run(data: DataDir, video: Video, cache: FrameCache, anchors: list, config: TransferConfig,
-                      out_dir: Path, hooks: RunHooks, device: str | None) -> tuple[TrainResult, np.ndarray]:
+                      out_dir: Path, hooks: RunHooks, device: str | None
+                      ) -> tuple[TrainResult, np.ndarray, MotionGate | None, np.ndarray | None]:
     """A transfer run's "training": the video's features (cached after the first run), the fitted
-    feature space as checkpoint.pt, and the training video's embeddings."""
+    feature space as checkpoint.pt, the training video's embeddings, its motion gate and motion."""
     started = time.perf_counter()
     hooks.say("features")
     raw = video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision)
     if hooks.should_stop is not None and hooks.should_stop():
-        return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), np.zeros((0, 0))
+        return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), np.zeros((0, 0)), None, None
     hooks.say("fitting")
     model = fit_transfer(raw, anchors, config)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = save_transfer_checkpoint(out_dir / "checkpoint.pt", model, anchors, raw.n_frames)
-    return TrainResult(path, [], 0, time.perf_counter() - started, False), model.embed(raw)
+    return TrainResult(path, [], 0, time.perf_counter() - started, False), model.embed(raw), model.gate, raw.motion
 
 
 def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig) -> None:
@@ -395,7 +399,11 @@ def predict_video(
     z_train = np.load(embeddings_path(data, run.id, run.video_id), mmap_mode="r")
     z = video_embeddings(store, data, run, video, progress=progress, device=device)
     scores = stored.scores(z, np.asarray(z_train))
-    labels, divergences = labels_from_scores(scores, smoothing_window(stored.smooth_seconds, video.fps))
+    gate, motion = None, None
+    if run.preset == TRANSFER_PRESET:
+        gate = load_transfer_checkpoint(run.checkpoint_path).gate
+        motion = None if gate is None else video_features(data, video, device=device).motion  # cached by video_embeddings
+    labels, divergences = gated_labels(scores, smoothing_window(stored.smooth_seconds, video.fps), stored.codes, motion, gate)
     store.put_predictions(run.id, video.id, labels, divergences, codes=stored.codes)
     return labels
 
