@@ -23,7 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import av
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +37,7 @@ from annotator.method.ds import ds_histograms
 from annotator.method.embed import embed_frames
 from annotator.method.labelling import build_profiles, label_frames
 from annotator.method.model import build_encoder
-from annotator.method.train import TrainConfig, train
+from annotator.method.train import TrainConfig, resolve_precision, train
 from annotator.core.machine import cpu_description, machine_line
 
 # The 720p test-pattern drive of bench/frames.py (textured scroll, lane dashes, a car, sensor noise).
@@ -49,16 +51,88 @@ TARGET_SECONDS = 240.0
 CODES = ["SR", "TR", "AT"]
 
 
+SEGMENT_FRAMES = (1000, 4000)  # the looped input's segment: a divisor of the frame count in this range
+
+
+def segment_length(n_frames: int, bounds: tuple[int, int] = SEGMENT_FRAMES) -> int:
+    """The largest divisor of ``n_frames`` within ``bounds``, or ``n_frames`` itself (no loop)."""
+    lo, hi = bounds
+    for k in range(min(hi, n_frames), lo - 1, -1):
+        if n_frames % k == 0:
+            return k
+    return n_frames
+
+
+def looped_copy(segment: Path, out: Path, repeats: int) -> int:
+    """``out``: the H.264 packets of ``segment`` ``repeats`` times over, timestamps shifted, no
+    re-encode (stream copy). The segment starts on a keyframe and references nothing outside
+    itself, so every copy decodes exactly as the first. Returns the frames written."""
+    with av.open(str(segment)) as first:
+        stream = first.streams.video[0]
+        n, ticks = stream.frames, round(1 / (stream.average_rate * stream.time_base))
+    written = 0
+    with av.open(str(out), "w") as dst:
+        out_stream = None
+        for r in range(repeats):
+            with av.open(str(segment)) as src:  # a muxed packet is consumed: demux afresh each time
+                video = src.streams.video[0]
+                if out_stream is None:
+                    out_stream = dst.add_stream_from_template(video)
+                for packet in src.demux(video):
+                    if packet.dts is None:  # the demuxer's flush packet
+                        continue
+                    packet.pts += r * n * ticks
+                    packet.dts += r * n * ticks
+                    packet.stream = out_stream
+                    dst.mux(packet)
+                    written += 1
+    return written
+
+
 def bench_video(n_frames: int) -> tuple[Path, float | None]:
-    path = bench_frames.OUT_DIR / f"pipeline_720p_{n_frames}f_{FPS}fps_gop250_v1.mp4"
+    """The 720p input (kept in bench/out). Generating and encoding 36,924 frames took over 17
+    minutes on a box without AMX, so a segment of 1,000-4,000 frames is encoded once and its
+    packets are repeated; decode, embedding and DS cost the same per frame either way."""
+    path = bench_frames.OUT_DIR / f"pipeline_720p_{n_frames}f_{FPS}fps_gop250_v2.mp4"
     if path.is_file():
         return path, None
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".partial.mp4")
     t = time.perf_counter()
-    write_h264(tmp, bench_frames.drive_frames(n_frames), FPS, gop=250, preset="superfast", crf=26)
+    seg = segment_length(n_frames)
+    segment = path.with_suffix(".segment.mp4")
+    write_h264(segment, bench_frames.drive_frames(seg), FPS, gop=250, preset="superfast", crf=26)
+    tmp = path.with_suffix(".partial.mp4")
+    if seg == n_frames:
+        os.replace(segment, tmp)
+    else:
+        looped_copy(segment, tmp, n_frames // seg)
+        segment.unlink()
     os.replace(tmp, path)
     return path, time.perf_counter() - t
+
+
+def encoder_flops(model, size: int) -> int:
+    """FLOPs of one frame through ``model`` at ``size`` px (torch's FlopCounterMode: 2 per MAC)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with torch.inference_mode(), counter:
+        model(torch.zeros(1, 3, size, size))
+    return int(counter.get_total_flops())
+
+
+def matmul_gflops(precision: str, n: int = 2048, reps: int = 5) -> float:
+    """Median GFLOP/s of an n x n matmul in ``precision`` ("fp32" or "bf16"): the ceiling the
+    encoder's convolutions (im2col matmuls in oneDNN) approach on this CPU."""
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    a @ b
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t)
+    return 2 * n ** 3 / float(np.median(times)) / 1e9
 
 
 def step_seconds(preset: str, frames: np.ndarray, anchors: list[int], steps: int = 4) -> float:
@@ -99,6 +173,12 @@ def main() -> int:
         model = build_encoder(TrainConfig.paper(fps=FPS).encoder_config()).eval()
         z = embed_frames(model, cache.model_frames)
         out["stages"]["embed_paper_224"] = time.perf_counter() - t
+        # The floor that proves what the embedding can reach here: work per frame / best rate.
+        precision = resolve_precision(torch.device("cpu"), "auto")
+        flops = encoder_flops(model, model.config.input_size)
+        rate = matmul_gflops(precision)
+        out["embed_floor"] = {"precision": precision, "gflop_per_frame": round(flops / 1e9, 3),
+                              "matmul_gflops": round(rate, 1), "seconds": round(n * flops / 1e9 / rate, 1)}
 
         t = time.perf_counter()
         ds = ds_histograms(z, z)
@@ -132,6 +212,9 @@ def main() -> int:
         for k, v in out["stages"].items():
             print(f"  {k:<18} {v:8.1f} s  {n / v:9.0f} frames/s")
         print(f"  {'total':<18} {total:8.1f} s  target <= {TARGET_SECONDS:.0f} s: {'yes' if out['meets_target'] else 'NO'}")
+        f = out["embed_floor"]
+        print(f"  embedding floor ({f['precision']}): {f['gflop_per_frame']} GFLOP a frame x {n} frames / "
+              f"{f['matmul_gflops']} GFLOP/s (a {f['precision']} matmul here) = {f['seconds']} s")
         for p, s in out["train_step_seconds"].items():
             print(f"  training step ({p}, 144 images): {s:.2f} s")
     return 0
