@@ -71,7 +71,7 @@ def _raw(n: int = 30, seed: int = 0) -> RawFeatures:
 def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     raw = _raw()
     anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
-    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0))
+    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0, motion_gate=0.75))
     z = model.embed(raw)
     assert z.shape == (30, 6) and np.allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-6)
     path = save_transfer_checkpoint(tmp_path / "checkpoint.pt", model, anchors, raw.n_frames)
@@ -79,9 +79,11 @@ def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     again = load_transfer_checkpoint(path)
     assert again.config == model.config
     assert np.allclose(again.embed(raw), z, atol=1e-6)
-    # The TR anchors cover the turning frames (rate 20 on frames 0-4, 10-14, ...; SR from 5 to 9):
-    # a gate, kept in the checkpoint.
-    assert model.gate is not None and model.gate.label == "TR" and again.gate == model.gate
+    # Rate 20 on frames 0-4, 10-14, 20-24, else 0; TR anchored on 0-4 and 10-29, SR on 5-9: a
+    # threshold finds 15 of the 25 TR frames and none of SR, balanced 0.8: a gate at 0.75, not at 0.9.
+    assert model.gate is not None and model.gate.label == "TR" and model.gate.balanced_accuracy == 0.8
+    assert again.gate == model.gate
+    assert fit_transfer(raw, anchors, TransferConfig(components=4)).gate is None
     (tmp_path / "other.pt").write_bytes(b"not a checkpoint")
     assert not is_transfer_checkpoint(tmp_path / "other.pt")
     with pytest.raises(TransferError, match="does not exist"):

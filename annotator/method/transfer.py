@@ -134,7 +134,7 @@ class TransferConfig:
     components: int = 32  # principal axes of the training video's appearance kept
     motion_weight: float = 3.0  # weight of |heading rate| / 8 deg/s and speed / median against them
     precision: str = "auto"  # the backbone's: bf16 where the CPU has it fast (train.resolve_precision), else fp32
-    motion_gate: float = 0.75  # training balanced accuracy a |heading rate| threshold needs to decide a category; > 1: never
+    motion_gate: float = 0.9  # training balanced accuracy a |heading rate| threshold needs to decide a category; > 1: never
 
     def __post_init__(self) -> None:
         if not 0 <= self.motion_gate:
