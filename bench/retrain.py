@@ -24,6 +24,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 
+from annotator.method.train import resolve_device, resolve_precision
 from server.runs.demo import prepare_demo
 from server.runs.paths import DataDir
 from server.web.app import AnnotatorApp
@@ -49,7 +50,9 @@ def main() -> int:
     part1, _ = prepare_demo(store, data, minutes=args.minutes)
     overrides = {k: v for k, v in (("steps", args.steps), ("precision", args.precision)) if v} or None
     app = AnnotatorApp.start(store, data, part1.video, part1.cache, port=0, per_client=False, train_overrides=overrides)
-    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "precision": args.precision or "auto",
+    asked = args.precision or "auto"
+    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "precision": asked,
+                 "precision_used": resolve_precision(resolve_device(None), asked),
                  "load_before": os.getloadavg()[0]}
     try:
         page = app.open_session(app.server.gui, None)
@@ -94,7 +97,7 @@ def main() -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"demo part I, {out['frames']} frames, {args.preset} preset, precision {out['precision']} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
+        print(f"demo part I, {out['frames']} frames, {args.preset} preset, precision {out['precision']} -> {out['precision_used']} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
         print(f"  Train pressed -> predictions on screen: {out['seconds_to_predictions_on_screen']} s "
               f"(target <= {TARGET_S:.0f} s); stages began at {stages}")
         s = out["scrub_while_training_ms"]
