@@ -220,6 +220,24 @@ def test_features_are_computed_once_per_video_and_reused_by_the_next_run(transfe
 
 
 @pytest.mark.slow
+def test_a_gated_run_labels_its_category_by_the_turn_rate_on_its_drive_and_a_new_one(transfer_run) -> None:
+    store, data, part1, part2, _ = transfer_run
+    # The demo's gate reaches about 0.85, below the default 0.9: ask for one at 0.5 (cached features).
+    config = pipeline.train_config_for("transfer", part1.video.fps, motion_gate=0.5)
+    run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
+    outcome = pipeline.execute_run(store, data, run.id)
+    gate = outcome.run.metrics["motion_gate"]
+    assert gate is not None and gate["label"] == "TR" and gate["balanced_accuracy"] >= 0.5
+    codes = outcome.run.metrics["codes"]
+    assert load_transfer_checkpoint(outcome.run.checkpoint_path).gate == MotionGate(**gate)
+    for part, labels in ((part1, outcome.labels), (part2, pipeline.predict_video(store, data, run.id, part2.video.id))):
+        turning = np.abs(pipeline.video_features(data, part.video).motion[:, 0]) > gate["min_rate"]
+        assert turning.any() and (~turning).any()
+        assert np.array_equal(labels == codes.index("TR"), turning)  # the gate alone decides TR, both ways
+        assert np.array_equal(store.predictions(run.id, part.video.id).label_index, labels)
+
+
+@pytest.mark.slow
 def test_live_labelling_refuses_a_transfer_run_with_the_reason(transfer_run) -> None:
     store, data, _, _, outcome = transfer_run
     with pytest.raises(pipeline.PipelineError, match="transfer run: its motion features need the whole video"):
