@@ -359,7 +359,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     store, data = open_data(args)
     with store:
         video = video_ref(store, args.video)
-        config = pipeline.train_config_for(args.preset, video.fps, steps=args.steps, seed=args.seed)
+        settings = pipeline.parse_settings(args.preset, args.set)
+        config = pipeline.train_config_for(args.preset, video.fps, **{"steps": args.steps, "seed": args.seed, **settings})
         profile = pipeline.profile_config_for(args.preset, rule=args.rule, smooth_seconds=args.smooth)
         run = pipeline.create_training_run(store, video, args.preset, config, profile)
         steps = getattr(config, "steps", 0)  # a transfer run trains no network
@@ -585,6 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "odometry's motion, fitted in seconds (README: what each costs and scores)")
     p.add_argument("--steps", type=int, help="training steps (default: the preset's)")
     p.add_argument("--seed", type=int)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="any other field of the preset's config, e.g. --set motion_gate=2 (transfer: no gate) or "
+                        "--set lr=0.0005; an unknown field lists the preset's")
     p.add_argument("--rule", choices=["ds_scp", "centroid"],
                    help="labelling rule: the paper's DS/SCP JS-D, or the nearest class centroid (default: the preset's)")
     p.add_argument("--smooth", type=float, metavar="SECONDS",

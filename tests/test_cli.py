@@ -255,6 +255,26 @@ def test_train_takes_the_labelling_rule_and_smoothing(env, capsys) -> None:
     assert "invalid choice: 'knn'" in capsys.readouterr().err
 
 
+def test_train_sets_any_config_field_and_names_the_fields_of_a_wrong_one(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
+    assert run("train", "1", "--steps", "2", "--set", "lr=0.0005", "--set", "n_negatives=4", "--db", str(db)) == 0
+    with open_store(db) as store:
+        train = store.get_run(1).config["train"]
+        runs_before = len(store.list_runs(1))
+    assert (train["lr"], train["n_negatives"], train["steps"]) == (0.0005, 4, 2)
+    capsys.readouterr()
+    assert run("train", "1", "--preset", "transfer", "--set", "steps=5", "--db", str(db)) == 1
+    err = capsys.readouterr().err
+    assert "--set 'steps=5': the transfer preset has no option 'steps'; it has components, motion_gate" in err
+    assert run("train", "1", "--set", "lr=fast", "--db", str(db)) == 1
+    assert "--set 'lr=fast': lr expects a number" in capsys.readouterr().err
+    assert run("train", "1", "--set", "lr", "--db", str(db)) == 1
+    assert "--set 'lr': expected FIELD=VALUE" in capsys.readouterr().err
+    with open_store(db) as store:
+        assert len(store.list_runs(1)) == runs_before  # a refused setting creates no run
+
+
 def test_trajectory_estimate_by_visual_odometry_keeps_an_imported_track(env, capsys) -> None:
     video, db, tmp = env
     assert run("ingest", str(video), "--estimate-trajectory", "--db", str(db)) == 0

@@ -158,6 +158,32 @@ def train_config_for(preset: str, fps: float, **overrides) -> TrainConfig | Tran
     return make(fps=fps, **given)
 
 
+_SETTING_TYPES = {"int": int, "float": float, "str": str, "str | None": str}
+
+
+def parse_settings(preset: str, pairs: list[str]) -> dict:
+    """``["FIELD=VALUE", ...]`` (the CLI's ``--set``) -> overrides of the preset's config, each
+    VALUE read as its field's type; a malformed pair, an unknown field or a bad value is a
+    PipelineError naming it and what was expected."""
+    cls = config_class_for(preset)
+    types = {f.name: str(f.type) for f in fields(cls)}
+    out = {}
+    for pair in pairs:
+        name, sep, raw = pair.partition("=")
+        if not sep or not name:
+            raise PipelineError(f"--set {pair!r}: expected FIELD=VALUE")
+        if name not in types:
+            raise PipelineError(f"--set {pair!r}: the {preset} preset has no option {name!r}; it has {', '.join(sorted(types))}")
+        kind = _SETTING_TYPES.get(types[name])
+        if kind is None:
+            raise PipelineError(f"--set {pair!r}: {name} ({types[name]}) cannot be set from the command line")
+        try:
+            out[name] = kind(raw)
+        except ValueError:
+            raise PipelineError(f"--set {pair!r}: {name} expects {'an integer' if kind is int else 'a number'}") from None
+    return out
+
+
 def profile_config_for(preset: str, **overrides) -> ProfileConfig:
     """The preset's labelling: the paper's DS/SCP per frame for ``paper``; for ``fast`` the
     nearest class centroid smoothed over FAST_SMOOTH_SECONDS, on mirror-averaged embeddings.
