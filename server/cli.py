@@ -353,6 +353,53 @@ def cmd_serve(args: argparse.Namespace) -> int:
         return run_app(store, data, video, cache, args, server=server)
 
 
+def login_base_url(url: str) -> str:
+    """``--url`` of ``users add``: the address the team opens, without a path (the token is appended)."""
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    try:
+        port_ok = parts.port is None or parts.port > 0
+    except ValueError:
+        port_ok = False
+    if parts.scheme not in ("http", "https") or not parts.hostname or parts.path not in ("", "/") or parts.query or not port_ok:
+        raise CliError(f"--url {url}: expected http://HOST[:PORT] or https://HOST[:PORT], the address of scenemark serve --share")
+    return f"{parts.scheme}://{parts.netloc}"
+
+
+def cmd_users_add(args: argparse.Namespace) -> int:
+    base = login_base_url(args.url)
+    store, _ = open_data(args)
+    with store:
+        user, token = store.add_user(args.name)
+    # The only time the token is shown: the store keeps its hash.
+    print(f"user {user.name}: login URL (shown only now; the token is stored hashed): {base}/?token={token}")
+    return 0
+
+
+def cmd_users_list(args: argparse.Namespace) -> int:
+    store, _ = open_data(args)
+    with store:
+        users = store.users()
+    if not users:
+        print("no users yet: scenemark users add NAME")
+        return 0
+    print(f"{'name':<24} {'status':<8} {'created':<29} token issued / revoked")
+    for u in users:
+        status = "active" if u.active else "revoked"
+        print(f"{u.name:<24} {status:<8} {u.created_at:<29} {u.token_issued_at if u.active else u.revoked_at}")
+    return 0
+
+
+def cmd_users_revoke(args: argparse.Namespace) -> int:
+    store, _ = open_data(args)
+    with store:
+        user = store.revoke_user(args.name)
+    print(f"{user.name}: revoked at {user.revoked_at}; a shared server refuses the token from now on and closes "
+          "pages open with it within seconds")
+    return 0
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from .runs import pipeline
 
@@ -577,6 +624,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="per-frame CSV with divergences, or ranges in Label Studio, CVAT or VIA 3 form")
     e.add_argument("-o", "--output", help="file to write (default: standard output)")
     e.set_defaults(func=cmd_predictions_export)
+
+    p = sub.add_parser("users", parents=[db], help="annotators who may log in to a shared server (serve --share)")
+    usub = p.add_subparsers(dest="users_command", required=True, metavar="ACTION")
+    u = usub.add_parser("add", parents=[db], help="add an annotator and print their login URL with its token (once)")
+    u.add_argument("name", help="the name recorded on their edits")
+    u.add_argument("--url", default="http://localhost:8080",
+                   help="the shared server's address, put in front of ?token= (default http://localhost:8080)")
+    u.set_defaults(func=cmd_users_add)
+    u = usub.add_parser("list", parents=[db], help="list annotators (never their tokens)")
+    u.set_defaults(func=cmd_users_list)
+    u = usub.add_parser("revoke", parents=[db], help="stop an annotator's token from logging in")
+    u.add_argument("name")
+    u.set_defaults(func=cmd_users_revoke)
 
     p = sub.add_parser("train", parents=[db], help="train an encoder from a video's anchors and label it")
     p.add_argument("video", help="video id, path or name")

@@ -18,6 +18,7 @@ from .records import (
     TrainingSnapshot,
     Trajectory,
     UndoStep,
+    User,
     Verdict,
     Video,
 )
@@ -47,6 +48,7 @@ __all__ = [
     "TrainingSnapshot",
     "Trajectory",
     "UndoStep",
+    "User",
     "Verdict",
     "Video",
     "migrate",

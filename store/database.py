@@ -23,6 +23,7 @@ from .errors import StoreError
 from .jobs import JobTable
 from .runs import RunTable
 from .schema import MIGRATIONS, Migration, migrate
+from .users import UserTable
 from .videos import VideoTable
 
 DEFAULT_DB_PATH = Path("./scenemark-data/scenemark.db")
@@ -66,12 +67,12 @@ def open_store(
     return Store(db, file_path, clock)
 
 
-class Store(VideoTable, AnchorTable, RunTable, JobTable):
-    """Videos, categories, anchors with undo/redo, trajectories, runs, predictions, verdicts and jobs.
+class Store(VideoTable, AnchorTable, RunTable, JobTable, UserTable):
+    """Videos, categories, anchors with undo/redo, trajectories, runs, predictions, verdicts, jobs and users.
 
     This class holds the connection, its lock and the transactions; the methods live in one mixin
-    per concern: VideoTable (store.videos), AnchorTable (store.anchors), RunTable (store.runs) and
-    JobTable (store.jobs).
+    per concern: VideoTable (store.videos), AnchorTable (store.anchors), RunTable (store.runs),
+    JobTable (store.jobs) and UserTable (store.users).
     """
 
     def __init__(self, db: Database, path: Path, clock: Callable[[], str] = utc_now) -> None:

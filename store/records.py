@@ -223,3 +223,18 @@ class Job:
     def active(self) -> bool:
         """Queued or running: the job holds its video."""
         return self.status in ACTIVE_JOB_STATUSES
+
+
+@dataclass(frozen=True)
+class User:
+    """An annotator who may log in to a shared server; only a hash of their token is stored."""
+
+    name: str
+    created_at: str
+    token_issued_at: str | None  # when the current token was made; None once revoked
+    revoked_at: str | None
+
+    @property
+    def active(self) -> bool:
+        """True while the user's token lets them log in."""
+        return self.revoked_at is None

@@ -241,10 +241,28 @@ CREATE TABLE clips (
 );
 """
 
+# Annotators of a shared server (issue 18): one row per name; only the SHA-256 of the login token is
+# kept (the token itself is shown once, when the user is added). Revoking clears the hash and keeps
+# the row, so the name on past edits still names someone known; a revoked name can be given a new
+# token later. Names are unique without regard to case: "Ana" and "ana" would read as one person.
+_V4_USERS = """
+CREATE TABLE users (
+    id INTEGER PRIMARY KEY,
+    name TEXT NOT NULL UNIQUE COLLATE NOCASE,
+    token_sha256 TEXT UNIQUE CHECK (token_sha256 IS NULL OR length(token_sha256) = 64),
+    created_at TEXT NOT NULL,
+    token_issued_at TEXT,
+    revoked_at TEXT,
+    CHECK ((token_sha256 IS NULL) = (revoked_at IS NOT NULL)),
+    CHECK ((token_sha256 IS NULL) = (token_issued_at IS NULL))
+);
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
     sql_migration(3, "clips of joined videos", _V3_CLIPS),
+    sql_migration(4, "annotators of a shared server", _V4_USERS),
 )
 
 

@@ -115,3 +115,17 @@ def finite_floats(values: Any, what: str, shape: tuple[int, ...]) -> np.ndarray:
     if not np.isfinite(array).all():
         raise StoreError(f"{what}: expected finite numbers (found NaN or infinity)")
     return array
+
+
+_USER_NAME_RE = re.compile(r"^\w[\w .@'-]{0,79}$")
+
+
+def user_name(value: Any) -> str:
+    """An annotator's name: 1-80 characters, letters, digits, spaces and . @ ' - (it is the author of
+    their edits, so it must fit ``author`` and read the same in every log and table)."""
+    if not isinstance(value, str) or not _USER_NAME_RE.match(value) or value != value.strip():
+        raise StoreError(
+            f"user name {value!r}: expected 1-80 characters, starting with a letter or digit, of letters, digits, "
+            "spaces and . @ ' -"
+        )
+    return value

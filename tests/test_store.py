@@ -72,10 +72,10 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 3
+        assert user_version(conn) == len(MIGRATIONS) == 4
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
-            "prediction_sets", "predictions", "verdicts", "anchor_history",
+            "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
         }
         assert s.categories() == list(DEFAULT_CATEGORIES)
     assert db_path.is_file()
@@ -111,11 +111,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1, 2, 3]
+    assert calls == [1, 2, 3, 4]
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1, 2, 3]
+    assert calls == [1, 2, 3, 4]
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -765,7 +765,7 @@ def test_version_2_file_upgrades_to_clips_keeping_every_row(db_path: Path) -> No
         s.set_anchor(video, 0, "SR", "ann")
         s.create_training_job(video, "fast", {"steps": 3}, now=1.0)
     before = dump(db_path)
-    with open_store(db_path, clock=FakeClock()) as s:
+    with open_store(db_path, migrations=MIGRATIONS[:3], clock=FakeClock()) as s:
         assert user_version(s.db.conn) == 3
         after = dump(db_path)
         assert set(before) <= set(after)
