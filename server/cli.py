@@ -13,8 +13,9 @@ import argparse
 import json
 import sys
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import TYPE_CHECKING, Iterator, Sequence
 
 from tqdm import tqdm
 
@@ -24,6 +25,12 @@ from store import Store, StoreError, Video, open_store
 
 from .runs.ingest import import_anchors, ingest, read_anchor_file
 from .runs.paths import DEFAULT_DB, DataDir
+
+if TYPE_CHECKING:
+    import viser
+
+    from .share import ShareServer
+    from .web.identity import Identities
 
 
 class CliError(UserError):
@@ -268,7 +275,7 @@ def cmd_predictions_export(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from .runs.demo import describe, prepare_demo
 
-    check_serve_host(args.host, args.allow_remote)
+    check_serve_options(args)
     store, data = open_data(args)
     with store:
         results = prepare_demo(store, data, minutes=args.minutes, seed=args.seed)
@@ -281,33 +288,98 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 PRESET_CHOICES = ("fast", "paper", "transfer")  # = server.runs.pipeline.PRESETS, without importing torch to parse
+DEFAULT_AUTHOR = "browser"
 
 
-def check_serve_host(host: str, allow_remote: bool) -> None:
-    """Refuse a non-loopback ``host`` unless ``allow_remote``: viser has no login, so anyone who can
-    reach the port sees and edits the data."""
-    if host not in LOOPBACK_HOSTS and not allow_remote:
+def check_serve_host(host: str, allow_remote: bool, share: bool = False) -> None:
+    """Refuse a non-loopback ``host`` unless ``allow_remote`` or ``share``: viser has no login, so
+    anyone who can reach the port sees and edits the data (``share`` puts a token login in front)."""
+    if host not in LOOPBACK_HOSTS and not allow_remote and not share:
         raise CliError(
             f"--host {host}: expected a loopback address (127.0.0.1, localhost or ::1); anyone who can reach "
-            "the port sees and edits the data, so pass --allow-remote to serve on another address"
+            "the port sees and edits the data, so pass --share (a token login in front) or --allow-remote "
+            "(no login) to serve on another address"
         )
+
+
+def check_serve_options(args: argparse.Namespace) -> None:
+    """Refuse serve/demo options that do not go together, and load ``--tls`` (into ``args.tls_context``)
+    before any slow work starts, so a bad certificate path is reported at once."""
+    check_serve_host(args.host, args.allow_remote, args.share)
+    if args.tls and not args.share:
+        raise CliError(f"--tls {' '.join(args.tls)}: only with --share (the login proxy serves TLS; viser alone "
+                       "does not): expected --share --tls CERT KEY")
+    if args.share and args.author is not None:
+        raise CliError(f"--author {args.author}: not with --share, where each edit is recorded under the name its "
+                       "annotator logged in with (scenemark users add NAME)")
+    args.tls_context = None
+    if args.tls:
+        from .share import tls_context
+
+        args.tls_context = tls_context(*args.tls)
 
 
 def warn_if_remote(args: argparse.Namespace) -> None:
     if args.host not in LOOPBACK_HOSTS:
         print(f"scenemark: warning: serving on {args.host}: anyone who can reach port {args.port} sees and edits "
-              "these anchors (there is no login)", file=sys.stderr)
+              "these anchors (there is no login; --share adds one)", file=sys.stderr)
 
 
-def run_app(store: Store, data: DataDir, video: Video, cache, args: argparse.Namespace, server=None) -> int:
+@dataclass
+class Shared:
+    """A --share login proxy and the identities it hands to the app."""
+
+    front: "ShareServer"
+    identities: "Identities"
+
+
+def open_server(args: argparse.Namespace, data: DataDir) -> tuple["viser.ViserServer", Shared | None]:
+    """The viser server for serve/demo: on ``--host``/``--port``, or with ``--share`` on a free
+    loopback port behind the login proxy, which takes ``--host``/``--port``."""
+    from .web.app import start_server
+
+    if not args.share:
+        warn_if_remote(args)
+        return start_server(args.host, args.port), None
+    from .share import ShareServer
+    from .web.identity import Identities
+
+    identities = Identities()
+    server = start_server("127.0.0.1", 0, identities)
+    try:
+        front = ShareServer.start(data.db, identities.tickets, server.get_port(), args.host, args.port,
+                                  getattr(args, "tls_context", None))
+    except BaseException:
+        server.stop()
+        raise
+    with open_store(data.db) as store:
+        active = [u.name for u in store.users() if u.active]
+    if args.host not in LOOPBACK_HOSTS and front.tls is None:
+        print(f"scenemark: warning: sharing on {args.host} without --tls: tokens and anchors cross the network "
+              "unencrypted", file=sys.stderr)
+    print(f"scenemark: sharing at {front.url}/ behind a token login; {len(active)} active user"
+          f"{'s' if len(active) != 1 else ''}" + (f" ({', '.join(active)})" if active else "") +
+          f". Add one: scenemark users add NAME --url {front.url}", file=sys.stderr, flush=True)
+    return server, Shared(front, identities)
+
+
+def run_app(store: Store, data: DataDir, video: Video, cache, args: argparse.Namespace, server=None,
+            shared: Shared | None = None) -> int:
     """Serve the annotator for ``video`` until Ctrl-C (on ``server`` if one is already running)."""
     from .web.app import AnnotatorApp, serve_forever
 
     if server is None:
-        warn_if_remote(args)
-    app = AnnotatorApp.start(store, data, video, cache, host=args.host, port=args.port, author=args.author, server=server)
-    print(f"video {video.id}: {video.name}, {video.frame_count} frames; annotator at {app.url} (Ctrl-C to stop)", flush=True)
-    serve_forever(app)
+        server, shared = open_server(args, data)
+    try:
+        app = AnnotatorApp.start(store, data, video, cache, host=args.host, port=args.port,
+                                 author=args.author or DEFAULT_AUTHOR, server=server,
+                                 identities=None if shared is None else shared.identities)
+        url = app.url if shared is None else f"{shared.front.url}/ (log in with your ?token= URL)"
+        print(f"video {video.id}: {video.name}, {video.frame_count} frames; annotator at {url} (Ctrl-C to stop)", flush=True)
+        serve_forever(app)
+    finally:
+        if shared is not None:
+            shared.front.stop()
     print("scenemark: stopped", file=sys.stderr)
     return 0
 
@@ -316,9 +388,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from annotator.media.framecache import open_cache
 
     from .runs.ingest import load_or_build_cache
-    from .web.app import page_progress, start_server
+    from .web.app import page_progress
 
-    check_serve_host(args.host, args.allow_remote)
+    check_serve_options(args)
     store, data = open_data(args)
     with store:
         try:
@@ -332,10 +404,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
             return run_app(store, data, video, cache, args)
         # A new video, or one whose cache was removed: decode it while the page already shows progress.
         name = Path(args.video).name if video is None else video.name
-        warn_if_remote(args)
-        server = start_server(args.host, args.port)
-        print(f"decoding {name}; progress also at http://{'localhost' if args.host in LOOPBACK_HOSTS else args.host}:"
-              f"{server.get_port()}", file=sys.stderr, flush=True)
+        server, shared = open_server(args, data)
+        shown = shared.front.url if shared is not None else (
+            f"http://{'localhost' if args.host in LOOPBACK_HOSTS else args.host}:{server.get_port()}")
+        print(f"decoding {name}; progress also at {shown}", file=sys.stderr, flush=True)
         try:
             with progress_bar(f"decoding {name}") as terminal, page_progress(server, f"Decoding {name}") as page:
                 def update(done: int, total: int | None) -> None:
@@ -349,8 +421,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
                     cache, _ = load_or_build_cache(Path(video.path), data, video.fps if video.kind == "images" else None, update)
         except BaseException:
             server.stop()
+            if shared is not None:
+                shared.front.stop()
             raise
-        return run_app(store, data, video, cache, args, server=server)
+        return run_app(store, data, video, cache, args, server=server, shared=shared)
 
 
 def login_base_url(url: str) -> str:
@@ -540,9 +614,14 @@ def format_report(r: dict) -> str:
 
 def add_serve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1, this machine only)")
-    p.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port is replaced by the next free one)")
-    p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host (there is no login)")
-    p.add_argument("--author", default="browser", help="author recorded with the edits (default browser)")
+    p.add_argument("--port", type=int, default=8080,
+                   help="port (default 8080; without --share a busy port is replaced by the next free one)")
+    p.add_argument("--allow-remote", action="store_true", help="allow a non-loopback --host without --share (there is no login)")
+    p.add_argument("--share", action="store_true",
+                   help="a token login in front (scenemark users add NAME); viser listens on loopback only and "
+                        "--host/--port are the login's; each edit is recorded under the logged-in name")
+    p.add_argument("--tls", nargs=2, metavar=("CERT", "KEY"), help="with --share: serve HTTPS with this PEM certificate and key")
+    p.add_argument("--author", help=f"author recorded with the edits (default {DEFAULT_AUTHOR}; not with --share)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -58,7 +58,7 @@ def main() -> None:
             session.panels["anchors"].set_typical_here()
         else:
             # The review panel's own verdict path (what its FN/AG buttons call once a span is chosen).
-            app.review.set_verdict(run_id, video.id, (frame, frame), value, f"note {i}")
+            app.review.set_verdict(run_id, video.id, (frame, frame), value, f"note {i}", session.author)
         print(f"ack {kind} {frame} {value}", flush=True)
 
 if __name__ == "__main__":

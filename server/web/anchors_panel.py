@@ -203,9 +203,9 @@ class AnchorPanel:
 
     @property
     def _edit(self):
-        """(store, video id, author) for a write."""
+        """(store, video id, author) for a write: the author is this browser's (its login on a shared server)."""
         app = self.session.app
-        return app.store, app.video.id, app.author
+        return app.store, app.video.id, self.session.author
 
     def drop_anchor(self, code: str) -> None:
         """Anchor the current frame with category ``code`` (relabels an anchor already there)."""

@@ -35,14 +35,16 @@ from store import Store, Video
 from ..runs.jobs import JobManager
 from ..runs.paths import DataDir
 from ..runs.pipeline import PipelineError, video_cache
+from . import gui as adapter
 from .anchors_panel import AnchorPanel
+from .identity import Identities
 from .live_view import LiveView
 from .review import ReviewHub
 from .review import install as install_review
 from .session import AppError, ClientSession
 from .snapshot import VideoSnapshot, read_snapshot
 from .trajectory_view import TrajectoryView
-from .transfer_panel import TransferPanel
+from .transfer_panel import MAX_UPLOAD_BYTES, TransferPanel
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +85,8 @@ class AnnotatorApp:
     video: Video
     cache: FrameCache
     server: viser.ViserServer
-    author: str = "browser"
+    author: str = "browser"  # the name on every edit, unless identities names each browser's user
+    identities: Identities | None = None  # a shared server: who logged in behind each websocket
     poll_interval_s: float = POLL_INTERVAL_S
     panel_builders: list[Callable[[ClientSession], None]] = field(default_factory=list)
     listeners: list[Callable[[VideoSnapshot], None]] = field(default_factory=list)
@@ -111,6 +114,7 @@ class AnnotatorApp:
         per_client: bool = True,
         poll_interval_s: float = POLL_INTERVAL_S,
         server: viser.ViserServer | None = None,
+        identities: Identities | None = None,
         jobs: JobManager | None = None,
         background_jobs: bool = True,
         train_overrides: dict[str, Any] | None = None,
@@ -120,6 +124,10 @@ class AnnotatorApp:
 
         With ``per_client`` every browser gets its own GUI on connect (the normal case); without it
         no GUI is built on connect and the caller opens sessions with ``open_session`` (tests).
+
+        ``identities`` (a shared server; it must be attached to ``server`` before anyone connects, as
+        ``start_server`` does): each browser's edits are stored under the name it logged in with,
+        not ``author``.
 
         With ``background_jobs`` (the default) the page trains and reviews models: ``jobs`` (else a
         JobManager on the app's store, which first marks dead workers' jobs failed) runs them;
@@ -131,9 +139,9 @@ class AnnotatorApp:
                 "(rebuild it with scenemark ingest)"
             )
         if server is None:
-            server = start_server(host, port)
+            server = start_server(host, port, identities)
         server.gui.set_panel_label(f"scenemark · {video.name}")
-        app = cls(store, data, video, cache, server, author=author, poll_interval_s=poll_interval_s)
+        app = cls(store, data, video, cache, server, author=author, identities=identities, poll_interval_s=poll_interval_s)
         app.snapshot = read_snapshot(store, video.id)
         app.panel_builders += [AnchorPanel.attach, TransferPanel.attach, add_keyboard_help]
         if background_jobs:
@@ -141,7 +149,7 @@ class AnnotatorApp:
             app.review = install_review(app, app.jobs, train_overrides)
         app.panel_builders += [TrajectoryView.attach, LiveView.attach]
         if per_client:
-            server.on_client_connect(lambda client: app.open_session(client.gui, client))
+            server.on_client_connect(app._client_connected)
             # async: viser runs it on its event loop, not its thread pool (which is already shut
             # down when server.stop() disconnects the remaining browsers).
             async def on_disconnect(client: viser.ClientHandle) -> None:
@@ -159,13 +167,40 @@ class AnnotatorApp:
         shown = "localhost" if host in ("127.0.0.1", "localhost", "::1") else host
         return f"http://{shown}:{self.server.get_port()}"
 
+    def author_of(self, client: viser.ClientHandle | None) -> str:
+        """The name stored with ``client``'s edits: the user it logged in as on a shared server, else
+        ``author``. AppError for a shared server's client with no login (its websocket is closed)."""
+        if self.identities is None:
+            return self.author
+        user = None if client is None else self.identities.user_of(client.client_id)
+        if user is None:
+            raise AppError(f"client {None if client is None else client.client_id}: no logged-in user (expected a "
+                           "websocket opened through the login proxy)")
+        return user
+
+    def _client_connected(self, client: viser.ClientHandle) -> None:
+        """A browser registered with viser: bound its uploads, then build its annotator."""
+        if self.identities is not None and self.identities.user_of(client.client_id) is None:
+            log.warning("client %d has no logged-in user; no annotator built for it", client.client_id)
+            return
+
+        def refused(name: str, size: int) -> None:
+            session = self.sessions.get(client.client_id)
+            message = (f"upload {name!r} refused: it is {size} bytes; expected an anchor file of at most "
+                       f"{MAX_UPLOAD_BYTES} bytes (5 MB)")
+            if session is not None:
+                session.set_status(message, error=True)
+
+        adapter.limit_uploads(client, MAX_UPLOAD_BYTES, refused)
+        self.open_session(client.gui, client)
+
     def open_session(self, gui: viser.GuiApi, client: viser.ClientHandle | None) -> ClientSession:
         """Build one browser's annotator on ``gui`` (``client.gui``, or ``server.gui`` for tests)."""
         if client is None:
             key, self._next_local_id = self._next_local_id, self._next_local_id - 1
         else:
             key = client.client_id
-        session = ClientSession(self, gui, client).build()
+        session = ClientSession(self, gui, client, author=self.author_of(client)).build()
         with self._publish_lock:
             self.sessions[key] = session
             if session.snapshot is not self.snapshot and self.snapshot is not None:
@@ -220,7 +255,7 @@ class AnnotatorApp:
             self.server.gui.set_panel_label(f"scenemark · {video.name}")
             for key, session in old.items():
                 session.gui.reset()
-                self.sessions[key] = ClientSession(self, session.gui, session.client).build()
+                self.sessions[key] = ClientSession(self, session.gui, session.client, author=session.author).build()
 
     def _poll(self) -> None:
         """Pick up writes made by other processes: a cheap revision and category check twice a second;
@@ -256,9 +291,14 @@ class AnnotatorApp:
         self.server.stop()
 
 
-def start_server(host: str = "127.0.0.1", port: int = 8080) -> viser.ViserServer:
-    """A viser server for scenemark: no share-URL button, wide controls, no viser logo."""
+def start_server(host: str = "127.0.0.1", port: int = 8080, identities: Identities | None = None) -> viser.ViserServer:
+    """A viser server for scenemark: no share-URL button, wide controls, no viser logo; with
+    ``identities`` (a shared server) every websocket must carry a login ticket from the proxy."""
     server = viser.ViserServer(host=host, port=port, verbose=False)
+    if identities is not None:
+        # Straight after the socket opens: a browser that connects during the next lines is checked too,
+        # since viser runs connect callbacks only once the websocket handler reaches them (after this).
+        identities.attach(server)
     server.gui.configure_theme(show_share_button=False, control_width="large", show_logo=False)
     return server
 

@@ -2,8 +2,9 @@
 
 viser 1.1 has no public way to push already-encoded JPEG bytes to an image (``.image = array``
 re-encodes) or to change a slider's marks after it is made; both are single attribute writes on
-the handle, done here so a viser upgrade breaks one file. Everything else in ``server.web`` uses
-viser's public API.
+the handle, done here so a viser upgrade breaks one file. Nor does it show a client's websocket
+handshake (a shared server reads who logged in from it) or bound an upload's memory; those hooks
+are here too. Everything else in ``server.web`` uses viser's public API.
 
 The echo guard: setting ``handle.value`` from Python fires that handle's callbacks at once, in the
 calling thread. While the app itself writes values (``programmatic()``) those callbacks are
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import threading
 from contextlib import contextmanager
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import viser
 from viser import _gui_handles, _messages
@@ -90,3 +91,61 @@ def handle_id(handle: viser.GuiSliderHandle) -> str:
 def last_update_time(handle: viser.GuiSliderHandle) -> float:
     """When the handle's value last changed (from the browser or from Python)."""
     return handle._impl.update_timestamp
+
+
+# ---------------------------------------------------------------------------- websocket handshakes and uploads
+# viser 1.1 gives a ClientHandle nothing of its HTTP request, and buffers every part of an upload
+# in memory until the file is whole; a shared server needs both (server.web.identity, the upload limit).
+
+
+def on_websocket_open(server: viser.ViserServer, accept: Callable[[int, Mapping[str, str]], bool]) -> None:
+    """Call ``accept(client_id, handshake_headers)`` on viser's event loop as each websocket opens,
+    before viser sends it any message; when it returns False the connection is closed (1008)."""
+    websock = server._websock_server
+
+    async def opened(conn) -> None:
+        connection = websock._live_connections.get(conn.client_id)
+        request = getattr(connection, "request", None)
+        headers: Mapping[str, str] = request.headers if request is not None else {}
+        if connection is not None and not accept(conn.client_id, headers):
+            await connection.close(1008, "not logged in")
+
+    websock.on_client_connect(opened)
+
+
+def on_websocket_close(server: viser.ViserServer, closed: Callable[[int], None]) -> None:
+    """Call ``closed(client_id)`` once a websocket has gone (after viser's own disconnect callbacks)."""
+
+    async def gone(conn) -> None:
+        closed(conn.client_id)
+
+    server._websock_server.on_client_disconnect(gone)
+
+
+def limit_uploads(client: viser.ClientHandle, max_bytes: int, refused: Callable[[str, int], None]) -> None:
+    """Refuse an upload from ``client`` that declares more than ``max_bytes`` as it starts, and drop one
+    whose parts outgrow what it declared, so no more than one message of it is ever held in memory;
+    ``refused(filename, bytes)`` is called for each. Call once per client."""
+    states = (client.gui._current_file_upload_states, client._viser_server.gui._current_file_upload_states)
+
+    def drop(transfer_uuid: str) -> None:
+        for pending in states:
+            pending.pop(transfer_uuid, None)
+
+    def started(_client_id: int, message: _messages.FileTransferStartUpload) -> None:
+        # Runs after viser's own handler (registered when the client connected) has made the state.
+        declared = message.size_bytes if isinstance(message.size_bytes, int) else max_bytes + 1
+        if declared > max_bytes or not isinstance(message.part_count, int) or message.part_count > max(declared, 1):
+            drop(message.transfer_uuid)
+            refused(str(message.filename), declared)
+
+    def part(_client_id: int, message: _messages.FileTransferPart) -> None:
+        for pending in states:
+            state = pending.get(message.transfer_uuid)
+            if state is not None and state["transferred_bytes"] > min(state["total_bytes"], max_bytes):
+                drop(message.transfer_uuid)
+                refused(str(state["filename"]), state["transferred_bytes"])
+                return
+
+    client._websock_connection.register_handler(_messages.FileTransferStartUpload, started)
+    client._websock_connection.register_handler(_messages.FileTransferPart, part)

@@ -375,7 +375,7 @@ class ReviewPanel:
         """Tag the selected mismatch FN or AG with the note typed in Verdict note (stored at once)."""
         span = self.selected_span()
         run = self._require_data().run
-        stored = self.hub.set_verdict(run.id, self.video_id, span, verdict, self.handles.note.value.strip())
+        stored = self.hub.set_verdict(run.id, self.video_id, span, verdict, self.handles.note.value.strip(), self.session.author)
         with self.session.writing():
             self.handles.note.value = ""
         self.session.set_status(f"mismatch {span[0]}–{span[1]} of run {run.id} is {stored.verdict}")

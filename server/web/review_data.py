@@ -177,9 +177,9 @@ class ReviewHub:
                 }
             return self._verdicts[(run_id, video_id)]
 
-    def set_verdict(self, run_id: int, video_id: int, span: tuple[int, int], verdict: str, note: str) -> Verdict:
-        """Store a verdict (committed before this returns) and show it in every browser reviewing the run."""
-        stored = self.store.set_verdict(run_id, video_id, span[0], span[1], verdict, note, self.app.author)
+    def set_verdict(self, run_id: int, video_id: int, span: tuple[int, int], verdict: str, note: str, author: str) -> Verdict:
+        """Store a verdict by ``author`` (committed before this returns) and show it in every browser reviewing the run."""
+        stored = self.store.set_verdict(run_id, video_id, span[0], span[1], verdict, note, author)
         self._verdicts_changed(run_id, video_id)
         return stored
 

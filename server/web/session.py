@@ -6,7 +6,7 @@ panel (anchors, import/export, train and review, trajectory, live labelling) is 
 whoever builds the app (``AnnotatorApp.panel_builders``) and talks to the session only through
 the public members below:
 
-- state: ``app``, ``gui``, ``client``, ``frame``, ``n_frames``, ``snapshot``, ``review_run``,
+- state: ``app``, ``gui``, ``client``, ``author`` (the name on this browser's edits), ``frame``, ``n_frames``, ``snapshot``, ``review_run``,
   ``player_tab`` (to add folders under the player), ``status``;
 - actions: ``seek``, ``step``, ``set_review_run``, ``set_lower_strip``, ``set_status``,
   ``commit`` (after a store write: every browser refreshes, this one says what happened),
@@ -87,6 +87,7 @@ class ClientSession:
     app: "AnnotatorApp" = field(repr=False)
     gui: viser.GuiApi = field(repr=False)
     client: viser.ClientHandle | None = field(repr=False)
+    author: str = "browser"  # the name stored with this browser's edits (the logged-in user on a shared server)
     speed: float = 1.0
     status: str = ""
     last_download: tuple[str, bytes] | None = None

@@ -111,6 +111,6 @@ class TransferPanel:
             name, content, n_frames=app.video.frame_count, fps=app.video.fps,
             known_categories=app.store.categories(), fingerprint=app.video.fingerprint,
         )
-        count = import_anchors(app.store, app.video, read.imported, author=app.author)
+        count = import_anchors(app.store, app.video, read.imported, author=self.session.author)
         notes = "".join(f"; {note}" for note in read.notes)
         self.session.commit(f"imported {count} anchors from {name} ({read.format}){notes}")
