@@ -10,7 +10,8 @@ edits a second for ``--seconds`` (then it stops by itself), does one of:
   "Drop anchor here" SR; the ack is the status line saying "anchored frame F as SR";
 - move: choose one of its anchors in the Anchor list, seek elsewhere, press "Move anchor here";
 - delete: choose one of its anchors, press "Delete anchor";
-- verdict: choose one of its mismatch spans of the reviewed run, press FN or AG.
+- verdict: seek into one of its mismatch spans of the reviewed run (the page selects it), press FN
+  or AG.
 
 Client ``i`` uses only frames ``f % N == i`` and spans ``j % N == i``: clients never race on one
 anchor, so each knows exactly what the store must hold, and every refusal is an error. All anchors
@@ -352,12 +353,14 @@ class Editor:
             index, (s, e) = self.spans[self.next_span % len(self.spans)]
             self.next_span += 1
             after = self.wire.seq
-            self.wire.send(update_message(self.mismatch.uuid, value=f"{index + 1}/{self.n_spans} · {s}–{e} · x"))
-            # Choosing a mismatch runs on viser's thread pool: wait until the review says it is chosen.
-            if self.wire.wait_update(self.review_text.uuid, after, lambda u: f"frames {s}–{e} " in u.get(MARKDOWN, "")) is None:
-                r.errors.append(f"choose mismatch {s}-{e}: not shown within {ACK_TIMEOUT_S:g} s ({self.wire.closed or 'open'})")
+            # Go into the mismatch, as a reviewer does: the page selects the mismatch the current
+            # frame is in (then F/G/C, or the Verdict buttons, act on it).
+            if not self._seek(s if self.current != s else s + 1):
                 return
-            self.current = s
+            if self.wire.wait_update(self.review_text.uuid, after, lambda u: f"frames {s}–{e} " in u.get(MARKDOWN, "")) is None \
+                    and f"frames {s}–{e} " not in (self.review_text.content or ""):
+                r.errors.append(f"go to mismatch {s}-{e}: not selected within {ACK_TIMEOUT_S:g} s ({self.wire.closed or 'open'})")
+                return
             verdict = self.rng.choice(("FN", "AG"))
             ms = self._press(update_message(self.verdict.uuid, value=verdict),
                              f"mismatch {s}–{e} of run {self.run_id} is {verdict}", f"tag {s}-{e} {verdict}")

@@ -238,6 +238,14 @@ class RunTable:
         divergences = np.asarray(json.loads("[" + ",".join(r[2] for r in rows) + "]"), dtype=np.float64)
         return Predictions(run.id, video.id, codes, frames, labels, label_index, divergences.reshape(len(rows), len(codes)))
 
+    def prediction_stamp(self, run_id: int, video_id: int) -> str | None:
+        """A value that changes whenever run ``run_id``'s predictions for ``video_id`` are (re)written
+        (None when there are none): readers cache the predictions under it."""
+        with self._read() as conn:
+            row = conn.execute("SELECT rowid, created_at FROM prediction_sets WHERE run_id = ? AND video_id = ?",
+                               (run_id, video_id)).fetchone()
+        return None if row is None else f"{row[0]}:{row[1]}"
+
     def predicted_videos(self, run_id: int) -> list[int]:
         """Ids of the videos run ``run_id`` has predictions for."""
         with self._read() as conn:

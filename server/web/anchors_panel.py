@@ -15,6 +15,7 @@ import viser
 
 from annotator.core.anchors import Anchor, repeated_labels
 
+from .gui import set_content
 from .player import format_frame_time
 from .session import AppError, ClientSession
 from .snapshot import VideoSnapshot
@@ -160,9 +161,9 @@ class AnchorPanel:
         options = [anchor_option(a) for a in snapshot.anchors] or [NO_ANCHOR_OPTION]
         if tuple(h.anchor.options) != tuple(options):
             h.anchor.options = options
-        h.anchor_table.content = anchor_table_markdown(snapshot, self.session.app.cache.fps)
-        h.undo_counts.content = f"Undo: {snapshot.undo_count} · Redo: {snapshot.redo_count}"
-        h.categories_table.content = categories_markdown(snapshot)
+        set_content(h.anchor_table, anchor_table_markdown(snapshot, self.session.app.cache.fps))
+        set_content(h.undo_counts, f"Undo: {snapshot.undo_count} · Redo: {snapshot.redo_count}")
+        set_content(h.categories_table, categories_markdown(snapshot))
         self._apply_thumbnails(snapshot)
 
     def _apply_thumbnails(self, snapshot: VideoSnapshot) -> None:
@@ -181,7 +182,7 @@ class AnchorPanel:
         names = {c.code: c.name for c in snapshot.categories}
         for code in codes:
             frame = snapshot.typical_frames.get(code)
-            self.thumbnail_texts[code].content = f"**{code}** {names[code]}: " + ("no typical frame" if frame is None else f"frame {frame}")
+            set_content(self.thumbnail_texts[code], f"**{code}** {names[code]}: " + ("no typical frame" if frame is None else f"frame {frame}"))
             if code not in self._thumbnail_frames or self._thumbnail_frames[code] != frame:
                 self.thumbnails[code].image = self._thumbnail(frame)
                 self._thumbnail_frames[code] = frame
@@ -195,8 +196,9 @@ class AnchorPanel:
     # ------------------------------------------------------------------ anchor actions
 
     def _commit(self, message: str, select: int | None = None) -> None:
-        """After a committed write: every browser refreshes; with ``select``, that anchor is chosen here."""
-        self.session.app.publish()
+        """After a committed write: every browser refreshes (this one first); with ``select``, that
+        anchor is chosen here."""
+        self.session.app.publish(origin=self.session)
         if select is not None:
             self._select_now(select)
         self.session.set_status(message)

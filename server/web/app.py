@@ -43,6 +43,7 @@ from .review import ReviewHub
 from .review import install as install_review
 from .session import AppError, ClientSession
 from .snapshot import VideoSnapshot, read_snapshot
+from .throttle import FAN_OUT_INTERVAL_S, Throttle
 from .trajectory_view import TrajectoryView
 from .transfer_panel import MAX_UPLOAD_BYTES, TransferPanel
 
@@ -99,6 +100,12 @@ class AnnotatorApp:
     _stop: threading.Event = field(default_factory=threading.Event, repr=False)
     _poller: threading.Thread | None = field(default=None, repr=False)
     _next_local_id: int = -1
+    _seq: int = 0  # publishes so far: numbers each snapshot
+    _listened_seq: int = -1  # the newest snapshot the listeners were given
+    _listener_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    fan_out: Throttle | None = field(default=None, repr=False)
+    _later: dict[Callable[[], None], None] = field(default_factory=dict, repr=False)  # run by the next fan-out
+    _later_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @classmethod
     def start(
@@ -143,6 +150,7 @@ class AnnotatorApp:
         server.gui.set_panel_label(f"scenemark · {video.name}")
         app = cls(store, data, video, cache, server, author=author, identities=identities, poll_interval_s=poll_interval_s)
         app.snapshot = read_snapshot(store, video.id)
+        app.fan_out = Throttle(app._fan_out, FAN_OUT_INTERVAL_S, name="scenemark-fan-out")
         app.panel_builders += [AnchorPanel.attach, TransferPanel.attach, add_keyboard_help]
         if background_jobs:
             app.jobs = jobs if jobs is not None else JobManager(data, store=store, reconcile_every_s=10.0)
@@ -224,18 +232,53 @@ class AnnotatorApp:
             typical_frames=self.store.typical_frames(v.id),
         )
 
-    def publish(self) -> VideoSnapshot:
-        """Re-read the video's state and show it in every browser (after each committed write)."""
-        # Read and apply under one lock: two publishes (a callback's and the poll's) must not
-        # show an older snapshot after a newer one.
+    def publish(self, origin: ClientSession | None = None) -> VideoSnapshot:
+        """Re-read the video's state and show it in every browser (after each committed write).
+
+        With ``origin`` (the browser whose action made the change) that browser is updated before
+        this returns, and the others (and the listeners) through ``fan_out``: at once after a quiet
+        spell, else within FAN_OUT_INTERVAL_S with the newest state. Without it (the poll, tools,
+        tests) every browser and listener is updated before this returns.
+        """
+        # Read and number under one lock; each browser applies only a snapshot newer than the one
+        # it shows, so two publishes never leave an older state on a page.
         with self._publish_lock:
-            snapshot = read_snapshot(self.store, self.video.id)
+            self._seq += 1
+            snapshot = read_snapshot(self.store, self.video.id, self._seq)
             self.snapshot = snapshot
+        if origin is None or self.fan_out is None:
+            self._fan_out()
+        else:
+            origin.apply_snapshot(snapshot)
+            self.fan_out.request()
+        return snapshot
+
+    def later(self, action: Callable[[], None]) -> None:
+        """Run ``action`` with the next fan-out (at once after a quiet spell; the same action asked
+        for many times meanwhile runs once): a change every page shows, e.g. a verdict."""
+        with self._later_lock:
+            self._later[action] = None
+        if self.fan_out is None:
+            self._fan_out()
+        else:
+            self.fan_out.request()
+
+    def _fan_out(self) -> None:
+        """The newest snapshot to every browser, then to the listeners (once per snapshot), then the
+        actions asked for with ``later``."""
+        snapshot = self.snapshot
+        if snapshot is not None:
             for session in list(self.sessions.values()):
                 session.apply_snapshot(snapshot)
-            for listener in self.listeners:
-                listener(snapshot)
-        return snapshot
+            with self._listener_lock:
+                if snapshot.seq > self._listened_seq:
+                    self._listened_seq = snapshot.seq
+                    for listener in list(self.listeners):
+                        listener(snapshot)
+        with self._later_lock:
+            actions, self._later = list(self._later), {}
+        for action in actions:
+            action()
 
     def switch_video(self, video_id: int) -> None:
         """Show another ingested video in every browser: each page is rebuilt on it (same connection)."""
@@ -249,7 +292,8 @@ class AnnotatorApp:
             for session in old.values():
                 session.close()  # its render and listener threads end before its GUI goes
             self.video, self.cache = video, cache
-            self.snapshot = read_snapshot(self.store, video.id)
+            self._seq += 1
+            self.snapshot = read_snapshot(self.store, video.id, self._seq)
             if self.review is not None:
                 self.review.reset_for_video()
             self.server.gui.set_panel_label(f"scenemark · {video.name}")
@@ -284,6 +328,9 @@ class AnnotatorApp:
         self._stop.set()
         if self._poller is not None:
             self._poller.join(2.0)
+        if self.fan_out is not None:
+            self.fan_out.close()
+
         for key in list(self.sessions):
             self.close_session(key)
         if self.jobs is not None:

@@ -44,6 +44,13 @@ def is_echo() -> bool:
     return getattr(_applying, "active", False)
 
 
+def set_content(markdown: viser.GuiMarkdownHandle, text: str) -> None:
+    """Set a markdown's content only when it differs: viser re-parses and re-sends it on every
+    assignment, and a fan-out to many browsers assigns mostly unchanged text."""
+    if markdown.content != text:
+        markdown.content = text
+
+
 def show_jpeg(image: viser.GuiImageHandle, jpeg: bytes) -> None:
     """Send already-encoded JPEG bytes as the image's content (no decode, no re-encode)."""
     image._data = jpeg

@@ -23,8 +23,8 @@ from store import Run
 
 from ..runs.jobs import JobManager, JobProgress
 from ..runs.pipeline import PRESETS
-from .gui import GuiProgressBarHandle, is_echo
-from .review_data import ReviewData, ReviewError, ReviewHub, frame_ds
+from .gui import GuiProgressBarHandle, is_echo, set_content
+from .review_data import ReviewData, ReviewError, ReviewHub
 from .review_text import (
     NO_MODEL_TEXT,
     NO_RUN_OPTION,
@@ -95,6 +95,7 @@ class ReviewPanel:
     data: ReviewData | None = None
     selected: int | None = None  # index into data.spans
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
+    _frame_shown: tuple | None = field(default=None, repr=False)  # (data, frame, names) show_frame last drew
 
     @property
     def run(self) -> Run | None:
@@ -139,6 +140,9 @@ class ReviewPanel:
         self.handles = ReviewHandles(**h)
         self._build_hotkeys()
         s.run_listeners.append(lambda run: self.show_review())
+        # Anchors changed (this browser's edit at once, another's with the next fan-out): reference
+        # labels, mismatch spans and the stale message follow.
+        s.snapshot_listeners.append(lambda snapshot: self.show_review())
         s.frame_listeners.append(self.show_frame)
         self.refresh_runs()
         if self.hub.progress is not None:
@@ -278,11 +282,9 @@ class ReviewPanel:
             self.refresh_runs()
             return
         verdicts = {span: v.verdict for span, v in self.hub.verdicts(run.id, app.video.id).items()}
-        scores = data.scores(verdicts)
-        table = data.table(verdicts)
+        scores, table = self.hub.scores_and_table(data, verdicts)
         colors = self.session.snapshot.colors
-        strip = prediction_strip(data.pred, data.codes, colors, data.spans, verdicts, self.session.timeline.width,
-                                 self.session.timeline.height)
+        strip = self.hub.strip(data, verdicts, colors, self.session.timeline.width, self.session.timeline.height)
         stale = stale_text(self.hub.jobs.staleness(run.id), run.id) if run.video_id == app.video.id else (
             f"Run {run.id} was trained on another video; this video's anchors are only its reference."
         )
@@ -292,12 +294,16 @@ class ReviewPanel:
             if self.selected is not None and self.selected >= count:
                 self.selected = None
         with self.session.writing():
-            self.handles.span.options = options
-            self.handles.span.value = options[self.selected] if self.selected is not None else options[0]
-            self.handles.table_one.content = table_one_markdown(table)
-            self.handles.scores.content = scores_markdown(scores, data.s_tilde)
-            self.handles.stale.content = stale
-            self.handles.review_text.content = self._span_text(verdicts)
+            # Only what changed is sent: a fan-out after every edit would re-send it all to every page.
+            if tuple(self.handles.span.options) != tuple(options):
+                self.handles.span.options = options
+            value = options[self.selected] if self.selected is not None else options[0]
+            if self.handles.span.value != value:
+                self.handles.span.value = value
+            set_content(self.handles.table_one, table_one_markdown(table))
+            set_content(self.handles.scores, scores_markdown(scores, data.s_tilde))
+            set_content(self.handles.stale, stale)
+            set_content(self.handles.review_text, self._span_text(verdicts))
             if run.metrics and run.metrics.get("losses"):
                 losses = np.asarray(run.metrics["losses"], np.float64)
                 if self.hub.progress is None or not self.hub.progress.active:
@@ -375,7 +381,8 @@ class ReviewPanel:
         """Tag the selected mismatch FN or AG with the note typed in Verdict note (stored at once)."""
         span = self.selected_span()
         run = self._require_data().run
-        stored = self.hub.set_verdict(run.id, self.video_id, span, verdict, self.handles.note.value.strip(), self.session.author)
+        stored = self.hub.set_verdict(run.id, self.video_id, span, verdict, self.handles.note.value.strip(), self.session.author,
+                                     origin=self)
         with self.session.writing():
             self.handles.note.value = ""
         self.session.set_status(f"mismatch {span[0]}–{span[1]} of run {run.id} is {stored.verdict}")
@@ -407,7 +414,7 @@ class ReviewPanel:
         """Remove the selected mismatch's verdict."""
         span = self.selected_span()
         run = self._require_data().run
-        self.hub.clear_verdict(run.id, self.video_id, span)
+        self.hub.clear_verdict(run.id, self.video_id, span, origin=self)
         self.session.set_status(f"cleared the verdict on mismatch {span[0]}–{span[1]} of run {run.id}")
 
     # ------------------------------------------------------------------ the current frame
@@ -417,17 +424,21 @@ class ReviewPanel:
         data = self.data
         if data is None or not 0 <= frame < len(data.pred):
             return
+        names = {c.code: c.name for c in self.session.snapshot.categories}
+        shown = self._frame_shown
+        if shown is not None and shown[0] is data and shown[1:] == (frame, names):
+            return  # a review refresh with the same data, frame and names: nothing here changes
+        self._frame_shown = (data, frame, names)
         index = span_at(data.spans, frame)
         if index is not None and index != self.selected:
             self._select(index, seek=False)  # inside a mismatch: that is the one F/G/C act on
-        names = {c.code: c.name for c in self.session.snapshot.categories}
         heading = score_heading(data.profiles.rule, data.profiles.smooth_seconds) if data.profiles is not None else ("SCP", "JS-D")
         text = frame_markdown(
             frame, data.codes, names, int(data.pred[frame]), int(data.ref[frame]), data.divergences[frame], heading
         )
-        ds = frame_ds(data, frame)
+        ds = self.hub.frame_ds(data, frame)
         with self.session.writing():
-            self.handles.frame_text.content = text
+            set_content(self.handles.frame_text, text)
             if ds is not None and data.profiles is not None:
                 self.handles.ds_plot.data = ds_plot_data(ds, data.profiles.profiles)
 
@@ -442,6 +453,5 @@ def install(app: "AnnotatorApp", jobs: JobManager, train_overrides: Mapping[str,
         session.set_review_run(hub.default_run())
 
     app.panel_builders.append(build)
-    app.listeners.append(hub.on_snapshot)
     app.tick_listeners.append(hub.tick)
     return hub

@@ -27,7 +27,6 @@ from store import Predictions, Run, Store, Verdict
 from ..runs.jobs import JobManager, JobProgress
 from ..runs.pipeline import StoredProfiles, embeddings_path, load_profiles, profiles_path
 from .review_text import NO_RUN_OPTION, progress_text, run_option
-from .snapshot import VideoSnapshot
 
 if TYPE_CHECKING:
     from .app import AnnotatorApp
@@ -101,13 +100,21 @@ def build_review_data(
     )
 
 
-def load_review_data(store: Store, data, run: Run, video_id: int) -> ReviewData | None:
-    """The run's review data for a video from the store and run folder (None: no predictions there)."""
-    revision = store.anchor_revision(video_id)
+@dataclass(frozen=True, eq=False)
+class ReviewInputs:
+    """What review data needs besides the anchors: a run's predictions for a video and its files."""
+
+    predictions: Predictions
+    z: np.ndarray | None
+    z_train: np.ndarray | None
+    profiles: StoredProfiles | None
+
+
+def load_review_inputs(store: Store, data, run: Run, video_id: int) -> ReviewInputs | None:
+    """The run's predictions for a video and its embeddings and profiles (None: no predictions there)."""
     predictions = store.predictions(run.id, video_id)
     if predictions is None:
         return None
-    video = store.get_video(video_id)
     z = z_train = profiles = None
     try:
         # Read whole (a few MB): torch wants writable arrays, and a DS query per frame reads all of z_train.
@@ -117,7 +124,20 @@ def load_review_data(store: Store, data, run: Run, video_id: int) -> ReviewData 
     except (OSError, ValueError, KeyError) as exc:  # a run folder removed by hand: labels still reviewable
         log.warning("run %d: embeddings or profiles unreadable (%s); no DS plot", run.id, exc)
         z = z_train = profiles = None
-    return build_review_data(predictions, run, store.anchors(video_id), video.frame_count, revision, z, z_train, profiles)
+    return ReviewInputs(predictions, z, z_train, profiles)
+
+
+def load_review_data(store: Store, data, run: Run, video_id: int, inputs: ReviewInputs | None = None) -> ReviewData | None:
+    """The run's review data for a video from the store and run folder (None: no predictions there);
+    ``inputs``: already loaded (they do not change with the anchors)."""
+    revision = store.anchor_revision(video_id)
+    if inputs is None:
+        inputs = load_review_inputs(store, data, run, video_id)
+    if inputs is None:
+        return None
+    video = store.get_video(video_id)
+    return build_review_data(inputs.predictions, run, store.anchors(video_id), video.frame_count, revision, inputs.z,
+                             inputs.z_train, inputs.profiles)
 
 
 def frame_ds(data: ReviewData, frame: int) -> np.ndarray | None:
@@ -140,6 +160,10 @@ class ReviewHub:
     train_overrides: dict[str, Any] = field(default_factory=dict)  # TrainConfig overrides (tests: steps=2)
     progress: JobProgress | None = None  # the newest or last job on the app's video
     _watched_job: int | None = None
+    _inputs: dict[tuple[int, int], tuple[str, ReviewInputs]] = field(default_factory=dict, repr=False)
+    _ds_cache: dict[tuple[int, int, int], np.ndarray | None] = field(default_factory=dict, repr=False)
+    _strip_cache: dict[tuple, np.ndarray] = field(default_factory=dict, repr=False)
+    _scores_cache: dict[tuple, tuple] = field(default_factory=dict, repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
     _verdicts: dict[tuple[int, int], dict[tuple[int, int], Verdict]] = field(default_factory=dict, repr=False)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
@@ -162,11 +186,28 @@ class ReviewHub:
                 # Older revisions of this pair are no longer shown anywhere.
                 for old in [k for k in self._data if k[:2] == key[:2]]:
                     del self._data[old]
-                loaded = load_review_data(self.store, self.app.data, run, video_id)
+                loaded = load_review_data(self.store, self.app.data, run, video_id, self._review_inputs(run, video_id))
                 if loaded is None:
                     return None  # not cached: a labelling job may store predictions any moment
                 self._data[key] = loaded
             return self._data[key]
+
+    def _review_inputs(self, run: Run, video_id: int) -> ReviewInputs | None:
+        """The run's predictions and files for a video, read again only when they were rewritten: an
+        anchor edit (a new revision) needs new reference labels, not a new read of every prediction."""
+        stamp = self.store.prediction_stamp(run.id, video_id)
+        if stamp is None:
+            return None
+        with self._lock:
+            cached = self._inputs.get((run.id, video_id))
+            if cached is not None and cached[0] == stamp:
+                return cached[1]
+            inputs = load_review_inputs(self.store, self.app.data, run, video_id)
+            if inputs is not None:
+                self._inputs[(run.id, video_id)] = (stamp, inputs)
+                while len(self._inputs) > 4:
+                    self._inputs.pop(next(iter(self._inputs)))
+            return inputs
 
     def verdicts(self, run_id: int, video_id: int) -> dict[tuple[int, int], Verdict]:
         """The stored verdicts of a run on a video, span -> Verdict (cached until one changes)."""
@@ -177,23 +218,78 @@ class ReviewHub:
                 }
             return self._verdicts[(run_id, video_id)]
 
-    def set_verdict(self, run_id: int, video_id: int, span: tuple[int, int], verdict: str, note: str, author: str) -> Verdict:
-        """Store a verdict by ``author`` (committed before this returns) and show it in every browser reviewing the run."""
+    def set_verdict(self, run_id: int, video_id: int, span: tuple[int, int], verdict: str, note: str, author: str,
+                    origin: "ReviewPanel | None" = None) -> Verdict:
+        """Store a verdict by ``author`` (committed before this returns) and show it in every browser
+        reviewing the run (in ``origin``, the page that tagged, before this returns)."""
         stored = self.store.set_verdict(run_id, video_id, span[0], span[1], verdict, note, author)
-        self._verdicts_changed(run_id, video_id)
+        self._verdicts_changed(run_id, video_id, origin)
         return stored
 
-    def clear_verdict(self, run_id: int, video_id: int, span: tuple[int, int]) -> None:
+    def clear_verdict(self, run_id: int, video_id: int, span: tuple[int, int], origin: "ReviewPanel | None" = None) -> None:
         """Remove the verdict on a span; ReviewError when there is none."""
         if not self.store.clear_verdict(run_id, video_id, span[0], span[1]):
             raise ReviewError(f"mismatch {span[0]}–{span[1]} of run {run_id} has no verdict to clear")
-        self._verdicts_changed(run_id, video_id)
+        self._verdicts_changed(run_id, video_id, origin)
 
-    def _verdicts_changed(self, run_id: int, video_id: int) -> None:
+    def _verdicts_changed(self, run_id: int, video_id: int, origin: "ReviewPanel | None" = None) -> None:
         with self._lock:
             self._verdicts.pop((run_id, video_id), None)
+        if origin is not None:
+            origin.show_review()
+        # With the app's fan-out: ten reviewers tagging at once redraw each page ten times a second
+        # at most, not once per verdict each.
+        self.app.later(self._refresh_reviews)
+
+    def frame_ds(self, data: ReviewData, frame: int) -> np.ndarray | None:
+        """``frame_ds`` of a frame, computed once for every page showing it (it depends on the run and
+        the frame only, not on the anchors)."""
+        key = (data.run.id, data.video_id, frame)
+        with self._lock:
+            if key in self._ds_cache:
+                return self._ds_cache[key]
+        ds = frame_ds(data, frame)
+        with self._lock:
+            self._ds_cache[key] = ds
+            while len(self._ds_cache) > 256:
+                self._ds_cache.pop(next(iter(self._ds_cache)))
+        return ds
+
+    def strip(self, data: ReviewData, verdicts: Mapping[tuple[int, int], str], colors: Mapping[str, str], width: int,
+              height: int) -> np.ndarray:
+        """The prediction strip, drawn once for every page with the same review and size (read-only)."""
+        key = (data.run.id, data.video_id, data.revision, tuple(sorted(verdicts.items())), tuple(sorted(colors.items())),
+               width, height)
+        with self._lock:
+            found = self._strip_cache.get(key)
+        if found is None:
+            from .review_text import prediction_strip
+
+            found = prediction_strip(data.pred, data.codes, colors, data.spans, verdicts, width, height)
+            found.setflags(write=False)
+            with self._lock:
+                self._strip_cache[key] = found
+                while len(self._strip_cache) > 8:
+                    self._strip_cache.pop(next(iter(self._strip_cache)))
+        return found
+
+    def scores_and_table(self, data: ReviewData, verdicts: Mapping[tuple[int, int], str]) -> tuple[dict, TableOne]:
+        """``data.scores`` and ``data.table`` with these verdicts, computed once for every page."""
+        key = (data.run.id, data.video_id, data.revision, tuple(sorted(verdicts.items())))
+        with self._lock:
+            found = self._scores_cache.get(key)
+        if found is None or found[0] is not data:
+            found = (data, data.scores(verdicts), data.table(verdicts))
+            with self._lock:
+                self._scores_cache[key] = found
+                while len(self._scores_cache) > 8:
+                    self._scores_cache.pop(next(iter(self._scores_cache)))
+        return found[1], found[2]
+
+    def _refresh_reviews(self) -> None:
+        """Every page reviewing a run on the app's video shows its current verdicts."""
         for panel in self.panels():
-            if panel.run is not None and panel.run.id == run_id and self.app.video.id == video_id:
+            if panel.run is not None:
                 panel.show_review()
 
     # ------------------------------------------------------------------ runs
@@ -299,9 +395,5 @@ class ReviewHub:
             else:
                 panel.notify(f"run {run.id} {progress.status}", progress.error or "", "red" if progress.status == "failed" else "yellow")
 
-    def on_snapshot(self, snapshot: VideoSnapshot) -> None:
-        """Anchors changed: reference labels, mismatch spans and the stale message follow."""
-        for panel in self.panels():
-            panel.show_review()
 
 

@@ -169,6 +169,9 @@ class ClientSession:
 
     def set_lower_strip(self, strip: np.ndarray | None) -> None:
         """Show ``strip`` (same width as the timeline; e.g. the predicted labels) under the timeline strip."""
+        previous = self._lower_strip
+        if previous is strip or (previous is not None and strip is not None and np.array_equal(previous, strip)):
+            return  # each redraw re-encodes the strip for this browser: only when it changed
         self._lower_strip = strip
         self._refresh_timeline()
 
@@ -257,7 +260,7 @@ class ClientSession:
 
     def commit(self, message: str) -> None:
         """After a committed write: every browser gets the new state, this one a status line."""
-        self.app.publish()
+        self.app.publish(origin=self)
         self.set_status(message)
 
     def deliver(self, name: str, content: bytes) -> None:
@@ -349,9 +352,13 @@ class ClientSession:
         self.frame_notifier.notify(frame)
 
     def apply_snapshot(self, snapshot: VideoSnapshot) -> None:
-        """Show new anchors, categories and counts (called after every change, from any thread)."""
+        """Show new anchors, categories and counts (called after every change, from any thread); a
+        snapshot older than the one shown (a lower ``seq``) is ignored."""
         with self._lock, adapter.programmatic():
             if self._closed:
+                return
+            shown = self._snapshot
+            if shown is not None and (snapshot is shown or 0 < snapshot.seq < shown.seq):
                 return
             self._apply_snapshot(snapshot)
         self._refresh_timeline()

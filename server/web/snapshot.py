@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from annotator.core.anchors import Anchor
 from annotator.core.categories import Category
@@ -19,6 +19,7 @@ class VideoSnapshot:
     categories: tuple[Category, ...]
     undo_count: int
     redo_count: int
+    seq: int = 0  # the app's publish counter: a browser never shows an older snapshot after a newer one
 
     @property
     def colors(self) -> dict[str, str]:
@@ -31,7 +32,7 @@ class VideoSnapshot:
         return [c.code for c in self.categories]
 
 
-def read_snapshot(store: Store, video_id: int) -> VideoSnapshot:
+def read_snapshot(store: Store, video_id: int, seq: int = 0) -> VideoSnapshot:
     """The video's anchors, typical frames, categories and undo counts, with the revision read first
     (a write landing in between only makes the next poll refresh once more)."""
     revision = store.anchor_revision(video_id)
@@ -43,4 +44,10 @@ def read_snapshot(store: Store, video_id: int) -> VideoSnapshot:
         tuple(store.categories()),
         undo,
         redo,
+        seq,
     )
+
+
+def with_seq(snapshot: VideoSnapshot, seq: int) -> VideoSnapshot:
+    """The same snapshot numbered ``seq``."""
+    return replace(snapshot, seq=seq)

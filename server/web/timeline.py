@@ -120,6 +120,27 @@ def draw_cursor(static: np.ndarray, frame: int, n_frames: int) -> np.ndarray:
     return out
 
 
+_shared_static: dict[tuple, np.ndarray] = {}  # the static layers every browser of a video draws alike
+_shared_lock = threading.Lock()
+_SHARED_KEEP = 8
+
+
+def shared_static(anchors: tuple[Anchor, ...], n_frames: int, colors: tuple[tuple[str, str], ...], width: int,
+                  height: int, cuts: tuple[int, ...]) -> np.ndarray:
+    """``render_static`` computed once for all browsers showing the same anchors (read-only result)."""
+    key = (anchors, n_frames, colors, width, height, cuts)
+    with _shared_lock:
+        found = _shared_static.get(key)
+    if found is None:
+        found = render_static(anchors, n_frames, dict(colors), width, height, cuts)
+        found.setflags(write=False)
+        with _shared_lock:
+            _shared_static[key] = found
+            while len(_shared_static) > _SHARED_KEEP:
+                _shared_static.pop(next(iter(_shared_static)))
+    return found
+
+
 @dataclass
 class TimelineRenderer:
     """Renders the strip for a video, re-drawing the static layers only when anchors or colours change."""
@@ -138,7 +159,7 @@ class TimelineRenderer:
         with self._lock:
             if key == self._key:
                 return False
-            static = render_static(key[0], self.n_frames, dict(key[1]), self.width, self.height, self.cuts)
+            static = shared_static(key[0], self.n_frames, key[1], self.width, self.height, self.cuts)
             self._key, self._static = key, static
             return True
 
