@@ -59,6 +59,7 @@ if str(ROOT) not in sys.path:
 import msgspec  # noqa: E402
 import viser  # noqa: E402
 import zstandard  # noqa: E402
+from websockets.exceptions import ConnectionClosed  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 P95_TARGET_MS = 100.0
@@ -137,7 +138,10 @@ class WireClient:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         if send_camera:
-            self.send(encode(camera_message()))
+            try:
+                self.send(encode(camera_message()))
+            except ConnectionClosed:  # refused at once (no login): ``closed`` says how
+                pass
 
     def _read(self) -> None:
         try:
@@ -151,7 +155,7 @@ class WireClient:
                     self._cond.notify_all()
         except Exception as exc:  # the server closed it, or this side did
             with self._cond:
-                rcvd = getattr(self.socket, "close_rcvd", None)
+                rcvd = self.socket.protocol.close_rcvd
                 self.closed = f"{type(exc).__name__}: {exc}" if rcvd is None else f"{rcvd.code} {rcvd.reason}"
                 self._cond.notify_all()
 
