@@ -19,10 +19,11 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
+import viser
 import websockets.exceptions
 
 from server.cli import main
-from server.share import COOKIE_NAME, MAX_FAILURES, FailedLogins, ShareError, ShareServer, tls_context
+from server.share import COOKIE_NAME, MAX_CLIENT_MESSAGE_BYTES, MAX_FAILURES, FailedLogins, ShareError, ShareServer, tls_context
 from server.web.identity import TICKET_HEADER, Tickets
 from store import open_store
 from tests.sharing import WireClient, shared_server, update_message
@@ -251,6 +252,48 @@ def test_a_websocket_straight_to_viser_is_closed_before_it_is_sent_anything(tmp_
         finally:
             first.close()
             again.close()
+
+
+def test_a_message_over_the_size_limit_is_refused_from_its_header_before_it_is_read(tmp_path) -> None:
+    import base64
+    import os
+    import socket
+    import struct
+
+    with shared_server(tmp_path) as s:
+        # A raw socket: the upgrade, then only the header of a frame declaring 9 MiB (never sent).
+        with socket.create_connection(("127.0.0.1", s.front.port), timeout=10) as raw:
+            key = base64.b64encode(os.urandom(16)).decode()
+            raw.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{s.front.port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                         f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: viser-v{viser.__version__}\r\n"
+                         f"Cookie: {COOKIE_NAME}={s.tokens['ana']}\r\n\r\n").encode())
+            answer = b""
+            while b"\r\n\r\n" not in answer:
+                answer += raw.recv(4096)
+            assert answer.startswith(b"HTTP/1.1 101")
+            raw.sendall(bytes([0x82, 0x80 | 127]) + struct.pack("!Q", MAX_CLIENT_MESSAGE_BYTES + 1) + os.urandom(4))
+            buffer = answer.split(b"\r\n\r\n", 1)[1]
+
+            def take(n: int) -> bytes:
+                nonlocal buffer
+                while len(buffer) < n:
+                    chunk = raw.recv(1 << 20)
+                    assert chunk, "the proxy closed the socket without a close frame"
+                    buffer += chunk
+                out, buffer = buffer[:n], buffer[n:]
+                return out
+
+            while True:  # viser's frames (unmasked) until the proxy's close frame
+                opcode, length = take(2)
+                length &= 0x7F
+                if length == 126:
+                    length = struct.unpack("!H", take(2))[0]
+                elif length == 127:
+                    length = struct.unpack("!Q", take(8))[0]
+                payload = take(length)
+                if opcode & 0x0F == 8:
+                    break
+            assert struct.unpack("!H", payload[:2])[0] == 1009
 
 
 def test_without_a_token_or_from_another_site_no_websocket_opens(tmp_path) -> None:

@@ -45,6 +45,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 READY_TEXT = "scenemark ready"
+MAX_STATUS_CHARS = 2000
 PLAYER_PANEL_WIDTH = 680
 SEEK_OPTIONS = ("Start", "-10", "-1", "+1", "+10", "End")
 SEEK_DELTAS = {"-10": -10, "-1": -1, "+1": 1, "+10": 10}
@@ -246,6 +247,8 @@ class ClientSession:
 
     def set_status(self, message: str, error: bool = False) -> None:
         """The status line under the player (an error also as a notification in this browser)."""
+        if len(message) > MAX_STATUS_CHARS:  # an error quoting a huge hostile value need not go back whole
+            message = message[:MAX_STATUS_CHARS] + f"… ({len(message) - MAX_STATUS_CHARS} more characters)"
         self.status = message
         with self._lock:
             if not self._closed and self.player is not None:
