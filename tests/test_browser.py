@@ -180,3 +180,46 @@ def app_cache(data: DataDir, video):
     from server.runs.pipeline import video_cache
 
     return video_cache(data, video)
+
+
+def test_token_login_then_edits_carry_the_logged_in_name(tmp_path):
+    """``serve --share`` in a real browser: 401 without the token, the token URL logs in (the token
+    leaves the address bar for an HttpOnly cookie), keys edit under the login's name, a reload stays
+    logged in, and an upload of several MB goes through the proxy to the annotator's own check."""
+    from tests.sharing import shared_server
+
+    with shared_server(tmp_path, frames=N, users=("ana",)) as s, chromium_page(VIEWPORT) as page:
+        response = page.goto(f"{s.proxy_http}/")
+        assert response.status == 401 and "not logged in" in page.content()
+        page.goto(f"{s.proxy_http}/?token={s.tokens['ana']}")
+        page.get_by_text(READY_TEXT).first.wait_for(timeout=30_000)
+        wait_for_clients(s.app.server)
+        assert "token" not in page.url
+        [cookie] = page.context.cookies()
+        assert (cookie["name"], cookie["value"], cookie["httpOnly"], cookie["sameSite"], cookie["secure"]) == (
+            "scenemark_token", s.tokens["ana"], True, "Strict", False)
+        assert "scenemark_token" not in page.evaluate("document.cookie")  # out of the page's scripts' reach
+
+        slider = page.get_by_role("slider").first
+        slider.focus()
+        for _ in range(3):
+            page.keyboard.press("ArrowRight")
+        eventually(lambda: slider_value(page) == 3, what="slider at frame 3")
+        focus_canvas(page)
+        page.keyboard.press("2")
+        eventually(lambda: [(r.frame, r.label, r.author) for r in s.store.anchor_records(s.video.id)] == [(3, "TR", "ana")],
+                   what="TR at 3 by ana")
+
+        page.reload()
+        page.get_by_text(READY_TEXT).first.wait_for(timeout=30_000)
+        eventually(lambda: page.get_by_text("Undo: 1 · Redo: 0").count() > 0, what="the stored edit after reload")
+
+        big = tmp_path / "big.csv"
+        big.write_text("frame,label\n" + "3,XX\n" * 600_000)  # 3 MB: several websocket messages' worth
+        page.get_by_text("Import / export", exact=True).click()
+        page.locator("input[type=file]").first.set_input_files(str(big))
+        # The annotator's own check answers (viser's client sends the file in parts, each forwarded).
+        page.get_by_text(re.compile(r"big\.csv.*line 2")).first.wait_for(timeout=30_000)
+        assert [(r.frame, r.label, r.author) for r in s.store.anchor_records(s.video.id)] == [(3, "TR", "ana")]
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "shared.png"))
