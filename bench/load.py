@@ -252,7 +252,8 @@ class ClientResult:
     edits: list[Edit] = field(default_factory=list)
     seek_ms: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
-    late_ticks: int = 0  # edits that started later than their slot (the client fell behind the rate)
+    late_ticks: int = 0  # edits that started more than one period after their slot (behind the rate)
+    edit_seconds: float = 0.0  # from the first slot to the end of the last edit
     anchors: dict[int, str] = field(default_factory=dict)  # frame -> label, as this client believes the store holds
     verdicts: dict[str, str] = field(default_factory=dict)  # "s-e" -> verdict, the last acknowledged
 
@@ -377,6 +378,7 @@ class Editor:
         period, k = 1.0 / rate, 0
         while True:
             slot = start_at + k * period
+            self.result.edit_seconds = time.monotonic() - start_at
             if slot >= start_at + seconds:
                 return
             now = time.monotonic()
@@ -597,7 +599,10 @@ def run(clients: int = 10, rate: float = 5.0, seconds: float = 600.0, frames: in
             "clients": clients, "rate_per_client": rate, "seconds": seconds, "frames": frames,
             "through": "viser directly" if direct else "the --share login proxy",
             "with_training": training_info,
-            "edits_acked": len(acks), "edits_per_s": round(len(acks) / seconds, 2),
+            "edits_acked": len(acks),
+            # Over the time the clients really took: behind the rate, the edits spread past --seconds.
+            "edits_per_s": round(len(acks) / max(seconds, *(r["edit_seconds"] for r in results)), 2),
+            "edit_seconds": round(max(r["edit_seconds"] for r in results), 1),
             "by_kind": {k: sum(1 for r in results for e in r["edits"] if e["kind"] == k) for k in ("add", "move", "delete", "verdict")},
             "ack_ms": percentiles(acks), "seek_ms": percentiles([s for r in results for s in r["seek_ms"]]),
             "p95_target_ms": P95_TARGET_MS,
@@ -637,7 +642,8 @@ def print_table(r: dict) -> None:
           + (" with scenemark train beside it" if r["with_training"] else ""))
     print(f"  acked edits {r['edits_acked']} ({r['edits_per_s']:g}/s; {r['by_kind']}); ack p50 {ack.get('p50')} ms, "
           f"p95 {ack.get('p95')} ms, max {ack.get('max')} ms (target p95 <= {r['p95_target_ms']:g} ms, 0 lost, 0 errors: {met})")
-    print(f"  seek (slider -> frame shown) p50 {seek.get('p50')} ms, p95 {seek.get('p95')} ms; late ticks {r['late_ticks']}")
+    print(f"  seek (slider -> frame shown) p50 {seek.get('p50')} ms, p95 {seek.get('p95')} ms; late ticks {r['late_ticks']}; "
+          f"the edits took {r['edit_seconds']:g} s")
     print(f"  errors {r['errors']} {r['error_samples']}; acked edits lost {r['acked_edits_lost']}, stored without ack "
           f"{r['stored_edits_without_ack']}; anchors match {r['anchors_match']}, verdicts match {r['verdicts_match']}, "
           f"integrity {r['integrity_check']}")

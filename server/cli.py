@@ -625,10 +625,15 @@ def add_serve_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    db_help = f"SQLite database (default {DEFAULT_DB}); caches and runs live beside it"
+    top = argparse.ArgumentParser(add_help=False)
+    top.add_argument("--db", default=str(DEFAULT_DB), help=db_help)
+    # On a subcommand --db has no default of its own: one there would override a --db given before
+    # the subcommand's name (`scenemark --db X videos`), which argparse would otherwise drop silently.
     db = argparse.ArgumentParser(add_help=False)
-    db.add_argument("--db", default=str(DEFAULT_DB), help=f"SQLite database (default {DEFAULT_DB}); caches and runs live beside it")
+    db.add_argument("--db", default=argparse.SUPPRESS, help=db_help)
 
-    parser = argparse.ArgumentParser(prog="scenemark", description=__doc__.splitlines()[0], parents=[db])
+    parser = argparse.ArgumentParser(prog="scenemark", description=__doc__.splitlines()[0], parents=[top])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("demo", parents=[db], help="generate and ingest the synthetic demo drives")

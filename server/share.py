@@ -20,6 +20,7 @@ import asyncio
 import collections
 import html
 import logging
+import socket
 import ssl
 import threading
 import time
@@ -239,6 +240,8 @@ class LoginProxy:
             return self._refuse(403, f"websocket from origin {origin}: expected this server's own page ({request.host})")
         offered = [p.strip() for p in request.headers.get("Sec-WebSocket-Protocol", "").split(",")]
         protocols = [p for p in offered if p.startswith("viser-v")]
+        if not web.WebSocketResponse(protocols=protocols).can_prepare(request).ok:
+            return self._refuse(400, "not a valid websocket handshake")  # before anything is opened to viser
         # The upstream handshake is built here from nothing but the protocol and a fresh ticket: no
         # header, query or cookie of the browser's reaches viser, so none can claim a name.
         ticket = self.tickets.issue(user)
@@ -361,6 +364,8 @@ class ShareServer:
     def url(self) -> str:
         """Where the team opens the annotator (add ``?token=…`` to log in)."""
         shown = "localhost" if self.host in ("127.0.0.1", "localhost", "::1") else self.host
+        if shown in ("0.0.0.0", "::", ""):
+            shown = socket.getfqdn()  # every address of this machine: name it as the team would
         if ":" in shown:
             shown = f"[{shown}]"
         return f"{'https' if self.tls else 'http'}://{shown}:{self.port}"

@@ -430,13 +430,15 @@ class AnchorTable:
         """(edits that undo can revert, edits that redo can re-apply) for the video."""
         with self._read() as conn:
             video = self._video_by_id(conn, video_id)
-            row = conn.execute(
-                f"SELECT COUNT(DISTINCT CASE WHEN undone = 0 THEN group_id END), "
-                f"COUNT(DISTINCT CASE WHEN undone = 1 AND discarded = 0 THEN group_id END) "
-                f"FROM anchor_history WHERE video_id = ? AND action IN {_EDIT_ACTIONS_SQL}",
-                (video.id,),
-            ).fetchone()
-            return int(row[0]), int(row[1])
+            # Two queries, each on the anchor_history_undo index in group order (one query with
+            # CASE needed a temporary b-tree over the whole history: 4-5x slower at 30,000 edits).
+            undo = conn.execute(
+                f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 0 "
+                f"AND action IN {_EDIT_ACTIONS_SQL}", (video.id,)).fetchone()[0]
+            redo = conn.execute(
+                f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 1 "
+                f"AND discarded = 0 AND action IN {_EDIT_ACTIONS_SQL}", (video.id,)).fetchone()[0]
+            return int(undo), int(redo)
 
     def history(self, video_id: int) -> list[HistoryEntry]:
         """Every anchor and typical-frame change of the video, oldest first (undo/redo included)."""

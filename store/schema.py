@@ -258,11 +258,22 @@ CREATE TABLE users (
 );
 """
 
+# Many edits on one video (issue 18's load bench: 30,000 in ten minutes): the latest revision
+# (MAX(id)) and "edits since revision R" by an index instead of a scan of the whole history, and the
+# undo count from a small covering index of the edit rows. The IN list is the one store.anchors
+# queries with (a partial index is used only when the query's WHERE repeats it).
+_V5_HISTORY_INDEXES = """
+CREATE INDEX anchor_history_video_id ON anchor_history (video_id, id);
+CREATE INDEX anchor_history_undo ON anchor_history (video_id, undone, group_id)
+    WHERE action IN ('add', 'relabel', 'move', 'delete', 'import');
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
     sql_migration(3, "clips of joined videos", _V3_CLIPS),
     sql_migration(4, "annotators of a shared server", _V4_USERS),
+    sql_migration(5, "history indexes for many edits", _V5_HISTORY_INDEXES),
 )
 
 

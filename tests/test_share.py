@@ -303,7 +303,10 @@ def test_without_a_token_or_from_another_site_no_websocket_opens(tmp_path) -> No
             with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
                 WireClient(url, token, headers=headers)
             assert refused.value.response.status_code == status
-        assert s.app.sessions == {} and s.identities.tickets.outstanding() == 0
+        # A logged-in request that says "websocket" but is not a handshake: refused before viser is asked.
+        cookie = {"Cookie": f"{COOKIE_NAME}={s.tokens['ana']}", "Upgrade": "websocket", "Connection": "Upgrade"}
+        assert fetch(s.proxy_http + "/", headers=cookie)[0] == 400
+        assert s.app.sessions == {} and s.identities.tickets.outstanding() == 0 and s.identities.refused == 0
 
 
 def test_revoking_a_user_closes_their_open_page_and_refuses_the_token(tmp_path) -> None:

@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 4
+        assert user_version(conn) == len(MIGRATIONS) == 5
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -111,11 +111,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1, 2, 3, 4]
+    assert calls == [1, 2, 3, 4, 5]
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1, 2, 3, 4]
+    assert calls == [1, 2, 3, 4, 5]
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -793,3 +793,21 @@ def test_relabel_never_creates_an_anchor(store: Store) -> None:
     with pytest.raises(StoreError, match="has no anchor at frame 3"):
         store.relabel_anchor(video, 3, "AT", "b")
     assert store.anchors(video) == []
+
+
+def test_revision_and_undo_counts_use_the_history_indexes(store: Store) -> None:
+    # Schema 5: with tens of thousands of edits these must not scan the whole history.
+    from store.anchors import _EDIT_ACTIONS_SQL
+
+    video = add_demo_video(store, frames=10)
+    store.set_anchor(video, 3, "SR", "a")
+    conn = store.db.conn
+    plans = {
+        "revision": "SELECT COALESCE(MAX(id), 0) FROM anchor_history WHERE video_id = ?",
+        "undo": f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 0 AND action IN {_EDIT_ACTIONS_SQL}",
+    }
+    used = {name: " ".join(str(row[-1]) for row in conn.execute("EXPLAIN QUERY PLAN " + sql, (video,))) for name, sql in plans.items()}
+    assert "anchor_history_video_id" in used["revision"] and "anchor_history_undo" in used["undo"], used
+    assert store.undo_counts(video) == (1, 0)
+    store.undo(video, "a")
+    assert store.undo_counts(video) == (0, 1)

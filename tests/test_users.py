@@ -26,7 +26,7 @@ def test_version_3_file_upgrades_to_users_keeping_every_row(db: Path) -> None:
         s.set_anchor(video.id, 3, "SR", "ann")
     before = dump(db)
     with open_store(db, clock=FakeClock()) as s:
-        assert user_version(s.db.conn) == 4
+        assert user_version(s.db.conn) == len(MIGRATIONS)
         assert set(before) <= set(dump(db))
         assert s.users() == []
 
@@ -101,6 +101,19 @@ def test_users_commands_print_the_token_once_and_list_without_it(db: Path, capsy
     assert "ana: revoked" in capsys.readouterr().out
     assert main(["users", "list", "--db", str(db)]) == 0
     assert [line.split()[:2] for line in capsys.readouterr().out.strip().splitlines()[1:]] == [["ana", "revoked"], ["bo", "active"]]
+
+
+def test_db_before_or_after_the_command_name_is_the_one_used(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # the default database would land here
+    before, after = tmp_path / "a" / "s.db", tmp_path / "b" / "s.db"
+    assert main(["--db", str(before), "users", "add", "ana"]) == 0
+    assert main(["users", "add", "bo", "--db", str(after)]) == 0
+    capsys.readouterr()
+    with open_store(before) as s:
+        assert [u.name for u in s.users()] == ["ana"]
+    with open_store(after) as s:
+        assert [u.name for u in s.users()] == ["bo"]
+    assert not (tmp_path / "scenemark-data").exists()
 
 
 def test_users_command_errors_exit_1_with_one_line_and_change_nothing(db: Path, capsys) -> None:

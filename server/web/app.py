@@ -189,7 +189,9 @@ class AnnotatorApp:
     def _client_connected(self, client: viser.ClientHandle) -> None:
         """A browser registered with viser: bound its uploads, then build its annotator."""
         if self.identities is not None and self.identities.user_of(client.client_id) is None:
-            log.warning("client %d has no logged-in user; no annotator built for it", client.client_id)
+            # Only a websocket accepted before the identity check was hooked in gets here.
+            log.warning("client %d has no logged-in user; closing it", client.client_id)
+            adapter.close_websocket(self.server, client.client_id)
             return
 
         def refused(name: str, size: int) -> None:
@@ -343,8 +345,9 @@ def start_server(host: str = "127.0.0.1", port: int = 8080, identities: Identiti
     ``identities`` (a shared server) every websocket must carry a login ticket from the proxy."""
     server = viser.ViserServer(host=host, port=port, verbose=False)
     if identities is not None:
-        # Straight after the socket opens: a browser that connects during the next lines is checked too,
-        # since viser runs connect callbacks only once the websocket handler reaches them (after this).
+        # Straight after viser starts listening (on a port only this process knows yet): a websocket
+        # accepted before this line is not checked at its handshake, so the annotator closes any
+        # client without a login when it registers (AnnotatorApp._client_connected).
         identities.attach(server)
     server.gui.configure_theme(show_share_button=False, control_width="large", show_logo=False)
     return server

@@ -13,6 +13,7 @@ echoes, not the user, and ``is_echo()`` tells them to do nothing.
 
 from __future__ import annotations
 
+import asyncio
 import threading
 from contextlib import contextmanager
 from typing import Callable, Iterator, Mapping, Sequence
@@ -118,6 +119,14 @@ def on_websocket_open(server: viser.ViserServer, accept: Callable[[int, Mapping[
             await connection.close(1008, "not logged in")
 
     websock.on_client_connect(opened)
+
+
+def close_websocket(server: viser.ViserServer, client_id: int, code: int = 1008, reason: str = "not logged in") -> None:
+    """Close one client's websocket from any thread (nothing happens if it is already gone)."""
+    websock = server._websock_server
+    connection, loop = websock._live_connections.get(client_id), websock._background_event_loop
+    if connection is not None and loop is not None:
+        asyncio.run_coroutine_threadsafe(connection.close(code, reason), loop)
 
 
 def on_websocket_close(server: viser.ViserServer, closed: Callable[[int], None]) -> None:

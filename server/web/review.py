@@ -285,7 +285,7 @@ class ReviewPanel:
         scores, table = self.hub.scores_and_table(data, verdicts)
         colors = self.session.snapshot.colors
         strip = self.hub.strip(data, verdicts, colors, self.session.timeline.width, self.session.timeline.height)
-        stale = stale_text(self.hub.jobs.staleness(run.id), run.id) if run.video_id == app.video.id else (
+        stale = stale_text(self.hub.staleness(run, data.revision), run.id) if run.video_id == app.video.id else (
             f"Run {run.id} was trained on another video; this video's anchors are only its reference."
         )
         count = len(data.spans)

@@ -164,6 +164,7 @@ class ReviewHub:
     _ds_cache: dict[tuple[int, int, int], np.ndarray | None] = field(default_factory=dict, repr=False)
     _strip_cache: dict[tuple, np.ndarray] = field(default_factory=dict, repr=False)
     _scores_cache: dict[tuple, tuple] = field(default_factory=dict, repr=False)
+    _stale_cache: dict[tuple[int, int], int] = field(default_factory=dict, repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
     _verdicts: dict[tuple[int, int], dict[tuple[int, int], Verdict]] = field(default_factory=dict, repr=False)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
@@ -272,6 +273,18 @@ class ReviewHub:
                 while len(self._strip_cache) > 8:
                     self._strip_cache.pop(next(iter(self._strip_cache)))
         return found
+
+    def staleness(self, run: Run, revision: int) -> int:
+        """Anchor edits since ``run`` trained, at the video's ``revision``: counted once per revision
+        for every page (the count reads every edit since the run)."""
+        key = (run.id, revision)
+        with self._lock:
+            if key in self._stale_cache:
+                return self._stale_cache[key]
+        count = self.jobs.staleness(run.id)
+        with self._lock:
+            self._stale_cache = {key: count}
+        return count
 
     def scores_and_table(self, data: ReviewData, verdicts: Mapping[tuple[int, int], str]) -> tuple[dict, TableOne]:
         """``data.scores`` and ``data.table`` with these verdicts, computed once for every page."""
