@@ -23,7 +23,7 @@ from server.runs.paths import DataDir
 from server.web.app import AnnotatorApp
 from server.web.transfer_panel import MAX_UPLOAD_BYTES
 from store import open_store
-from tests.sharing import Shared, WireClient, encode, load, shared_server, update_message
+from tests.sharing import WireClient, encode, load, shared_server, update_message
 from tests.test_video import write_barcode_video
 from tests.waiting import wait_for
 

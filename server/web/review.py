@@ -36,7 +36,6 @@ from .review_text import (
     next_span,
     option_run_id,
     option_span_index,
-    prediction_strip,
     previous_span,
     progress_percent,
     progress_text,
