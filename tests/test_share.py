@@ -247,7 +247,9 @@ def test_a_websocket_straight_to_viser_is_closed_before_it_is_sent_anything(tmp_
             first.find("GuiSliderMessage", "Frame")
             wait_for(lambda: again.closed is not None, 10, "the replayed ticket's connection to close")
             assert again.closed.startswith("1008") and again.received_messages == 0 and first.closed is None
-            assert [x.author for x in s.app.sessions.values()] == ["ana"] and s.identities.refused == 3
+            # The session is registered once its page is built (after the widgets we saw arrive).
+            wait_for(lambda: [x.author for x in s.app.sessions.values()] == ["ana"], 30, "ana's session")
+            assert s.identities.refused == 3
         finally:
             first.close()
             again.close()
