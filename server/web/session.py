@@ -6,7 +6,7 @@ panel (anchors, import/export, train and review, trajectory, live labelling) is 
 whoever builds the app (``AnnotatorApp.panel_builders``) and talks to the session only through
 the public members below:
 
-- state: ``app``, ``gui``, ``client``, ``frame``, ``n_frames``, ``snapshot``, ``review_run``,
+- state: ``app``, ``gui``, ``client``, ``author`` (the name on this browser's edits), ``frame``, ``n_frames``, ``snapshot``, ``review_run``,
   ``player_tab`` (to add folders under the player), ``status``;
 - actions: ``seek``, ``step``, ``set_review_run``, ``set_lower_strip``, ``set_status``,
   ``commit`` (after a store write: every browser refreshes, this one says what happened),
@@ -45,6 +45,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 READY_TEXT = "scenemark ready"
+MAX_STATUS_CHARS = 2000
 PLAYER_PANEL_WIDTH = 680
 SEEK_OPTIONS = ("Start", "-10", "-1", "+1", "+10", "End")
 SEEK_DELTAS = {"-10": -10, "-1": -1, "+1": 1, "+10": 10}
@@ -87,6 +88,7 @@ class ClientSession:
     app: "AnnotatorApp" = field(repr=False)
     gui: viser.GuiApi = field(repr=False)
     client: viser.ClientHandle | None = field(repr=False)
+    author: str = "browser"  # the name stored with this browser's edits (the logged-in user on a shared server)
     speed: float = 1.0
     status: str = ""
     last_download: tuple[str, bytes] | None = None
@@ -168,6 +170,9 @@ class ClientSession:
 
     def set_lower_strip(self, strip: np.ndarray | None) -> None:
         """Show ``strip`` (same width as the timeline; e.g. the predicted labels) under the timeline strip."""
+        previous = self._lower_strip
+        if previous is strip or (previous is not None and strip is not None and np.array_equal(previous, strip)):
+            return  # each redraw re-encodes the strip for this browser: only when it changed
         self._lower_strip = strip
         self._refresh_timeline()
 
@@ -242,6 +247,8 @@ class ClientSession:
 
     def set_status(self, message: str, error: bool = False) -> None:
         """The status line under the player (an error also as a notification in this browser)."""
+        if len(message) > MAX_STATUS_CHARS:  # an error quoting a huge hostile value need not go back whole
+            message = message[:MAX_STATUS_CHARS] + f"… ({len(message) - MAX_STATUS_CHARS} more characters)"
         self.status = message
         with self._lock:
             if not self._closed and self.player is not None:
@@ -256,7 +263,7 @@ class ClientSession:
 
     def commit(self, message: str) -> None:
         """After a committed write: every browser gets the new state, this one a status line."""
-        self.app.publish()
+        self.app.publish(origin=self)
         self.set_status(message)
 
     def deliver(self, name: str, content: bytes) -> None:
@@ -348,9 +355,13 @@ class ClientSession:
         self.frame_notifier.notify(frame)
 
     def apply_snapshot(self, snapshot: VideoSnapshot) -> None:
-        """Show new anchors, categories and counts (called after every change, from any thread)."""
+        """Show new anchors, categories and counts (called after every change, from any thread); a
+        snapshot older than the one shown (a lower ``seq``) is ignored."""
         with self._lock, adapter.programmatic():
             if self._closed:
+                return
+            shown = self._snapshot
+            if shown is not None and (snapshot is shown or 0 < snapshot.seq < shown.seq):
                 return
             self._apply_snapshot(snapshot)
         self._refresh_timeline()
