@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from annotator.method.labelling import labels_from_scores
 from server.runs import pipeline
 from server.runs.demo import prepare_demo
 from server.runs.paths import DataDir
@@ -83,7 +84,7 @@ def test_the_fast_preset_labels_by_smoothed_centroids_and_keeps_the_papers_rule(
     # The paper's rule stays available on the same run: its SCPs are stored with the centroids.
     paper, _ = label_frames(ds_histograms(z, z, bins=stored.bins), stored.profiles)
     as_paper = pipeline.StoredProfiles(stored.profiles, codes, stored.bins, stored.centroids, "ds_scp")
-    np.testing.assert_array_equal(paper, pipeline.labels_from_scores(as_paper.scores(z, z), 1)[0])
+    np.testing.assert_array_equal(paper, labels_from_scores(as_paper.scores(z, z), 1)[0])
     truth = truth_of(data, "part1", codes)
     assert (paper == truth).mean() > np.bincount(truth).max() / len(truth)
 
