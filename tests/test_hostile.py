@@ -73,6 +73,15 @@ def page(url: str, token: str | None) -> tuple[WireClient, dict[str, str]]:
     return wire, ids
 
 
+
+def anchor_through(client, ids: dict, frame: int, code: str) -> None:
+    """Go to ``frame`` and drop a ``code`` anchor there from ``client``'s page, waiting for each answer."""
+    after = client.seq
+    client.send(update_message(ids["Frame"], value=frame))
+    assert client.wait_update(ids["Go to frame"], after, lambda u: u.get("value") == frame)
+    client.send(update_message(ids["Drop anchor here"], value=code))
+    assert client.wait_update(ids["status"], after, lambda u: u.get(MARKDOWN) == f"anchored frame {frame} as {code}")
+
 def refusal(wire: WireClient, ids: dict[str, str], after: int, needle: str) -> str:
     """The page's status after ``after`` saying it did not do something, containing ``needle``."""
     got = wire.wait_update(ids["status"], after, lambda u: "Not done" in u.get(MARKDOWN, "") and needle in u[MARKDOWN])
@@ -122,11 +131,7 @@ def test_hostile_messages_change_nothing_and_another_page_keeps_working(kind, tm
         mallory, ids = page(url, mallory_token)
         try:
             # One anchor of the victim's to aim at.
-            after = victim.seq
-            victim.send(update_message(victim_ids["Frame"], value=30))
-            assert victim.wait_update(victim_ids["Go to frame"], after, lambda u: u.get("value") == 30)
-            victim.send(update_message(victim_ids["Drop anchor here"], value="SR"))
-            assert victim.wait_update(victim_ids["status"], after, lambda u: u.get(MARKDOWN) == "anchored frame 30 as SR")
+            anchor_through(victim, victim_ids, 30, "SR")
             before = state(app.store.path)
 
             ends = raw_attacks(url, mallory_token, victim_ids["Drop anchor here"])
@@ -186,11 +191,7 @@ def test_hostile_messages_change_nothing_and_another_page_keeps_working(kind, tm
 
             # The other page still works, and the store holds exactly its one new edit.
             assert victim.closed is None
-            after = victim.seq
-            victim.send(update_message(victim_ids["Frame"], value=45))
-            assert victim.wait_update(victim_ids["Go to frame"], after, lambda u: u.get("value") == 45)
-            victim.send(update_message(victim_ids["Drop anchor here"], value="AT"))
-            assert victim.wait_update(victim_ids["status"], after, lambda u: u.get(MARKDOWN) == "anchored frame 45 as AT")
+            anchor_through(victim, victim_ids, 45, "AT")
             now = state(app.store.path)
             author = "victim" if kind == "proxy" else "browser"
             assert now[0] == [*before[0], (app.video.id, 45, "AT", author)]
