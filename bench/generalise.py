@@ -35,7 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,6 @@ from annotator.core.anchors import Anchor, reference_labels
 from annotator.core.machine import cpu_description, machine_line
 from annotator.media.joined import write_manifest
 from annotator.method.train import TrainConfig
-from annotator.method.transfer import TransferConfig
 from server.runs import pipeline
 from server.runs.demo import prepare_demo
 from server.runs.ingest import ingest
@@ -254,6 +253,20 @@ def real_drives(work: Path, log) -> tuple[Drive, list[Drive]] | None:
 # ----------------------------------------------------------------------------- one group
 
 
+def preset_settings(presets: list[str], pairs: list[str]) -> dict[str, dict]:
+    """``--set FIELD=VALUE`` pairs -> each preset's overrides (pipeline.parse_settings), a preset
+    taking the pairs whose field its config has; a field no preset's config has is refused."""
+    names = {p: {f.name for f in fields(pipeline.config_class_for(p))} for p in pipeline.PRESETS}
+    for pair in pairs:
+        field = pair.partition("=")[0]
+        if not any(field in n for n in names.values()):
+            raise SystemExit(f"--set {pair!r}: no TrainConfig or TransferConfig field {field!r}")
+    try:
+        return {p: pipeline.parse_settings(p, [x for x in pairs if x.partition("=")[0] in names[p]]) for p in presets}
+    except pipeline.PipelineError as exc:
+        raise SystemExit(str(exc)) from None
+
+
 def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Drive], presets: list[str], steps: int | None,
               overrides: dict, log) -> dict:
     """Train each preset on ``train``'s anchors, label every new drive, score them all."""
@@ -280,7 +293,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
         t0 = time.perf_counter()
         cls = pipeline.config_class_for(preset)
         config = pipeline.train_config_for(preset, video.fps, steps=steps if cls is TrainConfig else None,
-                                           **{k: v for k, v in overrides.items() if k in cls.__dataclass_fields__})
+                                           **overrides.get(preset, {}))
         run = pipeline.create_training_run(store, video, preset, config, pipeline.profile_config_for(preset))
         outcome = pipeline.execute_run(store, data, run.id)
         seconds = outcome.run.metrics["train_seconds"]
@@ -372,13 +385,7 @@ def main() -> int:
     for p in presets:
         if p not in pipeline.PRESETS:
             raise SystemExit(f"--presets: {p!r}: expected some of {', '.join(pipeline.PRESETS)}")
-    overrides = {}
-    for pair in args.set:
-        name, _, raw = pair.partition("=")
-        kind = {**TransferConfig.__annotations__, **TrainConfig.__annotations__}.get(name)
-        if kind is None:
-            raise SystemExit(f"--set {pair!r}: no TrainConfig or TransferConfig field {name!r}")
-        overrides[name] = raw if "str" in str(kind) else (int(raw) if "int" in str(kind) else float(raw))
+    overrides = preset_settings(presets, args.set)
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-generalise-")
     work = Path(args.keep or tmp.name)

@@ -133,3 +133,12 @@ def test_the_rotation_mean_averages_each_training_drives_pooled_scores() -> None
                                     ["transfer"])
     assert mean == {"transfer": {"strict": 0.7, "balanced": 0.6, "majority_baseline": 0.5,
                                  "recall": {"SR": 0.7, "TR": 1.0, "AT": 0.2}}}
+
+
+def test_set_pairs_go_to_the_presets_whose_config_has_the_field_read_as_its_type() -> None:
+    settings = generalise.preset_settings(["fast", "transfer"], ["motion_gate=2", "lr=0.001", "n_negatives=8"])
+    assert settings == {"fast": {"lr": 0.001, "n_negatives": 8}, "transfer": {"motion_gate": 2.0}}
+    with pytest.raises(SystemExit, match="no TrainConfig or TransferConfig field 'epochs'"):
+        generalise.preset_settings(["fast"], ["epochs=3"])
+    with pytest.raises(SystemExit, match="n_negatives expects an integer"):
+        generalise.preset_settings(["fast"], ["n_negatives=many"])
