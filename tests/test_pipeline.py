@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
@@ -10,28 +9,17 @@ import pytest
 
 from annotator.method.labelling import labels_from_scores
 from server.runs import pipeline
-from server.runs.demo import prepare_demo
 from server.runs.paths import DataDir
 from store import open_store
+from tests.demo_runs import demo_run, demo_truth
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    data = DataDir(tmp_path_factory.mktemp("pipeline") / "scenemark.db")
-    store = open_store(data.db)
-    part1, part2 = prepare_demo(store, data, minutes=0.75, seed=3)
-    config = pipeline.train_config_for("fast", part1.video.fps, steps=150)
-    run = pipeline.create_training_run(store, part1.video, "fast", config, pipeline.profile_config_for("fast"))
-    outcome = pipeline.execute_run(store, data, run.id)
-    yield store, data, part1, part2, outcome
-    store.close()
-
-
-def truth_of(data: DataDir, name: str, codes: list[str]) -> np.ndarray:
-    with open(data.demo / f"{name}.truth.csv", newline="") as f:
-        return np.asarray([codes.index(r["label"]) for r in csv.DictReader(f)])
+    with demo_run(tmp_path_factory.mktemp("pipeline"), "fast", minutes=0.75, seed=3, steps=150) as run:
+        yield run
 
 
 def test_training_lowers_the_loss(trained) -> None:
@@ -48,7 +36,7 @@ def test_labels_beat_the_majority_class(trained) -> None:
     losses = run.metrics["losses"]
     assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:20])
     codes = run.metrics["codes"]
-    truth = truth_of(data, "part1", codes)
+    truth = demo_truth(data, "part1", codes)
     majority = np.bincount(truth).max() / len(truth)
     accuracy = float((outcome.labels == truth).mean())
     assert accuracy > majority + 0.1, (accuracy, majority)
@@ -85,7 +73,7 @@ def test_the_fast_preset_labels_by_smoothed_centroids_and_keeps_the_papers_rule(
     paper, _ = label_frames(ds_histograms(z, z, bins=stored.bins), stored.profiles)
     as_paper = pipeline.StoredProfiles(stored.profiles, codes, stored.bins, stored.centroids, "ds_scp")
     np.testing.assert_array_equal(paper, labels_from_scores(as_paper.scores(z, z), 1)[0])
-    truth = truth_of(data, "part1", codes)
+    truth = demo_truth(data, "part1", codes)
     assert (paper == truth).mean() > np.bincount(truth).max() / len(truth)
 
 

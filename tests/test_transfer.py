@@ -3,8 +3,6 @@ generated drive (ingest -> features -> fit -> labels -> predict a new drive)."""
 
 from __future__ import annotations
 
-import csv
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,9 +29,8 @@ from annotator.method.transfer import (
     save_transfer_checkpoint,
 )
 from server.runs import pipeline
-from server.runs.demo import prepare_demo
-from server.runs.paths import DataDir
-from store import open_store
+from tests.demo_runs import demo_run, demo_truth
+
 
 
 @pytest.fixture(scope="module")
@@ -175,19 +172,8 @@ def test_raw_features_round_trip_and_a_stale_file_is_recomputed(tmp_path) -> Non
 
 @pytest.fixture(scope="module")
 def transfer_run(tmp_path_factory):
-    data = DataDir(tmp_path_factory.mktemp("transfer") / "scenemark.db")
-    store = open_store(data.db)
-    part1, part2 = prepare_demo(store, data, minutes=0.5, seed=4)
-    config = pipeline.train_config_for("transfer", part1.video.fps)
-    run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
-    outcome = pipeline.execute_run(store, data, run.id)
-    yield store, data, part1, part2, outcome
-    store.close()
-
-
-def _truth(data: DataDir, name: str, codes: list[str]) -> np.ndarray:
-    with open(data.demo / f"{name}.truth.csv", newline="") as f:
-        return np.asarray([codes.index(r["label"]) for r in csv.DictReader(f)])
+    with demo_run(tmp_path_factory.mktemp("transfer"), "transfer", minutes=0.5, seed=4) as run:
+        yield run
 
 
 @pytest.mark.slow
@@ -197,7 +183,7 @@ def test_a_transfer_run_labels_its_drive_and_a_new_one_better_than_the_majority(
     assert run.status == "done" and is_transfer_checkpoint(run.checkpoint_path)
     codes = run.metrics["codes"]
     for part, labels in ((part1, outcome.labels), (part2, pipeline.predict_video(store, data, run.id, part2.video.id))):
-        truth = _truth(data, "part1" if part is part1 else "part2", codes)
+        truth = demo_truth(data, "part1" if part is part1 else "part2", codes)
         majority = np.bincount(truth).max() / len(truth)
         accuracy = float((labels == truth).mean())
         assert accuracy > majority + 0.05, (part.video.name, accuracy, majority)
