@@ -75,7 +75,7 @@ def shown_barcode(session: ClientSession) -> int:
 
 
 def settle(session: ClientSession) -> None:
-    assert session.wait_shown()
+    assert session.wait_listeners()
 
 
 def press(session: ClientSession, command: str) -> None:
@@ -450,7 +450,7 @@ def test_each_connected_browser_gets_its_own_session(clip, data_root) -> None:
             assert wait_for(lambda: one.shown_frame == 44 and one.player.slider.value == 44)
             assert one.wait_shown() and shown_barcode(one) == 44 and one.frame == 44
             two.panels["anchors"].handles.drop.value = "AT"
-            assert one.panels["anchors"].handles.anchor.options == ("0 · AT",)
+            assert two.wait_listeners() and one.panels["anchors"].handles.anchor.options == ("0 · AT",)
             first.close()
             assert wait_for(lambda: len(app.sessions) == 1) and one.loop._stopped
         finally:

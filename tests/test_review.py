@@ -209,6 +209,26 @@ def test_before_the_first_run_every_panel_says_there_is_no_model(env) -> None:
         app.close()
 
 
+def test_a_video_ingested_and_a_run_made_elsewhere_appear_in_an_open_page_within_a_poll(env, tmp_path) -> None:
+    store, data, video = env
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        handles = page.panels["review"].handles
+        assert handles.video.options == (rv.ReviewPanel.video_option(video),)
+        # Another process (the CLI) ingests a video and finishes a run: a connection of its own.
+        with open_store(store.path) as cli:
+            other = ingest(cli, data, write_barcode_video(tmp_path / "cli.mp4", 30, first=100)).video
+            run, _ = fake_run(cli, data, video)
+        waiting.wait_for(lambda: rv.ReviewPanel.video_option(other) in page.panels["review"].handles.video.options, 5.0,
+                         "the CLI's video in the Video dropdown")
+        label = review_text.run_option(run, True, video.name)
+        waiting.wait_for(lambda: label in page.panels["review"].handles.run.options, 5.0, "the CLI's run in the Run dropdown")
+        assert handles.video.value == rv.ReviewPanel.video_option(video)  # the page stays on its video
+    finally:
+        app.close()
+
+
 def test_verdict_lifecycle_table_one_and_restart(env) -> None:
     store, data, video = env
     run, _ = fake_run(store, data, video)

@@ -237,8 +237,9 @@ class AnnotatorApp:
     def publish(self, origin: ClientSession | None = None) -> VideoSnapshot:
         """Re-read the video's state and show it in every browser (after each committed write).
 
-        With ``origin`` (the browser whose action made the change) that browser is updated before
-        this returns, and the others (and the listeners) through ``fan_out``: at once after a quiet
+        With ``origin`` (the browser whose action made the change) that browser shows the new
+        anchors before this returns; what is derived from them there (the review) and every other
+        browser (and the listeners) follow through ``fan_out``, on its thread: at once after a quiet
         spell, else within FAN_OUT_INTERVAL_S with the newest state. Without it (the poll, tools,
         tests) every browser and listener is updated before this returns.
         """
@@ -251,7 +252,7 @@ class AnnotatorApp:
         if origin is None or self.fan_out is None:
             self._fan_out()
         else:
-            origin.apply_snapshot(snapshot)
+            origin.apply_snapshot(snapshot, edited_here=True)
             self.fan_out.request()
         return snapshot
 
@@ -264,6 +265,10 @@ class AnnotatorApp:
             self._fan_out()
         else:
             self.fan_out.request()
+
+    def wait_fan_out(self, timeout: float = 5.0) -> bool:
+        """Wait until no fan-out is pending or running (tests and benchmarks); False on timeout."""
+        return self.fan_out is None or self.fan_out.flush(timeout)
 
     def _fan_out(self) -> None:
         """The newest snapshot to every browser, then to the listeners (once per snapshot), then the

@@ -45,6 +45,7 @@ from .review_text import (
     span_option,
     stale_text,
     table_one_markdown,
+    video_option,
 )
 from .session import ClientSession
 
@@ -130,7 +131,7 @@ class ReviewPanel:
         with s.player_tab:
             self._build_review_folders(h)
         with gui.add_folder("Videos", expand_by_default=False):
-            videos = gui.add_dropdown("Video", [self.video_option(v) for v in self.hub.store.list_videos()],
+            videos = gui.add_dropdown("Video", self.hub.catalog(reread=True)[0],  # a new page reads it afresh
                                       initial_value=self.video_option(self.hub.app.video))
             videos.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.switch_video(videos.value)))
             h["video"] = videos
@@ -138,10 +139,10 @@ class ReviewPanel:
                       hint="run the selected model on this video (its anchors are only the reference, never training data)")
         self.handles = ReviewHandles(**h)
         self._build_hotkeys()
-        s.run_listeners.append(lambda run: self.show_review())
-        # Anchors changed (this browser's edit at once, another's with the next fan-out): reference
-        # labels, mismatch spans and the stale message follow.
-        s.snapshot_listeners.append(lambda snapshot: self.show_review())
+        s.run_listeners.append(lambda run: self._run_changed())
+        # Anchors changed (with the next fan-out, in this browser too): reference labels, mismatch
+        # spans and the stale message follow.
+        s.derived_listeners.append(self.show_review)
         s.frame_listeners.append(self.show_frame)
         self.refresh_runs()
         if self.hub.progress is not None:
@@ -185,10 +186,7 @@ class ReviewPanel:
         for label, key, action in keys:
             self.session.add_hotkey(label, key, action)
 
-    @staticmethod
-    def video_option(video) -> str:
-        """'2 · drive.mp4 · 5400 frames'."""
-        return f"{video.id} · {video.name} · {video.frame_count} frames"
+    video_option = staticmethod(video_option)
 
     def notify(self, title: str, body: str, color: str) -> None:
         """A notification in this browser (none in tests without one)."""
@@ -226,15 +224,20 @@ class ReviewPanel:
 
     # ------------------------------------------------------------------ runs
 
+    def _run_changed(self) -> None:
+        self.show_review()
+        self.refresh_runs()  # the dropdown shows the reviewed run
+
     def refresh_runs(self) -> None:
-        """Re-read the finished runs into the Run dropdown (keeping the reviewed one selected) and the
-        ingested videos into the Video dropdown (one ingested from the CLI meanwhile shows up)."""
-        videos = tuple(self.video_option(v) for v in self.hub.store.list_videos())
+        """Show the finished runs in the Run dropdown (keeping the reviewed one selected) and the
+        ingested videos in the Video dropdown, from the hub's catalog (re-read on every store poll,
+        so a video ingested or a run made from the CLI shows up within a poll)."""
+        videos, options = self.hub.catalog()
         with self.session.writing():
             if tuple(self.handles.video.options) != videos:
                 self.handles.video.options = videos
                 self.handles.video.value = self.video_option(self.hub.app.video)
-        options = self.hub.run_options()
+        options = list(options)
         if options != [NO_RUN_OPTION] and not any(self.run is not None and option_run_id(o) == self.run.id for o in options):
             options = [PICK_RUN_OPTION, *options]  # the dropdown never shows a run that is not the reviewed one
         with self.session.writing():
@@ -278,7 +281,6 @@ class ReviewPanel:
                 self.handles.span.options = [NO_SPAN_OPTION]
                 self.handles.stale.content = ""
             self.session.set_lower_strip(None)
-            self.refresh_runs()
             return
         verdicts = {span: v.verdict for span, v in self.hub.verdicts(run.id, app.video.id).items()}
         scores, table = self.hub.scores_and_table(data, verdicts)
@@ -312,7 +314,6 @@ class ReviewPanel:
                 *({"label": f"SCP {c}", "stroke": colors.get(c, "#a0a0a0"), "width": 1} for c in data.codes[: data.n_learned]),
             )
         self.session.set_lower_strip(strip)
-        self.refresh_runs()
         self.show_frame(self.session.frame)
 
     def _span_text(self, verdicts: Mapping[tuple[int, int], str]) -> str:

@@ -26,7 +26,7 @@ from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
 from ..runs.pipeline import StoredProfiles, embeddings_path, load_profiles, profiles_path
-from .review_text import NO_RUN_OPTION, progress_text, run_option
+from .review_text import NO_RUN_OPTION, progress_text, run_option, video_option
 
 if TYPE_CHECKING:
     from .app import AnnotatorApp
@@ -167,6 +167,7 @@ class ReviewHub:
     _stale_cache: dict[tuple[int, int], int] = field(default_factory=dict, repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
     _verdicts: dict[tuple[int, int], dict[tuple[int, int], Verdict]] = field(default_factory=dict, repr=False)
+    _catalog: tuple[int, tuple[str, ...], tuple[str, ...]] | None = field(default=None, repr=False)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
 
     @property
@@ -309,12 +310,25 @@ class ReviewHub:
 
     def run_options(self) -> list[str]:
         """Run dropdown options for the app's video: finished runs, newest first (or the no-model placeholder)."""
+        return list(self.catalog(reread=True)[1])
+
+    def catalog(self, reread: bool = False) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """(Video dropdown options, Run dropdown options) for the app's video, the same on every
+        page: read from the store on each poll tick or when ``reread``, not by every page on every
+        edit (under load that was ten pages re-reading the runs fifty times a second)."""
         video_id = self.app.video.id
-        names = {v.id: v.name for v in self.store.list_videos()}
-        runs = self.store.list_runs(status="done")
-        options = [run_option(r, video_id in self.store.predicted_videos(r.id), names.get(r.video_id, f"video {r.video_id}"))
-                   for r in runs]
-        return options or [NO_RUN_OPTION]
+        with self._lock:
+            cached = self._catalog
+        if cached is not None and cached[0] == video_id and not reread:
+            return cached[1], cached[2]
+        listed = self.store.list_videos()
+        names = {v.id: v.name for v in listed}
+        runs = tuple(run_option(r, video_id in self.store.predicted_videos(r.id), names.get(r.video_id, f"video {r.video_id}"))
+                     for r in self.store.list_runs(status="done")) or (NO_RUN_OPTION,)
+        videos = tuple(video_option(v) for v in listed)
+        with self._lock:
+            self._catalog = (video_id, videos, runs)
+        return videos, runs
 
     def default_run(self) -> Run | None:
         """The run a page opens on: the newest finished run with labels for the app's video, else the
@@ -378,7 +392,14 @@ class ReviewHub:
             self._watched_job = self.progress.job_id if self.progress is not None and self.progress.active else None
 
     def tick(self) -> None:
-        """One store poll: show job progress; when the watched job finishes, switch pages to its run."""
+        """One store poll: a changed catalog (a video ingested, a run made elsewhere) in every page;
+        job progress; when the watched job finishes, pages switch to its run."""
+        with self._lock:
+            before = self._catalog
+        after = self.catalog(reread=True)
+        if before is not None and (before[1], before[2]) != after:
+            for panel in self.panels():
+                panel.refresh_runs()
         with self._lock:
             watched = self._watched_job
             active = self.jobs.active_job(self.app.video.id)
@@ -400,6 +421,7 @@ class ReviewHub:
 
     def _finished(self, progress: JobProgress) -> None:
         run = self.store.get_run(progress.run_id)
+        self.catalog(reread=True)
         for panel in self.panels():
             panel.refresh_runs()
             if progress.status == "done":

@@ -88,6 +88,11 @@ def run_option(run: Run, labelled_here: bool, trained_on: str) -> str:
     return text if labelled_here else text + " · not labelled here"
 
 
+def video_option(video) -> str:
+    """The Video dropdown's text: '2 · drive.mp4 · 5400 frames'."""
+    return f"{video.id} · {video.name} · {video.frame_count} frames"
+
+
 def option_run_id(option: str) -> int | None:
     """The run id a Run dropdown option names (None for the no-model placeholder)."""
     head = option.split(" · ", 1)[0]

@@ -14,7 +14,7 @@ the public members below:
 - wiring: ``attempt`` (run a user action: a ``UserError`` becomes a message), ``add_button``,
   ``add_hotkey``, ``writing()`` (GUI writes under the session's lock, as the app's own, sent at
   once), and the listener lists ``frame_listeners``, ``run_listeners``, ``snapshot_listeners``,
-  ``close_listeners``;
+  ``derived_listeners``, ``close_listeners``;
 - for tests and benchmarks: ``buttons`` and ``commands`` by the label a user reads, ``panels`` by
   name, ``wait_shown``, ``wait_listeners``, ``last_download``.
 """
@@ -102,6 +102,11 @@ class ClientSession:
     frame_listeners: list[Callable[[int], None]] = field(default_factory=list, repr=False)
     run_listeners: list[Callable[[Run | None], None]] = field(default_factory=list, repr=False)
     snapshot_listeners: list[Callable[[VideoSnapshot], None]] = field(default_factory=list, repr=False)
+    # What is derived from the anchors rather than showing them (the review's reference labels,
+    # mismatch spans, Table I): in the browser that made the edit it follows with the app's
+    # fan-out, so that browser's edit is confirmed without waiting for it; elsewhere it comes with
+    # the snapshot itself.
+    derived_listeners: list[Callable[[], None]] = field(default_factory=list, repr=False)
     close_listeners: list[Callable[[], None]] = field(default_factory=list, repr=False)
     player: PlayerHandles | None = field(default=None, repr=False)
     _target: int = 0
@@ -197,8 +202,9 @@ class ClientSession:
         return self.loop.wait_idle(timeout)
 
     def wait_listeners(self, timeout: float = 5.0) -> bool:
-        """Wait until every frame listener has seen the newest shown frame (tests)."""
-        return self.wait_shown(timeout) and self.frame_notifier.wait_idle(timeout)
+        """Wait until the app's fan-out has run (every browser shows the newest state, and what is
+        derived from it) and every frame listener has seen the newest shown frame (tests)."""
+        return self.wait_shown(timeout) and self.app.wait_fan_out(timeout) and self.frame_notifier.wait_idle(timeout)
 
     # ------------------------------------------------------------------ the interface for panels
 
@@ -354,9 +360,11 @@ class ClientSession:
             p.time.content = format_frame_time(frame, self.app.cache.fps)
         self.frame_notifier.notify(frame)
 
-    def apply_snapshot(self, snapshot: VideoSnapshot) -> None:
+    def apply_snapshot(self, snapshot: VideoSnapshot, edited_here: bool = False) -> None:
         """Show new anchors, categories and counts (called after every change, from any thread); a
-        snapshot older than the one shown (a lower ``seq``) is ignored."""
+        snapshot older than the one shown (a lower ``seq``) is ignored. With ``edited_here`` (this
+        browser made the change) the ``derived_listeners`` run with the app's next fan-out instead
+        of before this returns."""
         with self._lock, adapter.programmatic():
             if self._closed:
                 return
@@ -365,6 +373,17 @@ class ClientSession:
                 return
             self._apply_snapshot(snapshot)
         self._refresh_timeline()
+        if edited_here:
+            self.app.later(self.refresh_derived)
+        else:
+            self.refresh_derived()
+
+    def refresh_derived(self) -> None:
+        """Run the ``derived_listeners`` (they read the newest state themselves)."""
+        if self._closed:
+            return
+        for listener in list(self.derived_listeners):
+            listener()
 
     def _apply_snapshot(self, snapshot: VideoSnapshot) -> None:
         self._snapshot = snapshot

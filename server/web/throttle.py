@@ -1,11 +1,12 @@
 """Run an action at most once per interval, the latest request always served: the fan-out of
 changes to every browser under load.
 
-``request()`` runs the action at once in the caller's thread when it has not run for
-``interval_s`` (an edit after a quiet spell reaches every page before the call returns); otherwise
-it marks the action pending and the throttle's thread runs it once the interval has passed, however
-many requests came meanwhile. The action never runs twice at the same time, and a request made
-while it runs is served by a later run (so the newest state is always shown).
+``request()`` marks the action pending and returns at once; the throttle's own thread runs it at
+once when it has not run for ``interval_s`` (an edit after a quiet spell reaches every page within
+a thread switch), else once the interval has passed, however many requests came meanwhile. The
+caller never runs it: the browser that made an edit is not kept waiting while every other page is
+redrawn. The action never runs twice at the same time, and a request made while it runs is served
+by a later run (so the newest state is always shown).
 """
 
 from __future__ import annotations
@@ -40,19 +41,13 @@ class Throttle:
         self._thread.start()
 
     def request(self) -> None:
-        """Ask for the action: now if it is idle and due, else once the interval has passed."""
+        """Ask for the action: the throttle's thread runs it at once if it is due, else once the
+        interval has passed. Returns without waiting."""
         with self._cond:
             if self._closed:
                 return
-            now = time.monotonic()
-            inline = not self._running and not self._pending and now - self._last >= self._interval
-            if inline:
-                self._running, self._last = True, now
-            else:
-                self._pending = True
-                self._cond.notify_all()
-        if inline:
-            self._run()
+            self._pending = True
+            self._cond.notify_all()
 
     def _run(self) -> None:
         try:
