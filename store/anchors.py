@@ -312,12 +312,18 @@ class AnchorTable:
         """Apply ``changes`` in order and log them as one history group (inside the caller's transaction)."""
         if not changes:
             return ()
-        if action in EDIT_ACTIONS:  # a new edit empties the redo stack
+        edit = action in EDIT_ACTIONS
+        if edit:  # a new edit empties the redo stack (the partial index holds just that stack)
             conn.execute(
-                "UPDATE anchor_history SET discarded = 1 WHERE video_id = ? AND undone = 1 AND discarded = 0",
+                "UPDATE anchor_history INDEXED BY anchor_history_redo SET discarded = 1 "
+                "WHERE video_id = ? AND undone = 1 AND discarded = 0",
                 (video_id,),
             )
         group_id = conn.execute("SELECT COALESCE(MAX(group_id), 0) + 1 FROM anchor_history").fetchone()[0]
+        last = conn.execute(
+            "SELECT video_seq FROM anchor_history WHERE video_id = ? ORDER BY id DESC LIMIT 1", (video_id,)
+        ).fetchone()
+        seq = (last[0] if last else 0) + 1
         now = self._clock()
         for change in changes:
             self._apply(conn, video_id, change, author, now)
@@ -325,10 +331,19 @@ class AnchorTable:
             after = change.after or (None, None)
             conn.execute(
                 "INSERT INTO anchor_history (video_id, group_id, action, target, frame_before, label_before, "
-                "frame_after, label_after, author, at, ref_group) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (video_id, group_id, action, change.target, *before, *after, author, now, ref_group),
+                "frame_after, label_after, author, at, ref_group, video_seq) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (video_id, group_id, action, change.target, *before, *after, author, now, ref_group, seq),
             )
+        if edit:
+            self._count_undoable(conn, video_id, +1)
         return tuple(self._group(conn, group_id))
+
+    @staticmethod
+    def _count_undoable(conn: sqlite3.Connection, video_id: int, delta: int) -> None:
+        """Keep ``anchor_undo`` (edit groups undo can revert) in step, in the caller's transaction."""
+        # Not an upsert: SQLite checks the inserted row's CHECK (groups >= 0) before the conflict.
+        conn.execute("INSERT OR IGNORE INTO anchor_undo (video_id, groups) VALUES (?, 0)", (video_id,))
+        conn.execute("UPDATE anchor_undo SET groups = groups + ? WHERE video_id = ?", (delta, video_id))
 
     def _apply(self, conn: sqlite3.Connection, video_id: int, change: _Change, author: str, now: str) -> None:
         before, after = change.before, change.after
@@ -381,6 +396,7 @@ class AnchorTable:
     @staticmethod
     def _history_entry(row: sqlite3.Row) -> HistoryEntry:
         values = dict(row)
+        values.pop("video_seq", None)  # bookkeeping for edits_since, not part of the entry
         values["undone"] = bool(values["undone"])
         values["discarded"] = bool(values["discarded"])
         return HistoryEntry(**values)
@@ -404,6 +420,7 @@ class AnchorTable:
             inverse = [_Change(e.target, e.after, e.before) for e in reversed(reverted)]
             written = self._record(conn, video.id, "undo", inverse, who or reverted[0].author, ref_group=group_id)
             conn.execute("UPDATE anchor_history SET undone = 1 WHERE group_id = ?", (group_id,))
+            self._count_undoable(conn, video.id, -1)
             return UndoStep("undo", written[0].group_id, group_id, reverted[0].action, written)
 
     def redo(self, video_id: int, author: str | None = None) -> UndoStep | None:
@@ -414,8 +431,8 @@ class AnchorTable:
             # Undone groups still redoable are the newest edits, undone newest first: the most
             # recently undone one is the oldest of them.
             group_id = conn.execute(
-                f"SELECT MIN(group_id) FROM anchor_history WHERE video_id = ? AND undone = 1 AND discarded = 0 "
-                f"AND action IN {_EDIT_ACTIONS_SQL}",
+                f"SELECT MIN(group_id) FROM anchor_history INDEXED BY anchor_history_redo "
+                f"WHERE video_id = ? AND undone = 1 AND discarded = 0 AND action IN {_EDIT_ACTIONS_SQL}",
                 (video.id,),
             ).fetchone()[0]
             if group_id is None:
@@ -424,21 +441,20 @@ class AnchorTable:
             forward = [_Change(e.target, e.before, e.after) for e in redone]
             written = self._record(conn, video.id, "redo", forward, who or redone[0].author, ref_group=group_id)
             conn.execute("UPDATE anchor_history SET undone = 0 WHERE group_id = ?", (group_id,))
+            self._count_undoable(conn, video.id, +1)
             return UndoStep("redo", written[0].group_id, group_id, redone[0].action, written)
 
     def undo_counts(self, video_id: int) -> tuple[int, int]:
         """(edits that undo can revert, edits that redo can re-apply) for the video."""
         with self._read() as conn:
             video = self._video_by_id(conn, video_id)
-            # Two queries, each on the anchor_history_undo index in group order (one query with
-            # CASE needed a temporary b-tree over the whole history: 4-5x slower at 30,000 edits).
-            undo = conn.execute(
-                f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 0 "
-                f"AND action IN {_EDIT_ACTIONS_SQL}", (video.id,)).fetchone()[0]
+            # Neither reads the whole history: the undo count is kept in anchor_undo by every edit,
+            # undo and redo; the redo stack is the small partial index (schema 6).
+            row = conn.execute("SELECT groups FROM anchor_undo WHERE video_id = ?", (video.id,)).fetchone()
             redo = conn.execute(
-                f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 1 "
-                f"AND discarded = 0 AND action IN {_EDIT_ACTIONS_SQL}", (video.id,)).fetchone()[0]
-            return int(undo), int(redo)
+                f"SELECT COUNT(DISTINCT group_id) FROM anchor_history INDEXED BY anchor_history_redo "
+                f"WHERE video_id = ? AND undone = 1 AND discarded = 0 AND action IN {_EDIT_ACTIONS_SQL}", (video.id,)).fetchone()[0]
+            return (int(row[0]) if row else 0), int(redo)
 
     def history(self, video_id: int) -> list[HistoryEntry]:
         """Every anchor and typical-frame change of the video, oldest first (undo/redo included)."""
@@ -463,11 +479,14 @@ class AnchorTable:
         since = check.as_int(revision, "revision")
         with self._read() as conn:
             video = self._video_by_id(conn, video_id)
+            # video_seq numbers the video's groups: the newest group's number minus that of the group
+            # at the revision (two index lookups, however long the history).
             row = conn.execute(
-                "SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND id > ?",
+                "SELECT (SELECT video_seq FROM anchor_history WHERE video_id = ?1 ORDER BY id DESC LIMIT 1) - "
+                "COALESCE((SELECT video_seq FROM anchor_history WHERE video_id = ?1 AND id <= ?2 ORDER BY id DESC LIMIT 1), 0)",
                 (video.id, since),
             ).fetchone()
-            return int(row[0])
+            return int(row[0] or 0)
 
     def training_snapshot(self, video_id: int) -> TrainingSnapshot:
         """Anchors, typical frames and the revision they are at, read together (for a training run)."""

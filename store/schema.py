@@ -268,12 +268,37 @@ CREATE INDEX anchor_history_undo ON anchor_history (video_id, undone, group_id)
     WHERE action IN ('add', 'relabel', 'move', 'delete', 'import');
 """
 
+# Every statement an anchor edit runs must cost the same at 30,000 edits as at 30 (issue 18: ten
+# annotators for ten minutes). Schema 5 left four that read the whole history: the next group id
+# (a global MAX(group_id)), reading and flagging one group (WHERE group_id = ?), emptying the redo
+# stack, and counting undoable edits and edits since a revision (COUNT over every edit). Here:
+# an index on group_id; a partial index on the live redo stack (the rows that statement touches);
+# ``video_seq``, the per-video ordinal of the row's group, so "edits since revision R" is two index
+# lookups; and ``anchor_undo``, the count of undoable edit groups, kept by store.anchors in the
+# same transaction as each edit, undo and redo (the redo count comes from the small partial index).
+_V6_HISTORY_COUNTS = """
+CREATE INDEX anchor_history_group ON anchor_history (group_id);
+CREATE INDEX anchor_history_redo ON anchor_history (video_id, group_id) WHERE undone = 1 AND discarded = 0;
+ALTER TABLE anchor_history ADD COLUMN video_seq INTEGER NOT NULL DEFAULT 0;
+UPDATE anchor_history SET video_seq = ranked.seq
+    FROM (SELECT id, DENSE_RANK() OVER (PARTITION BY video_id ORDER BY group_id) AS seq FROM anchor_history) AS ranked
+    WHERE ranked.id = anchor_history.id;
+CREATE TABLE anchor_undo (
+    video_id INTEGER PRIMARY KEY REFERENCES videos (id) ON DELETE CASCADE,
+    groups INTEGER NOT NULL CHECK (groups >= 0)
+);
+INSERT INTO anchor_undo (video_id, groups)
+    SELECT video_id, COUNT(DISTINCT group_id) FROM anchor_history
+    WHERE undone = 0 AND action IN ('add', 'relabel', 'move', 'delete', 'import') GROUP BY video_id;
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
     sql_migration(3, "clips of joined videos", _V3_CLIPS),
     sql_migration(4, "annotators of a shared server", _V4_USERS),
     sql_migration(5, "history indexes for many edits", _V5_HISTORY_INDEXES),
+    sql_migration(6, "edit counts that do not read the whole history", _V6_HISTORY_COUNTS),
 )
 
 

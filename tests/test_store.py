@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 5
+        assert user_version(conn) == len(MIGRATIONS) == 6
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -111,11 +111,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1, 2, 3, 4, 5]
+    assert calls == [1, 2, 3, 4, 5, 6]
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1, 2, 3, 4, 5]
+    assert calls == [1, 2, 3, 4, 5, 6]
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -645,11 +645,22 @@ def test_import_creates_declared_categories_in_the_same_transaction(store: Store
 # ------------------------------------------------------------------------------ jobs (schema version 2)
 
 
+def old_schema_anchors(s: Store, video: int, anchors: list[tuple[int, str]]) -> None:
+    """Anchors added one per group, as a file before schema 6 holds them (this code's edits write
+    schema 6's history columns, so raw SQL)."""
+    s.db.conn.executemany(
+        "INSERT INTO anchors (video_id, frame, label, author, created_at, updated_at) VALUES (?, ?, ?, 'ann', 't', 't')",
+        [(video, frame, label) for frame, label in anchors])
+    s.db.conn.executemany(
+        "INSERT INTO anchor_history (video_id, group_id, action, target, frame_after, label_after, author, at) "
+        "VALUES (?, ?, 'add', 'anchor', ?, ?, 'ann', 't')",
+        [(video, group, frame, label) for group, (frame, label) in enumerate(anchors, start=1)])
+
+
 def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path) -> None:
     with open_store(db_path, migrations=MIGRATIONS[:1], clock=FakeClock()) as s:
         video = add_demo_video(s, frames=10)
-        s.set_anchor(video, 0, "SR", "ann")
-        s.set_anchor(video, 5, "TR", "ann")
+        old_schema_anchors(s, video, [(0, "SR"), (5, "TR")])
         done = s.create_run(video, "fast", {"steps": 3})
         # update_run of this code also writes the jobs table, which a version-1 file lacks: raw SQL here.
         s.db.conn.execute("UPDATE runs SET status = 'done', metrics_json = '{\"acc\": 0.5}' WHERE id = ?", (done.id,))
@@ -661,8 +672,13 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
     with open_store(db_path, clock=FakeClock()) as s:
         assert user_version(s.db.conn) == len(MIGRATIONS)
         after = dump(db_path)
-        assert set(before) <= set(after)  # every old row and table, unchanged
-        assert [line for line in after if line not in before and line.startswith("INSERT")] == []
+        # Every old row and table unchanged, but for schema 6's new history column (checked below).
+        history = ('INSERT INTO "anchor_history"', 'CREATE TABLE anchor_history')
+        assert {l for l in before if not l.startswith(history)} <= set(after)
+        added = [line for line in after if line not in before and line.startswith("INSERT")]
+        assert all(line.startswith(('INSERT INTO "anchor_history"', 'INSERT INTO "anchor_undo"')) for line in added), added
+        assert [(h.frame_after, h.label_after, h.group_id) for h in s.history(video)] == [(0, "SR", 1), (5, "TR", 2)]
+        assert s.undo_counts(video) == (2, 0) and s.edits_since(video, 0) == 2 and s.edits_since(video, 1) == 1
         assert s.list_jobs() == [] and s.training_job(done.id) is None
         assert [r.status for r in s.list_runs()] == ["queued", "done"]
         job = s.create_training_job(video, "fast", {"steps": 5}, now=100.0)  # the new table works
@@ -762,7 +778,7 @@ def test_second_active_job_on_a_video_is_refused_by_the_file_itself(db_path: Pat
 def test_version_2_file_upgrades_to_clips_keeping_every_row(db_path: Path) -> None:
     with open_store(db_path, migrations=MIGRATIONS[:2], clock=FakeClock()) as s:
         video = add_demo_video(s, frames=10)
-        s.set_anchor(video, 0, "SR", "ann")
+        old_schema_anchors(s, video, [(0, "SR")])
         s.create_training_job(video, "fast", {"steps": 3}, now=1.0)
     before = dump(db_path)
     with open_store(db_path, migrations=MIGRATIONS[:3], clock=FakeClock()) as s:
@@ -795,19 +811,116 @@ def test_relabel_never_creates_an_anchor(store: Store) -> None:
     assert store.anchors(video) == []
 
 
-def test_revision_and_undo_counts_use_the_history_indexes(store: Store) -> None:
-    # Schema 5: with tens of thousands of edits these must not scan the whole history.
+def recounted(store: Store, video: int, revision: int = 0) -> tuple[int, int, int]:
+    """(undo count, redo count, edits since ``revision``) counted from the whole history, as schema 5
+    did: the oracle for schema 6's kept counts."""
     from store.anchors import _EDIT_ACTIONS_SQL
 
-    video = add_demo_video(store, frames=10)
-    store.set_anchor(video, 3, "SR", "a")
     conn = store.db.conn
-    plans = {
-        "revision": "SELECT COALESCE(MAX(id), 0) FROM anchor_history WHERE video_id = ?",
-        "undo": f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 0 AND action IN {_EDIT_ACTIONS_SQL}",
-    }
-    used = {name: " ".join(str(row[-1]) for row in conn.execute("EXPLAIN QUERY PLAN " + sql, (video,))) for name, sql in plans.items()}
-    assert "anchor_history_video_id" in used["revision"] and "anchor_history_undo" in used["undo"], used
-    assert store.undo_counts(video) == (1, 0)
-    store.undo(video, "a")
-    assert store.undo_counts(video) == (0, 1)
+
+    def count(sql: str, *args: int) -> int:
+        return conn.execute(sql, (video, *args)).fetchone()[0]
+
+    return (
+        count(f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 0 AND action IN {_EDIT_ACTIONS_SQL}"),
+        count(f"SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND undone = 1 AND discarded = 0 "
+              f"AND action IN {_EDIT_ACTIONS_SQL}"),
+        count("SELECT COUNT(DISTINCT group_id) FROM anchor_history WHERE video_id = ? AND id > ?", revision),
+    )
+
+
+def test_kept_undo_counts_and_edits_since_match_a_recount_through_every_kind_of_change(store: Store) -> None:
+    import random
+
+    codes = ("SR", "TR", "AT")
+    rng = random.Random(7)
+    videos = [add_demo_video(store, frames=40), add_demo_video(store, frames=40, fingerprint="fp-b", name="b.mp4")]
+    revisions = {v: [0] for v in videos}
+    for step in range(400):
+        video = rng.choice(videos)
+        anchors = store.anchors(video)
+        kind = rng.choice(["set", "set", "move", "delete", "import", "typical", "undo", "undo", "redo", "redo"])
+        free = [f for f in range(40) if f not in {a.frame for a in anchors}]
+        if kind == "set":
+            store.set_anchor(video, rng.randrange(40), rng.choice(codes), "a")
+        elif kind == "move" and anchors:
+            store.move_anchor(video, rng.choice(anchors).frame, rng.choice(free), "a")
+        elif kind == "delete" and anchors:
+            store.delete_anchor(video, rng.choice(anchors).frame, "a")
+        elif kind == "import":
+            frames = sorted(rng.sample(range(40), rng.randrange(1, 5)))
+            store.replace_anchors(video, [Anchor(f, rng.choice(codes)) for f in frames], None, "a")
+        elif kind == "typical" and anchors:
+            store.set_typical_frame(video, anchors[0].label, anchors[0].frame, "a")
+        elif kind == "undo":
+            store.undo(video, "a")
+        elif kind == "redo":
+            store.redo(video, "a")
+        revisions[video].append(store.anchor_revision(video))
+        for v in videos:
+            undo, redo, _ = recounted(store, v)
+            assert store.undo_counts(v) == (undo, redo), (step, kind, v)
+            for r in rng.sample(revisions[v], min(3, len(revisions[v]))):
+                assert store.edits_since(v, r) == recounted(store, v, r)[2], (step, kind, v, r)
+    assert all(store.undo_counts(v) != (0, 0) for v in videos)  # the walk did build up history
+
+
+def test_an_edit_costs_the_same_at_thousands_of_edits_as_at_a_few(store: Store) -> None:
+    # Schema 6: no statement an edit or a page refresh runs may read the whole history. Counted in
+    # SQLite virtual-machine steps (exact, unlike time): a scan of 2,000 rows would cost many times more.
+    from server.web.snapshot import read_snapshot
+
+    codes = ("SR", "TR", "AT")
+    video = add_demo_video(store, frames=60)
+    conn = store.db.conn
+
+    def vm_steps(action) -> int:
+        steps = [0]
+
+        def tick() -> int:
+            steps[0] += 1
+            return 0
+
+        conn.set_progress_handler(tick, 10)
+        try:
+            action()
+        finally:
+            conn.set_progress_handler(None, 0)
+        return steps[0]
+
+    def edit(k: int) -> None:
+        store.set_anchor(video, k % 50, codes[k % 3], "a")  # a new label every time: always one history row
+
+    def one_round(k: int) -> int:
+        return (vm_steps(lambda: edit(k)) + vm_steps(lambda: store.undo(video, "a")) + vm_steps(lambda: store.redo(video, "a"))
+                + vm_steps(lambda: read_snapshot(store, video)) + vm_steps(lambda: store.edits_since(video, 1)))
+
+    for k in range(60):
+        edit(k)
+    few = one_round(60)
+    for k in range(61, 2000):
+        edit(k)
+    assert store.edits_since(video, 0) > 1900
+    many = one_round(2000)
+    assert many <= 1.5 * few, (few, many)
+
+
+def test_a_version_5_history_gets_its_group_numbers_and_undo_count_from_migration_6(db_path: Path) -> None:
+    with open_store(db_path, migrations=MIGRATIONS[:5], clock=FakeClock()) as s:
+        a, b = add_demo_video(s, frames=10), add_demo_video(s, frames=10, fingerprint="fp-b", name="b.mp4")
+        # (video, group, action, undone, discarded): two videos interleaved; on a, group 3 was undone
+        # (group 5 is that undo) and is redoable, group 2 was undone and then discarded by an edit.
+        rows = [(a, 1, "add", 0, 0), (b, 2, "add", 1, 1), (a, 3, "move", 1, 0), (b, 4, "undo", 0, 0),
+                (a, 5, "undo", 0, 0), (b, 6, "import", 0, 0), (b, 6, "import", 0, 0), (a, 7, "add", 0, 0)]
+        s.db.conn.executemany(
+            "INSERT INTO anchor_history (video_id, group_id, action, target, frame_after, label_after, author, at, undone, discarded) "
+            "VALUES (?, ?, ?, 'anchor', 1, 'SR', 'ann', 't', ?, ?)", rows)
+    with open_store(db_path, clock=FakeClock()) as s:
+        seqs = s.db.conn.execute("SELECT video_id, group_id, video_seq FROM anchor_history ORDER BY id").fetchall()
+        assert seqs == [(a, 1, 1), (b, 2, 1), (a, 3, 2), (b, 4, 2), (a, 5, 3), (b, 6, 3), (b, 6, 3), (a, 7, 4)]
+        for video in (a, b):
+            undo, redo, _ = recounted(s, video)
+            assert s.undo_counts(video) == (undo, redo)
+            ends = [0, 1, 2, 3, 4, 5, 7, 8]  # revisions fall between groups (id 6 is inside group 6)
+            assert [s.edits_since(video, r) for r in ends] == [recounted(s, video, r)[2] for r in ends]
+        assert s.undo_counts(a) == (2, 1) and s.undo_counts(b) == (1, 0)
