@@ -90,7 +90,8 @@ class Drive:
 
 
 def drive_scores(pred: list[str], truth: list[str], majority: str) -> dict:
-    """Strict and balanced accuracy, per-class recall and the majority baseline of one drive."""
+    """Strict and balanced accuracy, per-class recall, the majority baseline and the confusion
+    (true label -> predicted label -> frames) of one drive."""
     p, t = np.asarray(pred), np.asarray(truth)
     if p.shape != t.shape:
         raise ValueError(f"{len(pred)} predictions for {len(truth)} truth frames")
@@ -102,6 +103,7 @@ def drive_scores(pred: list[str], truth: list[str], majority: str) -> dict:
         "recall": recall,
         "majority_baseline": round(float((t == majority).mean()), 4),
         "truth_share": {c: round(float((t == c).mean()), 4) for c in CODES},
+        "confusion": {c: {d: int(((t == c) & (p == d)).sum()) for d in CODES} for c in CODES if (t == c).any()},
     }
 
 

@@ -31,12 +31,14 @@ def test_drive_scores_strict_balanced_recall_and_majority() -> None:
     assert s["balanced"] == round((0.75 + 0.5 + 0.0) / 3, 4)
     assert s["majority_baseline"] == 0.5
     assert s["truth_share"] == {"SR": 0.5, "TR": 0.25, "AT": 0.25}
+    assert s["confusion"] == {"SR": {"SR": 3, "TR": 1, "AT": 0}, "TR": {"SR": 1, "TR": 1, "AT": 0},
+                              "AT": {"SR": 2, "TR": 0, "AT": 0}}
 
 
 def test_balanced_accuracy_averages_only_the_classes_the_truth_has() -> None:
     s = generalise.drive_scores(["SR", "AT", "SR"], ["SR", "SR", "SR"], majority="AT")
     assert s["recall"] == {"SR": round(2 / 3, 4)} and s["balanced"] == round(2 / 3, 4)
-    assert s["majority_baseline"] == 0.0
+    assert s["majority_baseline"] == 0.0 and s["confusion"] == {"SR": {"SR": 2, "TR": 0, "AT": 1}}
 
 
 def test_pooled_scores_count_every_frame_of_every_drive() -> None:
