@@ -18,6 +18,7 @@ from annotator.method.transfer import (
     RawFeatures,
     TransferConfig,
     TransferError,
+    anchors_moved_earlier,
     fit_motion_gate,
     fit_transfer,
     gated_labels,
@@ -68,7 +69,7 @@ def _raw(n: int = 30, seed: int = 0) -> RawFeatures:
 def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     raw = _raw()
     anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
-    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0, motion_gate=0.75))
+    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0, motion_gate=0.75), fps=1.0)
     z = model.embed(raw)
     assert z.shape == (30, 6) and np.allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-6)
     path = save_transfer_checkpoint(tmp_path / "checkpoint.pt", model, anchors, raw.n_frames)
@@ -80,7 +81,7 @@ def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     # threshold finds 15 of the 25 TR frames and none of SR, balanced 0.8: a gate at 0.75, not at 0.9.
     assert model.gate is not None and model.gate.label == "TR" and model.gate.balanced_accuracy == 0.8
     assert again.gate == model.gate
-    assert fit_transfer(raw, anchors, TransferConfig(components=4)).gate is None
+    assert fit_transfer(raw, anchors, TransferConfig(components=4), fps=1.0).gate is None
     (tmp_path / "other.pt").write_bytes(b"not a checkpoint")
     assert not is_transfer_checkpoint(tmp_path / "other.pt")
     with pytest.raises(TransferError, match="does not exist"):
@@ -99,6 +100,33 @@ def test_the_motion_gate_takes_the_category_a_turn_rate_threshold_separates() ->
     assert gate is not None and gate.label == "TR" and gate.balanced_accuracy == 1.0
     assert 2.0 <= gate.min_rate < 15.0
     assert gate.applies(_motion([1.0, 14.9, -16.0, 2.0])).tolist() == [False, True, True, False]
+
+
+def test_anchors_moved_earlier_stop_at_frame_zero_and_keep_the_later_of_two_on_one_frame() -> None:
+    anchors = [Anchor(0, "SR"), Anchor(2, "TR"), Anchor(9, "AT")]
+    assert anchors_moved_earlier(anchors, 0) == anchors
+    assert anchors_moved_earlier(anchors, 3) == [Anchor(0, "TR"), Anchor(6, "AT")]
+    assert anchors_moved_earlier([Anchor(9, "AT"), Anchor(4, "SR")], 1) == [Anchor(3, "SR"), Anchor(8, "AT")]
+
+
+def test_the_gate_finds_how_late_the_anchors_are_and_fits_where_the_turns_are() -> None:
+    # The car turns (12 deg/s) on frames 10-19 and 40-49, else drives straight at 1 deg/s, slowing
+    # out of each turn (5 deg/s) on the 3 frames after it; the driver marks every change 3 frames late.
+    rates = np.ones(60)
+    for start in (10, 40):
+        rates[start:start + 10] = 12.0
+        rates[start + 10:start + 13] = 5.0
+    late = [Anchor(0, "SR"), Anchor(13, "TR"), Anchor(23, "SR"), Anchor(43, "TR"), Anchor(53, "SR")]
+    as_marked = fit_motion_gate(_motion(rates), late, min_balanced=0.5)
+    assert as_marked.lag_frames == 0 and as_marked.balanced_accuracy < 1.0
+    assert as_marked.min_rate < 5.0  # as marked, the threshold takes in the slow tails (and misses the turns' starts)
+    gate = fit_motion_gate(_motion(rates), late, min_balanced=0.5, max_lag_frames=5)
+    assert (gate.label, gate.lag_frames, gate.balanced_accuracy) == ("TR", 3, 1.0)
+    assert 5.0 <= gate.min_rate < 12.0  # the slow tails a late anchor adds to each turn are left out
+    assert gate.applies(_motion(rates)).nonzero()[0].tolist() == [*range(10, 20), *range(40, 50)]
+    # Anchors already on the changes: no lag is found (ties go to the smaller lag).
+    on_time = anchors_moved_earlier(late, 3)
+    assert fit_motion_gate(_motion(rates), on_time, min_balanced=0.5, max_lag_frames=5).lag_frames == 0
 
 
 def test_no_gate_when_no_threshold_reaches_the_balanced_accuracy() -> None:
@@ -128,7 +156,7 @@ def test_gated_scores_let_the_gate_decide_its_category_and_the_rest_decide_the_o
 
 def test_a_version_1_checkpoint_reads_as_a_run_without_a_gate(tmp_path) -> None:
     raw = _raw()
-    model = fit_transfer(raw, [Anchor(0, "TR"), Anchor(5, "SR")], TransferConfig(components=4))
+    model = fit_transfer(raw, [Anchor(0, "TR"), Anchor(5, "SR")], TransferConfig(components=4), fps=1.0)
     payload = {"format": CHECKPOINT_FORMAT, "version": 1,
                "config": {"components": 4, "motion_weight": 3.0, "precision": "auto"},
                "axes": torch.from_numpy(np.ascontiguousarray(model.space.axes)), "motion_weight": 3.0,
@@ -151,13 +179,15 @@ def test_transfer_settings_out_of_range_are_refused_with_the_field() -> None:
         TransferConfig(precision="fp16")
     with pytest.raises(TransferError, match="motion_gate must be a balanced accuracy >= 0"):
         TransferConfig(motion_gate=-0.5)
+    with pytest.raises(TransferError, match="gate_max_lag_s must be 0..10 seconds, got -1"):
+        TransferConfig(gate_max_lag_s=-1)
 
 
 def test_fitting_needs_two_labels_and_anchors_inside_the_video() -> None:
     with pytest.raises(TransferError, match="at least two labels"):
-        fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(9, "SR")], TransferConfig())
+        fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(9, "SR")], TransferConfig(), fps=1.0)
     with pytest.raises(TransferError, match="outside the video's 30 frames"):
-        fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(30, "TR")], TransferConfig())
+        fit_transfer(_raw(), [Anchor(0, "SR"), Anchor(30, "TR")], TransferConfig(), fps=1.0)
 
 
 def test_raw_features_round_trip_and_a_stale_file_is_recomputed(tmp_path) -> None:

@@ -15,8 +15,8 @@ a threshold on the odometry's |heading rate| tells that category's reference fra
 rest with a balanced accuracy of at least ``TransferConfig.motion_gate`` on the training video,
 the threshold decides that category alone and the centroids decide among the others
 (``gated_scores``, after the smoothing). Nothing names a category: the gate is learned from the
-anchors. On the MetaDrive yardstick, each of its 7 drives training in turn, it raised the pooled
-new-drive figures from 72.2 % strict / 61.6 % balanced to 76.7 % / 67.5 % (docs/method.md 5d).
+anchors, and its fit also finds how late the driver marked them (``lag_frames``), so the threshold
+sits where the turns are rather than on the slow tail each late anchor adds (docs/method.md 5d).
 
 The checkpoint (``checkpoint.pt``, atomic) holds the config, the fitted axes and the anchors.
 Why not the paper's trained encoder: on a drive it never saw, the encoders trained from one drive's
@@ -135,6 +135,7 @@ class TransferConfig:
     motion_weight: float = 3.0  # weight of |heading rate| / 8 deg/s and speed / median against them
     precision: str = "auto"  # the backbone's: bf16 where the CPU has it fast (train.resolve_precision), else fp32
     motion_gate: float = 0.9  # training balanced accuracy a |heading rate| threshold needs to decide a category; > 1: never
+    gate_max_lag_s: float = 1.5  # the gate's fit tries the anchors moved up to this much earlier (a driver marks late); 0: as marked
 
     def __post_init__(self) -> None:
         if not 0 <= self.motion_gate:
@@ -142,6 +143,8 @@ class TransferConfig:
                                 f"got {self.motion_gate!r}")
         if int(self.components) != self.components or self.components < 1:
             raise TransferError(f"TransferConfig.components must be an integer >= 1, got {self.components!r}")
+        if not 0 <= self.gate_max_lag_s <= 10:
+            raise TransferError(f"TransferConfig.gate_max_lag_s must be 0..10 seconds, got {self.gate_max_lag_s!r}")
         if not self.motion_weight >= 0:
             raise TransferError(f"TransferConfig.motion_weight must be >= 0, got {self.motion_weight!r}")
         if self.precision not in PRECISIONS:
@@ -154,7 +157,8 @@ class MotionGate:
 
     label: str
     min_rate: float  # deg/s, on the odometry's 1 s centred mean (RawFeatures.motion[:, 0])
-    balanced_accuracy: float  # of the threshold on the training video's reference frames
+    balanced_accuracy: float  # of the threshold on the training video's reference frames (anchors moved by lag_frames)
+    lag_frames: int = 0  # how late the anchors were found to be: the fit read them this many frames earlier
 
     def applies(self, motion: np.ndarray) -> np.ndarray:
         """(N,) bool: the frames whose |heading rate| exceeds the threshold."""
@@ -165,27 +169,45 @@ GATE_THRESHOLDS = np.linspace(0.05, 0.95, 91)  # quantiles of the training video
 GATE_MIN_FRAMES = 5  # a category needs this many reference frames to be gated
 
 
-def fit_motion_gate(motion: np.ndarray, anchors: Sequence[Anchor], min_balanced: float) -> MotionGate | None:
+def anchors_moved_earlier(anchors: Sequence[Anchor], frames: int) -> list[Anchor]:
+    """``anchors`` each ``frames`` earlier (none before frame 0; of two that land on one frame, the
+    later-marked one stays): where a driver who marks ``frames`` late meant them."""
+    moved: dict[int, Anchor] = {}
+    for a in sorted(anchors, key=lambda a: a.frame):
+        frame = max(0, int(a.frame) - int(frames))
+        moved[frame] = Anchor(frame, a.label)
+    return [moved[f] for f in sorted(moved)]
+
+
+def fit_motion_gate(motion: np.ndarray, anchors: Sequence[Anchor], min_balanced: float,
+                    max_lag_frames: int = 0) -> MotionGate | None:
     """The category and |heading rate| threshold that best tell that category's reference frames
     (the anchor segments) from all others, by balanced accuracy; None when the best one stays
-    below ``min_balanced``. Ties go to the first label in sorted order and the lower threshold."""
+    below ``min_balanced``.
+
+    A driver marks a change a moment after seeing it, so the anchors are tried as marked and moved
+    0..``max_lag_frames`` frames earlier, and the lag whose segments the motion separates best is
+    kept (``lag_frames``): the threshold is then fitted where the turns really are, not on the
+    slow tail a late anchor adds to each turn. Ties go to the smaller lag, the first label in sorted
+    order and the lower threshold."""
     rate = np.abs(np.asarray(motion, dtype=np.float64)[:, 0])
     labels = sorted({a.label for a in anchors})
-    ref = reference_labels(list(anchors), len(rate), labels)
-    known = ref >= 0
-    if not known.any():
-        return None
-    thresholds = np.unique(np.quantile(rate[known], GATE_THRESHOLDS))
-    above = rate[known][:, None] > thresholds[None, :]  # (frames, thresholds)
     best: MotionGate | None = None
-    for index, label in enumerate(labels):
-        member = ref[known] == index
-        if member.sum() < GATE_MIN_FRAMES or member.all():
+    for lag in range(max(0, int(max_lag_frames)) + 1):
+        ref = reference_labels(anchors_moved_earlier(anchors, lag), len(rate), labels)
+        known = ref >= 0
+        if not known.any():
             continue
-        balanced = 0.5 * (above[member].mean(axis=0) + (~above[~member]).mean(axis=0))
-        k = int(np.argmax(balanced))
-        if best is None or balanced[k] > best.balanced_accuracy:
-            best = MotionGate(label, float(thresholds[k]), float(balanced[k]))
+        thresholds = np.unique(np.quantile(rate[known], GATE_THRESHOLDS))
+        above = rate[known][:, None] > thresholds[None, :]  # (frames, thresholds)
+        for index, label in enumerate(labels):
+            member = ref[known] == index
+            if member.sum() < GATE_MIN_FRAMES or member.all():
+                continue
+            balanced = 0.5 * (above[member].mean(axis=0) + (~above[~member]).mean(axis=0))
+            k = int(np.argmax(balanced))
+            if best is None or balanced[k] > best.balanced_accuracy:
+                best = MotionGate(label, float(thresholds[k]), float(balanced[k]), lag)
     return best if best is not None and best.balanced_accuracy >= min_balanced else None
 
 
@@ -224,15 +246,16 @@ class TransferModel:
         return (v / np.where(norms > 1e-12, norms, 1.0)).astype(np.float32)
 
 
-def fit_transfer(raw: RawFeatures, anchors: Sequence[Anchor], config: TransferConfig) -> TransferModel:
-    """The training video's feature space. The anchors are checked (two labels at least) but the
-    axes come from all its frames: they describe the video, the anchors only name its parts."""
+def fit_transfer(raw: RawFeatures, anchors: Sequence[Anchor], config: TransferConfig, fps: float) -> TransferModel:
+    """The training video's feature space and motion gate (``fps``: the video's, for the gate's
+    lag search). The anchors are checked (two labels at least) but the axes come from all its
+    frames: they describe the video, the anchors only name its parts."""
     if len({a.label for a in anchors}) < 2:
         raise TransferError("the transfer preset needs anchors of at least two labels")
     if any(not 0 <= a.frame < raw.n_frames for a in anchors):
         raise TransferError(f"an anchor lies outside the video's {raw.n_frames} frames")
     components = min(config.components, raw.n_frames - 1, raw.appearance.shape[1])
-    gate = fit_motion_gate(raw.motion, anchors, config.motion_gate)
+    gate = fit_motion_gate(raw.motion, anchors, config.motion_gate, int(round(config.gate_max_lag_s * fps)))
     return TransferModel(config, FeatureSpace.fit(raw.appearance, components, config.motion_weight), gate)
 
 

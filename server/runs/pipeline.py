@@ -49,6 +49,7 @@ from annotator.method.transfer import (
     MotionGate,
     RawFeatures,
     TransferConfig,
+    anchors_moved_earlier,
     fit_transfer,
     gated_labels,
     load_raw_features,
@@ -283,10 +284,14 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             return out
         hooks.say("profiling")
         ref = reference_labels(snapshot.anchors, cache.n_frames, codes)
+        # Profiles and centroids from the segments where the driver meant them: a transfer run's
+        # gate found how late the anchors are (0 for other runs); the review's reference stays as marked.
+        lag = 0 if gate is None else gate.lag_frames
+        fit_ref = reference_labels(anchors_moved_earlier(snapshot.anchors, lag), cache.n_frames, codes) if lag else ref
         ds = ds_histograms(z, z, bins=profile.bins)
         typical = {i: snapshot.typical_frames.get(code) for i, code in enumerate(codes)}
-        profiles = build_profiles(ds, typical, ref, sigma=profile.sigma, min_members=profile.min_members)
-        centroids = class_centroids(z, ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
+        profiles = build_profiles(ds, typical, fit_ref, sigma=profile.sigma, min_members=profile.min_members)
+        centroids = class_centroids(z, fit_ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
         save_profiles(profiles_path(data, run.id), profiles, centroids, codes, profile)
         if profile.rule == "ds_scp":
             scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
@@ -350,7 +355,7 @@ def _fit_transfer_run(data: DataDir, video: Video, cache: FrameCache, anchors: l
     if hooks.should_stop is not None and hooks.should_stop():
         return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), np.zeros((0, 0)), None, None
     hooks.say("fitting")
-    model = fit_transfer(raw, anchors, config)
+    model = fit_transfer(raw, anchors, config, cache.fps)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = save_transfer_checkpoint(out_dir / "checkpoint.pt", model, anchors, raw.n_frames)
     return TrainResult(path, [], 0, time.perf_counter() - started, False), model.embed(raw), model.gate, raw.motion
