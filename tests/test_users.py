@@ -22,12 +22,13 @@ def db(tmp_path: Path) -> Path:
 
 def test_version_3_file_upgrades_to_users_keeping_every_row(db: Path) -> None:
     with open_store(db, migrations=MIGRATIONS[:3], clock=FakeClock()) as s:
-        video = s.add_video("/v.mp4", "v.mp4", "fp", 10.0, 20, 64, 48)
-        s.set_anchor(video.id, 3, "SR", "ann")
+        s.add_video("/v.mp4", "v.mp4", "fp", 10.0, 20, 64, 48)
+        s.rename_category("SR", "straight")  # (anchor edits write schema 6's history columns)
     before = dump(db)
     with open_store(db, clock=FakeClock()) as s:
         assert user_version(s.db.conn) == len(MIGRATIONS)
-        assert set(before) <= set(dump(db))
+        # Every old row and table is kept; schema 6 adds a column to anchor_history's definition.
+        assert {line for line in before if not line.startswith("CREATE TABLE anchor_history")} <= set(dump(db))
         assert s.users() == []
 
 

@@ -257,8 +257,9 @@ class AnnotatorApp:
         return snapshot
 
     def later(self, action: Callable[[], None]) -> None:
-        """Run ``action`` with the next fan-out (at once after a quiet spell; the same action asked
-        for many times meanwhile runs once): a change every page shows, e.g. a verdict."""
+        """Run ``action`` with the next fan-out (on the fan-out thread, at once after a quiet spell;
+        the same action asked for many times meanwhile runs once): a change every page shows, e.g. a
+        verdict."""
         with self._later_lock:
             self._later[action] = None
         if self.fan_out is None:
