@@ -385,3 +385,34 @@ def test_smoothing_window_is_the_nearest_odd_frame_count():
     assert labelling.smoothing_window(0.5, 10) == 5
     with pytest.raises(ds.ProfilingError, match="fps > 0"):
         labelling.smoothing_window(1.0, 0)
+
+
+def test_the_compiled_js_kernel_matches_numpy_and_gives_exact_zeros(monkeypatch) -> None:
+    import annotator.method.labelling as labelling
+
+    if labelling._numba_js_kernel() is None:
+        pytest.skip("numba is not installed: only the numpy path exists")
+    rng = np.random.default_rng(3)
+    P = rng.random((3000, 50))
+    P[5, :10] = 0.0
+    Q = np.vstack([P[7], P[2999], rng.random(50)])
+    compiled = js_divergence_matrix(P, Q)  # 450,000 terms: the kernel
+    monkeypatch.setattr(labelling, "_JS_KERNEL_MIN_TERMS", 10**12)
+    plain = js_divergence_matrix(P, Q)  # numpy
+    np.testing.assert_allclose(compiled, plain, rtol=0, atol=1e-13)
+    assert compiled[7, 0] == 0.0 and compiled[2999, 1] == 0.0  # a row against itself, exactly
+
+
+def test_build_profiles_in_one_pass_equals_each_category_on_its_own() -> None:
+    rng = np.random.default_rng(4)
+    ds = rng.random((400, 20)) ** 4
+    ds /= ds.sum(axis=1, keepdims=True)
+    ref = np.repeat([0, 1, 2, 3], 100)
+    built = build_profiles(ds, {0: 10, 1: None, 2: 250, 3: 399}, ref, sigma=0.08, min_members=5)
+    for c, frame in enumerate(built.typical_frames):
+        alone = scene_category_profile(ds, frame, sigma=0.08, min_members=5)
+        np.testing.assert_array_equal(built.profiles[c], alone.profile)
+        np.testing.assert_array_equal(built.results[c].members, alone.members)
+    assert built.auto_chosen == [False, True, False, False]
+    with pytest.raises(ProfilingError, match=r"typical_frame 400 is outside the training video \(0..399\)"):
+        build_profiles(ds, {0: 400}, ref)

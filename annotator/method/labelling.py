@@ -17,7 +17,10 @@ Pure functions over L2-normalised embeddings ``z`` (N, D) and DS histograms (``d
 
 from __future__ import annotations
 
+import functools
+import os
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
@@ -100,8 +103,10 @@ def js_divergence(p: np.ndarray, q: np.ndarray, eps: float = DEFAULT_JS_EPS) -> 
 def js_divergence_matrix(P: np.ndarray, Q: np.ndarray, eps: float = DEFAULT_JS_EPS) -> np.ndarray:
     """Pairwise JS-D (base 2): (N, bins) x (C, bins) -> (N, C) float64.
 
-    Uses JS = H(m) - (H(p) + H(q)) / 2 with the row entropies computed once; chunked over N so
-    the N x C x bins mixture never exceeds ~4 M terms at a time.
+    Uses JS = H(m) - (H(p) + H(q)) / 2. With numba (and enough work) a compiled kernel does it in
+    one pass per row on every core, without the N x C x bins mixture array; otherwise numpy,
+    chunked over N so the mixture never exceeds ~4 M terms at a time. Both give 0 exactly for
+    equal rows and agree to ~1e-15.
     """
     if eps <= 0:
         raise ProfilingError(f"eps: expected a positive smoothing constant, got {eps!r}")
@@ -111,6 +116,9 @@ def js_divergence_matrix(P: np.ndarray, Q: np.ndarray, eps: float = DEFAULT_JS_E
         raise ProfilingError(f"P and Q must be 2-D (N, bins) and (C, bins); got {a.shape} and {b.shape}")
     if a.shape[1] != b.shape[1]:
         raise ProfilingError(f"P has {a.shape[1]} bins but Q has {b.shape[1]}")
+    kernel = _numba_js_kernel() if a.size * b.shape[0] >= _JS_KERNEL_MIN_TERMS else None
+    if kernel is not None:
+        return np.clip(_js_with_kernel(kernel, a, b), 0.0, 1.0)
     h_a = _entropy_bits(a)
     h_b = _entropy_bits(b)
     out = np.empty((a.shape[0], b.shape[0]), dtype=np.float64)
@@ -119,6 +127,57 @@ def js_divergence_matrix(P: np.ndarray, Q: np.ndarray, eps: float = DEFAULT_JS_E
         m = 0.5 * (a[s : s + step, None, :] + b[None, :, :])
         out[s : s + step] = _entropy_bits(m) - 0.5 * (h_a[s : s + step, None] + h_b[None, :])
     return np.clip(out, 0.0, 1.0)
+
+
+# Below this many N x C x bins terms numpy is as quick as starting the compiled kernel's threads.
+_JS_KERNEL_MIN_TERMS = 2**16
+
+
+def _js_rows_kernel(a, b, out, start, stop):  # pragma: no cover - compiled by numba
+    """out[i, c] = H((a_i + b_c) / 2) - (H(a_i) + H(b_c)) / 2 for rows start..stop-1 of ``a``;
+    every entropy summed in the same order, so equal rows give exactly 0."""
+    bins = a.shape[1]
+    h_b = np.empty(b.shape[0])
+    for c in range(b.shape[0]):
+        h = 0.0
+        for k in range(bins):
+            h -= b[c, k] * np.log2(b[c, k])
+        h_b[c] = h
+    for i in range(start, stop):
+        h_a = 0.0
+        for k in range(bins):
+            h_a -= a[i, k] * np.log2(a[i, k])
+        for c in range(b.shape[0]):
+            h_m = 0.0
+            for k in range(bins):
+                m = 0.5 * (a[i, k] + b[c, k])
+                h_m -= m * np.log2(m)
+            out[i, c] = h_m - 0.5 * (h_a + h_b[c])
+
+
+@functools.lru_cache(maxsize=1)
+def _numba_js_kernel():
+    """The compiled JS-D kernel (serial, releases the GIL), or None without numba."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    return numba.njit(nogil=True, cache=True)(_js_rows_kernel)
+
+
+def _js_with_kernel(kernel, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The kernel over row blocks on one thread per core (it releases the GIL)."""
+    n = a.shape[0]
+    out = np.empty((n, b.shape[0]), dtype=np.float64)
+    threads = max(1, min(torch.get_num_threads(), os.cpu_count() or 1, n))
+    if threads == 1:
+        kernel(a, b, out, 0, n)
+        return out
+    step = -(-n // threads)
+    with ThreadPoolExecutor(threads, thread_name_prefix="js-d") as pool:
+        for done in [pool.submit(kernel, a, b, out, s, min(n, s + step)) for s in range(0, n, step)]:
+            done.result()
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,30 +196,46 @@ class ScpResult:
     note: str
 
 
+def _training_ds(ds_all: np.ndarray) -> np.ndarray:
+    ds = np.asarray(ds_all)
+    if ds.ndim != 2 or ds.shape[0] == 0:
+        raise ProfilingError(f"ds_all: expected (N, bins) DS of the training frames, got shape {ds.shape}")
+    return ds
+
+
+def _check_typical_frame(typical_frame: object, n: int) -> None:
+    if not isinstance(typical_frame, (int, np.integer)) or not 0 <= typical_frame < n:
+        raise ProfilingError(f"typical_frame {typical_frame!r} is outside the training video (0..{n - 1})")
+
+
 def scene_category_profile(
     ds_all: np.ndarray,
     typical_frame: int,
     sigma: float = DEFAULT_SIGMA,
     min_members: int = DEFAULT_MIN_MEMBERS,
     eps: float = DEFAULT_JS_EPS,
+    divergences: np.ndarray | None = None,
 ) -> ScpResult:
     """Algorithm 1: scp(c) = mean of ds(p) over training frames p with JS(ds(q_c), ds(p)) < sigma.
 
     ``ds_all`` is DS of every training frame (N, bins); ``typical_frame`` is q_c. q_c itself
     always qualifies (JS = 0). When fewer than ``min_members`` frames qualify, the
     ``min_members`` frames of smallest JS-D (ties: lower frame first) are averaged instead and
-    ``fallback_used`` / ``note`` say so.
+    ``fallback_used`` / ``note`` say so. ``divergences``: JS(ds(q_c), ds(p)) for every p when
+    the caller has them already (``build_profiles`` computes every category's in one pass).
     """
     _check_sigma(sigma)
-    ds = np.asarray(ds_all)
-    if ds.ndim != 2 or ds.shape[0] == 0:
-        raise ProfilingError(f"ds_all: expected (N, bins) DS of the training frames, got shape {ds.shape}")
+    ds = _training_ds(ds_all)
     n = ds.shape[0]
-    if not isinstance(typical_frame, (int, np.integer)) or not 0 <= typical_frame < n:
-        raise ProfilingError(f"typical_frame {typical_frame!r} is outside the training video (0..{n - 1})")
+    _check_typical_frame(typical_frame, n)
     if not isinstance(min_members, (int, np.integer)) or min_members < 1:
         raise ProfilingError(f"min_members: expected a positive integer, got {min_members!r}")
-    div = js_divergence_matrix(ds, ds[typical_frame : typical_frame + 1], eps)[:, 0]
+    if divergences is None:
+        div = js_divergence_matrix(ds, ds[typical_frame : typical_frame + 1], eps)[:, 0]
+    else:
+        div = np.array(divergences, dtype=np.float64)
+        if div.shape != (n,):
+            raise ProfilingError(f"divergences: expected one JS-D per training frame ({n}), got shape {div.shape}")
     div[typical_frame] = 0.0  # exact, whatever the rounding of H(m) - H(p)
     members = np.flatnonzero(div < sigma)
     want = min(int(min_members), n)
@@ -248,7 +323,7 @@ def build_profiles(
     keys = sorted(typical_frames)
     if keys != list(range(len(keys))) or not keys:
         raise ProfilingError(f"typical_frames: expected keys 0..C-1 (category indices), got {keys}")
-    profiles, results, chosen, auto, notes = [], [], [], [], []
+    chosen, auto, picks = [], [], []
     for c in keys:
         frame = typical_frames[c]
         pick_note = ""
@@ -256,11 +331,18 @@ def build_profiles(
             if reference_labels is None:
                 raise ProfilingError(f"category {c} has no typical frame and no reference_labels to choose one from")
             frame, pick_note = choose_typical_frame(ds_train, reference_labels, c, max_candidates)
-        res = scene_category_profile(ds_train, int(frame), sigma, min_members)
-        profiles.append(res.profile)
-        results.append(res)
+        _check_typical_frame(frame, _training_ds(ds_train).shape[0])
         chosen.append(int(frame))
         auto.append(bool(pick_note))
+        picks.append(pick_note)
+    _check_sigma(sigma)
+    # Every category's JS-D to its typical frame in one pass over the training frames.
+    divergences = js_divergence_matrix(ds_train, _training_ds(ds_train)[chosen])
+    profiles, results, notes = [], [], []
+    for c, frame, pick_note in zip(keys, chosen, picks):
+        res = scene_category_profile(ds_train, frame, sigma, min_members, divergences=divergences[:, c])
+        profiles.append(res.profile)
+        results.append(res)
         notes.append(f"{pick_note}; {res.note}" if pick_note else res.note)
     return Profiles(np.stack(profiles), results, chosen, auto, notes)
 
