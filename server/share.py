@@ -33,7 +33,7 @@ import aiohttp
 from aiohttp import WSMsgType, web
 
 from annotator.core.errors import UserError
-from store import open_store
+from store import Store, open_store
 
 from .web.identity import TICKET_HEADER, Tickets
 
@@ -322,6 +322,7 @@ class ShareServer:
         self.port = port
         self._loop = asyncio.new_event_loop()
         self._runner: web.AppRunner | None = None
+        self._store: Store | None = None  # the tokens' store connection, closed by stop()
         self._thread = threading.Thread(target=self._loop.run_forever, name="scenemark-share", daemon=True)
 
     @classmethod
@@ -356,9 +357,8 @@ class ShareServer:
         await self._runner.setup()
         site = web.TCPSite(self._runner, self.host, self.port, ssl_context=self.tls)
         await site.start()
-        sockets = site._server.sockets if site._server is not None else ()  # type: ignore[union-attr]
-        if sockets:
-            self.port = sockets[0].getsockname()[1]  # port 0: the one the OS chose
+        if self._runner.addresses:
+            self.port = self._runner.addresses[0][1]  # port 0: the one the OS chose
 
     @property
     def url(self) -> str:
@@ -383,6 +383,5 @@ class ShareServer:
         if self._thread.is_alive():
             self._thread.join(5)
         self._loop.close()
-        store = getattr(self, "_store", None)
-        if store is not None:
-            store.close()
+        if self._store is not None:
+            self._store.close()

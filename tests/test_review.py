@@ -422,3 +422,16 @@ def test_predictions_download_in_every_format(env) -> None:
                 assert [line.split(",")[1] for line in lines[1:]] == list(store.predictions(run.id, video.id).labels)
     finally:
         app.close()
+
+
+def test_recent_keeps_the_newest_keys_and_makes_each_value_once() -> None:
+    from server.web.review_data import Recent
+
+    made: list[str] = []
+    recent = Recent(2)
+
+    def make(key: str):
+        return lambda: made.append(key) or key.upper()
+
+    assert [recent.get_or_make(k, make(k)) for k in ("a", "b", "a", "c", "b", "a")] == ["A", "B", "A", "C", "B", "A"]
+    assert made == ["a", "b", "c", "a"]  # "a" made again only after "b" and "c" pushed it out

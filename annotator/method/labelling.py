@@ -323,6 +323,7 @@ def build_profiles(
     keys = sorted(typical_frames)
     if keys != list(range(len(keys))) or not keys:
         raise ProfilingError(f"typical_frames: expected keys 0..C-1 (category indices), got {keys}")
+    n = _training_ds(ds_train).shape[0]
     chosen, auto, picks = [], [], []
     for c in keys:
         frame = typical_frames[c]
@@ -331,13 +332,13 @@ def build_profiles(
             if reference_labels is None:
                 raise ProfilingError(f"category {c} has no typical frame and no reference_labels to choose one from")
             frame, pick_note = choose_typical_frame(ds_train, reference_labels, c, max_candidates)
-        _check_typical_frame(frame, _training_ds(ds_train).shape[0])
+        _check_typical_frame(frame, n)
         chosen.append(int(frame))
         auto.append(bool(pick_note))
         picks.append(pick_note)
     _check_sigma(sigma)
     # Every category's JS-D to its typical frame in one pass over the training frames.
-    divergences = js_divergence_matrix(ds_train, _training_ds(ds_train)[chosen])
+    divergences = js_divergence_matrix(ds_train, np.asarray(ds_train)[chosen])
     profiles, results, notes = [], [], []
     for c, frame, pick_note in zip(keys, chosen, picks):
         res = scene_category_profile(ds_train, frame, sigma, min_members, divergences=divergences[:, c])

@@ -287,7 +287,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         # Profiles and centroids from the segments where the driver meant them: a transfer run's
         # gate found how late the anchors are (0 for other runs); the review's reference stays as marked.
         lag = 0 if gate is None else gate.lag_frames
-        fit_ref = reference_labels(anchors_moved_earlier(snapshot.anchors, lag), cache.n_frames, codes) if lag else ref
+        fit_ref = reference_labels(anchors_moved_earlier(snapshot.anchors, lag), cache.n_frames, codes)
         ds = ds_histograms(z, z, bins=profile.bins)
         typical = {i: snapshot.typical_frames.get(code) for i, code in enumerate(codes)}
         profiles = build_profiles(ds, typical, fit_ref, sigma=profile.sigma, min_members=profile.min_members)

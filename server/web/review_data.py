@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -151,6 +151,29 @@ def frame_ds(data: ReviewData, frame: int) -> np.ndarray | None:
 # ----------------------------------------------------------------------------- the hub (one per app)
 
 
+class Recent:
+    """A small thread-safe map that forgets its oldest key past ``size``: results every page of a
+    shared server would otherwise compute again. Two threads missing at once may both compute; the
+    values are equal, and the later one is kept."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._items: dict[Any, Any] = {}
+        self._lock = threading.Lock()
+
+    def get_or_make(self, key: Any, make: Callable[[], Any]) -> Any:
+        """The value kept under ``key``, else ``make()`` kept under it."""
+        with self._lock:
+            if key in self._items:
+                return self._items[key]
+        value = make()
+        with self._lock:
+            self._items[key] = value
+            while len(self._items) > self.size:
+                self._items.pop(next(iter(self._items)))
+        return value
+
+
 @dataclass
 class ReviewHub:
     """What every browser's review shares: the job manager, review data and the job being watched."""
@@ -160,11 +183,12 @@ class ReviewHub:
     train_overrides: dict[str, Any] = field(default_factory=dict)  # TrainConfig overrides (tests: steps=2)
     progress: JobProgress | None = None  # the newest or last job on the app's video
     _watched_job: int | None = None
-    _inputs: dict[tuple[int, int], tuple[str, ReviewInputs]] = field(default_factory=dict, repr=False)
-    _ds_cache: dict[tuple[int, int, int], np.ndarray | None] = field(default_factory=dict, repr=False)
-    _strip_cache: dict[tuple, np.ndarray] = field(default_factory=dict, repr=False)
-    _scores_cache: dict[tuple, tuple] = field(default_factory=dict, repr=False)
-    _stale_cache: dict[tuple[int, int], int] = field(default_factory=dict, repr=False)
+    # What every page would otherwise compute again on each fan-out, kept for the newest few keys.
+    _inputs: Recent = field(default_factory=lambda: Recent(4), repr=False)
+    _ds_cache: Recent = field(default_factory=lambda: Recent(256), repr=False)
+    _strip_cache: Recent = field(default_factory=lambda: Recent(8), repr=False)
+    _scores_cache: Recent = field(default_factory=lambda: Recent(8), repr=False)
+    _stale_cache: Recent = field(default_factory=lambda: Recent(1), repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
     _verdicts: dict[tuple[int, int], dict[tuple[int, int], Verdict]] = field(default_factory=dict, repr=False)
     _catalog: tuple[int, tuple[str, ...], tuple[str, ...]] | None = field(default=None, repr=False)
@@ -200,16 +224,8 @@ class ReviewHub:
         stamp = self.store.prediction_stamp(run.id, video_id)
         if stamp is None:
             return None
-        with self._lock:
-            cached = self._inputs.get((run.id, video_id))
-            if cached is not None and cached[0] == stamp:
-                return cached[1]
-            inputs = load_review_inputs(self.store, self.app.data, run, video_id)
-            if inputs is not None:
-                self._inputs[(run.id, video_id)] = (stamp, inputs)
-                while len(self._inputs) > 4:
-                    self._inputs.pop(next(iter(self._inputs)))
-            return inputs
+        return self._inputs.get_or_make((run.id, video_id, stamp),
+                                        lambda: load_review_inputs(self.store, self.app.data, run, video_id))
 
     def verdicts(self, run_id: int, video_id: int) -> dict[tuple[int, int], Verdict]:
         """The stored verdicts of a run on a video, span -> Verdict (cached until one changes)."""
@@ -246,59 +262,31 @@ class ReviewHub:
     def frame_ds(self, data: ReviewData, frame: int) -> np.ndarray | None:
         """``frame_ds`` of a frame, computed once for every page showing it (it depends on the run and
         the frame only, not on the anchors)."""
-        key = (data.run.id, data.video_id, frame)
-        with self._lock:
-            if key in self._ds_cache:
-                return self._ds_cache[key]
-        ds = frame_ds(data, frame)
-        with self._lock:
-            self._ds_cache[key] = ds
-            while len(self._ds_cache) > 256:
-                self._ds_cache.pop(next(iter(self._ds_cache)))
-        return ds
+        return self._ds_cache.get_or_make((data.run.id, data.video_id, frame), lambda: frame_ds(data, frame))
 
     def strip(self, data: ReviewData, verdicts: Mapping[tuple[int, int], str], colors: Mapping[str, str], width: int,
               height: int) -> np.ndarray:
         """The prediction strip, drawn once for every page with the same review and size (read-only)."""
+        from .review_text import prediction_strip
+
+        def draw() -> np.ndarray:
+            drawn = prediction_strip(data.pred, data.codes, colors, data.spans, verdicts, width, height)
+            drawn.setflags(write=False)
+            return drawn
+
         key = (data.run.id, data.video_id, data.revision, tuple(sorted(verdicts.items())), tuple(sorted(colors.items())),
                width, height)
-        with self._lock:
-            found = self._strip_cache.get(key)
-        if found is None:
-            from .review_text import prediction_strip
-
-            found = prediction_strip(data.pred, data.codes, colors, data.spans, verdicts, width, height)
-            found.setflags(write=False)
-            with self._lock:
-                self._strip_cache[key] = found
-                while len(self._strip_cache) > 8:
-                    self._strip_cache.pop(next(iter(self._strip_cache)))
-        return found
+        return self._strip_cache.get_or_make(key, draw)
 
     def staleness(self, run: Run, revision: int) -> int:
-        """Anchor edits since ``run`` trained, at the video's ``revision``: counted once per revision
-        for every page (the count reads every edit since the run)."""
-        key = (run.id, revision)
-        with self._lock:
-            if key in self._stale_cache:
-                return self._stale_cache[key]
-        count = self.jobs.staleness(run.id)
-        with self._lock:
-            self._stale_cache = {key: count}
-        return count
+        """Anchor edits since ``run`` trained, at the video's ``revision``: read once per revision for
+        every page, not by each page on each fan-out."""
+        return self._stale_cache.get_or_make((run.id, revision), lambda: self.jobs.staleness(run.id))
 
     def scores_and_table(self, data: ReviewData, verdicts: Mapping[tuple[int, int], str]) -> tuple[dict, TableOne]:
         """``data.scores`` and ``data.table`` with these verdicts, computed once for every page."""
         key = (data.run.id, data.video_id, data.revision, tuple(sorted(verdicts.items())))
-        with self._lock:
-            found = self._scores_cache.get(key)
-        if found is None or found[0] is not data:
-            found = (data, data.scores(verdicts), data.table(verdicts))
-            with self._lock:
-                self._scores_cache[key] = found
-                while len(self._scores_cache) > 8:
-                    self._scores_cache.pop(next(iter(self._scores_cache)))
-        return found[1], found[2]
+        return self._scores_cache.get_or_make(key, lambda: (data.scores(verdicts), data.table(verdicts)))
 
     def _refresh_reviews(self) -> None:
         """Every page reviewing a run on the app's video shows its current verdicts."""
@@ -429,6 +417,3 @@ class ReviewHub:
                 panel.notify(f"run {run.id} finished", "its predictions are on the page", "green")
             else:
                 panel.notify(f"run {run.id} {progress.status}", progress.error or "", "red" if progress.status == "failed" else "yellow")
-
-
-

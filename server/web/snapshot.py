@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from annotator.core.anchors import Anchor
 from annotator.core.categories import Category
@@ -46,8 +46,3 @@ def read_snapshot(store: Store, video_id: int, seq: int = 0) -> VideoSnapshot:
         redo,
         seq,
     )
-
-
-def with_seq(snapshot: VideoSnapshot, seq: int) -> VideoSnapshot:
-    """The same snapshot numbered ``seq``."""
-    return replace(snapshot, seq=seq)

@@ -14,6 +14,8 @@ sides, visible on any colour). The static part (everything but the cursor) is ca
 
 from __future__ import annotations
 
+import functools
+
 import threading
 from dataclasses import dataclass, field
 from typing import Mapping, Sequence
@@ -120,24 +122,12 @@ def draw_cursor(static: np.ndarray, frame: int, n_frames: int) -> np.ndarray:
     return out
 
 
-_shared_static: dict[tuple, np.ndarray] = {}  # the static layers every browser of a video draws alike
-_shared_lock = threading.Lock()
-_SHARED_KEEP = 8
-
-
+@functools.lru_cache(maxsize=8)
 def shared_static(anchors: tuple[Anchor, ...], n_frames: int, colors: tuple[tuple[str, str], ...], width: int,
                   height: int, cuts: tuple[int, ...]) -> np.ndarray:
     """``render_static`` computed once for all browsers showing the same anchors (read-only result)."""
-    key = (anchors, n_frames, colors, width, height, cuts)
-    with _shared_lock:
-        found = _shared_static.get(key)
-    if found is None:
-        found = render_static(anchors, n_frames, dict(colors), width, height, cuts)
-        found.setflags(write=False)
-        with _shared_lock:
-            _shared_static[key] = found
-            while len(_shared_static) > _SHARED_KEEP:
-                _shared_static.pop(next(iter(_shared_static)))
+    found = render_static(anchors, n_frames, dict(colors), width, height, cuts)
+    found.setflags(write=False)
     return found
 
 
