@@ -43,6 +43,7 @@ import numpy as np
 from annotator.core.anchors import Anchor, reference_labels
 from annotator.core.machine import cpu_description, machine_line
 from annotator.media.joined import write_manifest
+from annotator.method.confidence import calibration_error, error_auroc, errors_found
 from annotator.method.train import TrainConfig
 from server.runs import pipeline
 from server.runs.demo import prepare_demo
@@ -114,6 +115,22 @@ def ahead_recall(pred: list[str], truth: list[str], ahead: np.ndarray | None) ->
     p, t = np.asarray(pred), np.asarray(truth)
     seen = (t == "AT") & np.asarray(ahead, bool)
     return round(float((p[seen] == "AT").mean()), 4) if seen.any() else None
+
+
+def doubt_scores(confidence: np.ndarray | None, pred: list[str], truth: list[str]) -> dict | None:
+    """How well the run's confidence finds its wrong frames on a drive (truth known): the share of
+    the wrong frames among the 10/20/50 % least sure frames beside frame order, the AUROC, the
+    mean confidence against the share right, and the calibration error; None without a confidence."""
+    if confidence is None:
+        return None
+    wrong = np.asarray(pred) != np.asarray(truth)
+    return {"found": errors_found(confidence, wrong), "auroc": _round(error_auroc(confidence, wrong)),
+            "mean_confidence": round(float(confidence.mean()), 4), "share_right": round(float((~wrong).mean()), 4),
+            "calibration_error": _round(calibration_error(confidence, ~wrong))}
+
+
+def _round(x: float | None) -> float | None:
+    return None if x is None else round(x, 4)
 
 
 def pooled_scores(per_drive: list[tuple[list[str], list[str]]], majority: str) -> dict:
@@ -304,18 +321,24 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
                   "step_seconds": round(seconds / n_steps, 3) if n_steps else None,
                   "train_drive": drive_scores(list(store.predictions(run.id, video.id).labels), train.truth, majority),
                   "new": {}}
-        pooled, ahead_masks = [], []
+        pooled, ahead_masks, confidences = [], [], []
         for drive in new:
             pipeline.predict_video(store, data, run.id, videos[drive.name].id)
-            pred = list(store.predictions(run.id, videos[drive.name].id).labels)
+            stored = store.predictions(run.id, videos[drive.name].id)
+            pred = list(stored.labels)
             keep = [i for i, t in enumerate(drive.truth) if t]  # frames before a first by-eye anchor have no truth
             pred, truth = [pred[i] for i in keep], [drive.truth[i] for i in keep]
+            confidence = None if stored.confidence is None else stored.confidence[keep]
             result["new"][drive.name] = drive_scores(pred, truth, majority)
+            result["new"][drive.name]["doubt"] = doubt_scores(confidence, pred, truth)
+            confidences.append(confidence)
             ahead = None if drive.at_ahead is None else drive.at_ahead[keep]
             result["new"][drive.name]["recall_at_ahead"] = ahead_recall(pred, truth, ahead)
             pooled.append((pred, truth))
             ahead_masks.append(np.zeros(len(keep), bool) if ahead is None else ahead)
         result["new_pooled"] = pooled_scores(pooled, majority)
+        result["new_pooled"]["doubt"] = None if any(c is None for c in confidences) else doubt_scores(
+            np.concatenate(confidences), [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t])
         has_causes = any(d.at_ahead is not None for d in new)
         result["new_pooled"]["recall_at_ahead"] = ahead_recall(
             [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t],
@@ -335,6 +358,13 @@ def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
         mean[preset] = {key: round(float(np.mean([p[key] for p in pooled])), 4) for key in ("strict", "balanced", "majority_baseline")}
         mean[preset]["recall"] = {c: round(float(np.mean([p["recall"][c] for p in pooled if c in p["recall"]])), 4)
                                   for c in CODES if any(c in p["recall"] for p in pooled)}
+        doubts = [p["doubt"] for p in pooled if p.get("doubt")]
+        if doubts:
+            mean[preset]["doubt"] = {
+                "auroc": round(float(np.mean([d["auroc"] for d in doubts if d["auroc"] is not None])), 4),
+                "found_at_0.2": round(float(np.mean([d["found"]["0.2"]["doubt"] for d in doubts])), 4),
+                "frame_order_at_0.2": round(float(np.mean([d["found"]["0.2"]["frame_order"] for d in doubts])), 4),
+                "calibration_error": round(float(np.mean([d["calibration_error"] for d in doubts])), 4)}
     return mean
 
 
@@ -349,7 +379,9 @@ def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str
     for preset, m in mean.items():
         log(f"metadrive, each of {len(drives)} drives training in turn · {preset}: mean of the pooled new drives: strict "
             f"{100 * m['strict']:5.1f}  balanced {100 * m['balanced']:5.1f}  majority {100 * m['majority_baseline']:5.1f}  "
-            "recall " + " ".join(f"{c} {100 * v:5.1f}" for c, v in m["recall"].items()))
+            "recall " + " ".join(f"{c} {100 * v:5.1f}" for c, v in m["recall"].items())
+            + ("" if "doubt" not in m else f" · doubt AUROC {m['doubt']['auroc']:.2f}, least sure 20 % hold "
+               f"{100 * m['doubt']['found_at_0.2']:.0f} % of errors (frame order {100 * m['doubt']['frame_order_at_0.2']:.0f} %)"))
     groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "presets": mean}
     return groups
 
@@ -359,6 +391,11 @@ def format_result(group: str, preset: str, r: dict) -> str:
         rec = " ".join(f"{c} {100 * v:5.1f}" for c, v in s["recall"].items())
         if s.get("recall_at_ahead") is not None:
             rec += f" (AT ahead {100 * s['recall_at_ahead']:5.1f})"
+        if (d := s.get("doubt")) and d["auroc"] is not None:
+            found = d["found"]["0.2"]
+            rec += (f" · doubt AUROC {d['auroc']:.2f}, least sure 20 % hold {100 * found['doubt']:.0f} % of errors "
+                    f"(frame order {100 * found['frame_order']:.0f} %), sure {100 * d['mean_confidence']:.0f} % / "
+                    f"right {100 * d['share_right']:.0f} %")
         return (f"  {name:<22} strict {100 * s['strict']:5.1f}  balanced {100 * s['balanced']:5.1f}  "
                 f"majority {100 * s['majority_baseline']:5.1f}  recall {rec}")
     work = f"{r['steps']} steps, {r['train_seconds']} s training ({r['step_seconds']} s a step)" if r["steps"] else \

@@ -264,6 +264,7 @@ def cmd_predictions_export(args: argparse.Namespace) -> int:
             labels=list(pred.labels),
             codes=list(pred.codes),
             divergences=pred.divergences,
+            confidence=pred.confidence,
             video=VideoInfo(video.name, video.frame_count, video.fps, video.fingerprint),
             categories=store.categories(),
             run_id=args.run,
@@ -589,6 +590,21 @@ def _pct(v: float | None) -> str:
     return "-" if v is None else f"{v:.2f} %"
 
 
+def confidence_lines(c: dict | None) -> list[str]:
+    """The report's confidence lines (none for a run without a calibration)."""
+    if c is None:
+        return ["  confidence: none stored (a run from before calibrated confidence, or too few anchors to hold out)"]
+    cal = c["calibration"]
+    lines = [f"  confidence: mean {c['mean']:.0%}" + ("" if cal is None else
+             f" (calibrated on {cal['held_out_frames']} frames of the training video, each labelled with its anchor "
+             f"segment left out: {cal['held_out_accuracy']:.0%} right)")]
+    found = c["mismatches_found"].get("0.2", {})
+    if found.get("doubt") is not None:
+        lines.append(f"  the 20 % least sure frames hold {found['doubt']:.0%} of the mismatches with the reference "
+                     f"(the first 20 % in frame order: {found['frame_order']:.0%}); AUROC {c['mismatch_auroc']:.2f}")
+    return lines
+
+
 def format_report(r: dict) -> str:
     """Table I, accuracy, confusion and S̃ as plain text."""
     codes = r["categories"]
@@ -603,6 +619,7 @@ def format_report(r: dict) -> str:
     ]
     for code, row in zip(codes, r["confusion"]["matrix"]):
         lines.append(f"  {code:>6}" + "".join(f"{v:>8}" for v in row))
+    lines += confidence_lines(r.get("confidence"))
     lines.append("  S~ (mean pairwise similarity between reference groups):")
     lines.append("        " + "".join(f"{c:>8}" for c in codes))
     for code, row in zip(codes, r["s_tilde"]):

@@ -154,6 +154,7 @@ class Predictions:
     labels: np.ndarray  # category codes, str
     label_index: np.ndarray = field(repr=False)  # int64 index into codes
     divergences: np.ndarray = field(repr=False)  # float64, (n, len(codes))
+    confidence: np.ndarray | None = field(default=None, repr=False)  # float64 (n,) in [0, 1]; None when not stored
 
 
 @dataclass(frozen=True)

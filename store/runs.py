@@ -156,12 +156,14 @@ class RunTable:
         divergences: Any,
         codes: Sequence[str] | None = None,
         frames: Any = None,
+        confidence: Any = None,
     ) -> int:
         """Replace run ``run_id``'s predictions for ``video_id``; returns the row count.
 
         ``labels``: per frame, a category code or an index into ``codes``. ``divergences``: shape
         (n, len(codes)), column j for ``codes[j]`` (default: the project categories in order).
-        ``frames`` defaults to 0..n-1.
+        ``frames`` defaults to 0..n-1. ``confidence``: per frame, the probability that the label
+        is right (0..1), or None when the run has none.
         """
         with self._write() as conn:
             run = self._run(conn, run_id)
@@ -181,6 +183,9 @@ class RunTable:
             if frame_array.size != count:
                 raise StoreError(f"prediction frames: expected {count} frames (one per label), got {frame_array.size}")
             values = check.finite_floats(divergences, "prediction divergences", (count, len(code_list)))
+            sure = None if confidence is None else check.finite_floats(confidence, "prediction confidence", (count,))
+            if sure is not None and ((sure < 0) | (sure > 1)).any():
+                raise StoreError(f"prediction confidence: expected probabilities in [0, 1], got {float(sure[(sure < 0) | (sure > 1)][0])!r}")
             conn.execute("DELETE FROM prediction_sets WHERE run_id = ? AND video_id = ?", (run.id, video.id))
             conn.execute(
                 "INSERT INTO prediction_sets (run_id, video_id, codes_json, created_at) VALUES (?, ?, ?, ?)",
@@ -190,8 +195,9 @@ class RunTable:
             # One prepared statement over all rows: 1.5x faster than sqlite-utils' insert_all (which
             # re-checks every value and splits into 199-row statements), measured on 36,924 rows.
             conn.executemany(
-                "INSERT INTO predictions (run_id, video_id, frame, label, divergences_json) VALUES (?, ?, ?, ?, ?)",
-                zip(repeat(run.id), repeat(video.id), frame_array.tolist(), label_codes, _json_rows(values)),
+                "INSERT INTO predictions (run_id, video_id, frame, label, divergences_json, confidence) VALUES (?, ?, ?, ?, ?, ?)",
+                zip(repeat(run.id), repeat(video.id), frame_array.tolist(), label_codes, _json_rows(values),
+                    repeat(None) if sure is None else sure.tolist()),
             )
             return count
 
@@ -226,7 +232,7 @@ class RunTable:
                 return None
             codes = tuple(json.loads(row[0]))
             rows = conn.execute(
-                "SELECT frame, label, divergences_json FROM predictions WHERE run_id = ? AND video_id = ? "
+                "SELECT frame, label, divergences_json, confidence FROM predictions WHERE run_id = ? AND video_id = ? "
                 "ORDER BY frame",
                 (run.id, video.id),
             ).fetchall()
@@ -236,7 +242,10 @@ class RunTable:
         label_index = np.fromiter((position[r[1]] for r in rows), dtype=np.int64, count=len(rows))
         # One json.loads over the whole column is much faster than one per row.
         divergences = np.asarray(json.loads("[" + ",".join(r[2] for r in rows) + "]"), dtype=np.float64)
-        return Predictions(run.id, video.id, codes, frames, labels, label_index, divergences.reshape(len(rows), len(codes)))
+        # Stored all or nothing by put_predictions: one NULL means the run has no confidence.
+        confidence = None if not rows or rows[0][3] is None else np.fromiter((r[3] for r in rows), dtype=np.float64, count=len(rows))
+        return Predictions(run.id, video.id, codes, frames, labels, label_index, divergences.reshape(len(rows), len(codes)),
+                           confidence)
 
     def prediction_stamp(self, run_id: int, video_id: int) -> str | None:
         """A value that changes whenever run ``run_id``'s predictions for ``video_id`` are (re)written

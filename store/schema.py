@@ -292,6 +292,13 @@ INSERT INTO anchor_undo (video_id, groups)
     WHERE undone = 0 AND action IN ('add', 'relabel', 'move', 'delete', 'import') GROUP BY video_id;
 """
 
+# How sure a run is of each frame's label (issue 14's calibrated scores, which issue 16's review
+# ranks by): a probability, NULL for predictions stored before there was one or by a run without
+# a calibration.
+_V7_CONFIDENCE = """
+ALTER TABLE predictions ADD COLUMN confidence REAL CHECK (confidence IS NULL OR (confidence >= 0 AND confidence <= 1));
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
@@ -299,6 +306,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     sql_migration(4, "annotators of a shared server", _V4_USERS),
     sql_migration(5, "history indexes for many edits", _V5_HISTORY_INDEXES),
     sql_migration(6, "edit counts that do not read the whole history", _V6_HISTORY_COUNTS),
+    sql_migration(7, "a confidence per predicted frame", _V7_CONFIDENCE),
 )
 
 

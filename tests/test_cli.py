@@ -320,3 +320,19 @@ def test_paths_named_on_the_command_line_fail_as_one_line_with_the_os_message(en
     (tmp / "a-file").write_text("")
     assert run("videos", "--db", str(tmp / "a-file" / "scenemark.db")) == 1
     assert capsys.readouterr().err == f"scenemark: error: [Errno 17] File exists: '{tmp / 'a-file'}'\n"
+
+
+def test_the_report_says_how_sure_the_run_is_and_how_much_of_the_mismatch_the_least_sure_frames_hold() -> None:
+    from server.cli import confidence_lines
+
+    found = {"mean": 0.8123, "reference_frames": 100, "mismatch_auroc": 0.7312, "calibration_error": 0.05,
+             "calibration": {"weights": [2.0, 1.0], "bias": 0.1, "held_out_frames": 640, "held_out_accuracy": 0.861, "folds": 5},
+             "mismatches_found": {"0.1": {"doubt": 0.2, "frame_order": 0.1}, "0.2": {"doubt": 0.35, "frame_order": 0.2},
+                                  "0.5": {"doubt": 0.8, "frame_order": 0.5}}}
+    assert confidence_lines(found) == [
+        "  confidence: mean 81% (calibrated on 640 frames of the training video, each labelled with its anchor segment "
+        "left out: 86% right)",
+        "  the 20 % least sure frames hold 35% of the mismatches with the reference (the first 20 % in frame order: 20%); "
+        "AUROC 0.73",
+    ]
+    assert confidence_lines(None)[0].startswith("  confidence: none stored")

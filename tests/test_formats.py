@@ -585,6 +585,14 @@ def test_predictions_csv_has_one_row_per_frame_with_divergences():
         predictions_to_csv([0, 1], ["SR", "TR"], ["SR", "TR", "AT"], div[:, :2])
     with pytest.raises(FormatError, match=r"labels \['XX'\]: expected codes from"):
         predictions_to_csv([0, 1], ["SR", "XX"], ["SR", "TR", "AT"], div)
+    # A run with a calibration adds how sure it is of each label, rounded to 6 places.
+    assert predictions_to_csv([0, 1], ["SR", "TR"], ["SR", "TR", "AT"], div, np.array([0.5, 2 / 3])).splitlines() == [
+        "frame,label,divergence_SR,divergence_TR,divergence_AT,confidence",
+        "0,SR,0.1,0.25,0.3333333333333333,0.5",
+        "1,TR,0.5,0.0,2.0,0.666667",
+    ]
+    with pytest.raises(FormatError, match=r"confidence: expected 2 values \(one per frame\), got 1"):
+        predictions_to_csv([0, 1], ["SR", "TR"], ["SR", "TR", "AT"], div, np.array([0.5]))
 
 
 @pytest.mark.parametrize("fmt", ANCHOR_FORMATS)

@@ -77,6 +77,35 @@ def test_the_fast_preset_labels_by_smoothed_centroids_and_keeps_the_papers_rule(
     assert (paper == truth).mean() > np.bincount(truth).max() / len(truth)
 
 
+def test_a_run_stores_a_confidence_calibrated_on_held_out_anchor_segments(trained) -> None:
+    from annotator.core.anchors import reference_labels
+    from annotator.method.confidence import Calibration, doubt_features, error_auroc
+    from annotator.method.labelling import centroid_distances
+
+    store, data, part1, part2, outcome = trained
+    run = outcome.run
+    cal = Calibration.from_dict(run.metrics["calibration"])
+    codes = run.metrics["codes"]
+    ref = reference_labels(store.anchors(part1.video.id), part1.video.frame_count, codes)
+    # Every anchor segment of a label marked more than once is held out once.
+    assert cal.folds == 5 and 0 < cal.held_out_frames <= int((ref >= 0).sum())
+    stored = store.predictions(run.id, part1.video.id)
+    z = np.load(run.embeddings_path)
+    centroids = pipeline.load_profiles(data.run_dir(run.id) / "profiles.npz").centroids
+    expected = cal.confidence(doubt_features(centroid_distances(z, centroids), outcome.labels, part1.video.fps))
+    np.testing.assert_allclose(stored.confidence, expected, rtol=0, atol=1e-12)
+    # A new drive gets the run's calibration too, and its wrong frames are the less sure ones (barely,
+    # for this 150-step encoder: it was trained on every anchor segment the folds hold out, so its
+    # held-out frames look easy and the curve is steep; docs/method.md 5e).
+    labels = pipeline.predict_video(store, data, run.id, part2.video.id)
+    new = store.predictions(run.id, part2.video.id)
+    assert new.confidence.shape == labels.shape and ((new.confidence >= 0) & (new.confidence <= 1)).all()
+    wrong = labels != demo_truth(data, "part2", codes)
+    assert wrong.any() and error_auroc(new.confidence, wrong) > 0.55
+    found = pipeline.report(store, data, run.id, part2.video.id)["confidence"]
+    assert Calibration.from_dict(found["calibration"]) == cal and set(found["mismatches_found"]) == {"0.1", "0.2", "0.5"}
+
+
 def test_profile_config_for_presets_and_bad_rules() -> None:
     assert pipeline.profile_config_for("paper") == pipeline.ProfileConfig()
     fast = pipeline.profile_config_for("fast")

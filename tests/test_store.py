@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 6
+        assert user_version(conn) == len(MIGRATIONS) == 7
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -111,11 +111,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1, 2, 3, 4, 5, 6]
+    assert calls == [1, 2, 3, 4, 5, 6, 7]
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1, 2, 3, 4, 5, 6]
+    assert calls == [1, 2, 3, 4, 5, 6, 7]
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -311,6 +311,17 @@ def test_predictions_round_trip_exact(store: Store) -> None:
     assert store.predictions(store.create_run(video, "fast", {}).id, video) is None
 
 
+def test_predictions_keep_a_confidence_per_frame_or_none(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    run = store.create_run(video, "fast", {})
+    store.put_predictions(run.id, video, ["TR", "SR", "SR"], np.zeros((3, 3)), confidence=[0.25, 1.0, 0.0])
+    got = store.predictions(run.id, video)
+    assert got is not None and got.confidence is not None and got.confidence.tolist() == [0.25, 1.0, 0.0]
+    store.put_predictions(run.id, video, ["TR", "SR"], np.zeros((2, 3)))  # a run without a calibration
+    again = store.predictions(run.id, video)
+    assert again is not None and again.confidence is None and again.labels.tolist() == ["TR", "SR"]
+
+
 def test_bulk_predictions_36924_rows(store: Store) -> None:
     n = 36_924
     video = add_demo_video(store, frames=n)
@@ -387,6 +398,12 @@ def bad_calls(s: Store, video: int, run: int) -> list[tuple[str, object]]:
          lambda: s.put_predictions(run, video, ["SR", "TR"], [[0, 0]] * 2)),
         (r"prediction codes: unknown category 'QQ'", lambda: s.put_predictions(run, video, [0], [[0]], codes=["QQ"])),
         (r"prediction frames: frame 100 is outside video", lambda: s.put_predictions(run, video, [0], [[0, 0, 0]], frames=[100])),
+        (r"prediction confidence: expected shape \(2,\), got \(1,\)",
+         lambda: s.put_predictions(run, video, ["SR", "TR"], [[0, 0, 0]] * 2, confidence=[0.5])),
+        (r"prediction confidence: expected probabilities in \[0, 1\], got 1.5",
+         lambda: s.put_predictions(run, video, ["SR", "TR"], [[0, 0, 0]] * 2, confidence=[0.5, 1.5])),
+        (r"prediction confidence: expected finite numbers",
+         lambda: s.put_predictions(run, video, ["SR"], [[0, 0, 0]], confidence=[np.nan])),
         (r"verdict 'TP': expected one of \['FN', 'AG'\]", lambda: s.set_verdict(run, video, 0, 5, "TP", "", "ann")),
         (r"verdict span 6..5: expected start_frame <= end_frame", lambda: s.set_verdict(run, video, 6, 5, "FN", "", "ann")),
         (r"end_frame 100 is outside video", lambda: s.set_verdict(run, video, 0, 100, "FN", "", "ann")),
@@ -664,7 +681,12 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
         done = s.create_run(video, "fast", {"steps": 3})
         # update_run of this code also writes the jobs table, which a version-1 file lacks: raw SQL here.
         s.db.conn.execute("UPDATE runs SET status = 'done', metrics_json = '{\"acc\": 0.5}' WHERE id = ?", (done.id,))
-        s.put_predictions(done.id, video, ["SR"] * 5 + ["TR"] * 5, np.zeros((10, 3)))
+        # put_predictions of this code writes schema 7's confidence column: raw SQL here too.
+        s.db.conn.execute("INSERT INTO prediction_sets (run_id, video_id, codes_json, created_at) VALUES (?, ?, ?, 't')",
+                          (done.id, video, '["SR", "TR", "AT"]'))
+        s.db.conn.executemany(
+            "INSERT INTO predictions (run_id, video_id, frame, label, divergences_json) VALUES (?, ?, ?, ?, '[0, 0, 0]')",
+            [(done.id, video, f, "SR" if f < 5 else "TR") for f in range(10)])
         s.set_verdict(done.id, video, 2, 4, "AG", "fine", "ann")
         s.create_run(video, "fast", {"steps": 4})  # a queued run from before jobs existed
         assert user_version(s.db.conn) == 1
@@ -672,17 +694,25 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
     with open_store(db_path, clock=FakeClock()) as s:
         assert user_version(s.db.conn) == len(MIGRATIONS)
         after = dump(db_path)
-        # Every old row and table unchanged, but for schema 6's new history column (checked below).
-        history = ('INSERT INTO "anchor_history"', 'CREATE TABLE anchor_history')
+        # Every old row and table unchanged, but for schema 6's new history column (checked below)
+        # and schema 7's confidence column, NULL in every old prediction row.
+        history = ('INSERT INTO "anchor_history"', 'CREATE TABLE anchor_history', 'INSERT INTO "predictions"',
+                   'CREATE TABLE predictions')
         assert {l for l in before if not l.startswith(history)} <= set(after)
+        old_rows = sorted(l for l in before if l.startswith('INSERT INTO "predictions"'))
+        assert sorted(l for l in after if l.startswith('INSERT INTO "predictions"')) == [
+            l.removesuffix(");") + ",NULL);" for l in old_rows] and len(old_rows) == 10
         added = [line for line in after if line not in before and line.startswith("INSERT")]
-        assert all(line.startswith(('INSERT INTO "anchor_history"', 'INSERT INTO "anchor_undo"')) for line in added), added
+        assert all(line.startswith(('INSERT INTO "anchor_history"', 'INSERT INTO "anchor_undo"', 'INSERT INTO "predictions"'))
+                   for line in added), added
         assert [(h.frame_after, h.label_after, h.group_id) for h in s.history(video)] == [(0, "SR", 1), (5, "TR", 2)]
         assert s.undo_counts(video) == (2, 0) and s.edits_since(video, 0) == 2 and s.edits_since(video, 1) == 1
         assert s.list_jobs() == [] and s.training_job(done.id) is None
         assert [r.status for r in s.list_runs()] == ["queued", "done"]
         job = s.create_training_job(video, "fast", {"steps": 5}, now=100.0)  # the new table works
         assert (job.id, job.run_id, job.status, job.heartbeat_at, job.loss_history) == (1, 3, "queued", 100.0, ())
+        old = s.predictions(done.id, video)  # schema 7: the old rows have no confidence
+        assert old is not None and old.confidence is None and old.labels.tolist() == ["SR"] * 5 + ["TR"] * 5
 
 
 def test_training_job_is_created_with_its_run_and_refuses_a_busy_video(store: Store) -> None:

@@ -39,23 +39,29 @@ def predictions_to_csv(
     labels: Sequence[str],
     codes: Sequence[str],
     divergences: np.ndarray,
+    confidence: np.ndarray | None = None,
 ) -> str:
-    """Per-frame CSV ``frame,label,divergence_<code>...``: 0-based frames, JS divergences as written
-    by repr (shortest text that reads back to the same float; smaller = closer match)."""
+    """Per-frame CSV ``frame,label,divergence_<code>...[,confidence]``: 0-based frames, JS divergences
+    as written by repr (shortest text that reads back to the same float; smaller = closer match),
+    then, when the run has one, the calibrated probability that the label is right."""
     frames = np.asarray(frames, dtype=np.int64).reshape(-1)
     div = np.asarray(divergences, dtype=np.float64)
     if div.shape != (frames.size, len(codes)):
         raise FormatError(f"divergences: expected shape ({frames.size}, {len(codes)}), got {div.shape}")
     if len(labels) != frames.size:
         raise FormatError(f"labels: expected {frames.size} (one per frame), got {len(labels)}")
+    sure = None if confidence is None else np.asarray(confidence, dtype=np.float64).reshape(-1)
+    if sure is not None and sure.size != frames.size:
+        raise FormatError(f"confidence: expected {frames.size} values (one per frame), got {sure.size}")
     unknown = sorted(set(labels) - set(codes))
     if unknown:
         raise FormatError(f"labels {unknown}: expected codes from {list(codes)}")
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["frame", "label", *(f"divergence_{c}" for c in codes)])
-    for f, label, row in zip(frames.tolist(), labels, div.tolist()):
-        w.writerow([f, label, *(repr(x) for x in row)])
+    w.writerow(["frame", "label", *(f"divergence_{c}" for c in codes), *(["confidence"] if sure is not None else [])])
+    tail = [[]] * frames.size if sure is None else [[round(x, 6)] for x in sure.tolist()]
+    for f, label, row, extra in zip(frames.tolist(), labels, div.tolist(), tail):
+        w.writerow([f, label, *(repr(x) for x in row), *extra])
     return buf.getvalue()
 
 
@@ -69,11 +75,12 @@ def export_predictions(
     video: VideoInfo,
     categories: Sequence[Category],
     run_id: int | None = None,
+    confidence: np.ndarray | None = None,
 ) -> str:
-    """A run's per-frame labels as ``fmt``: csv (with divergences) or ranges of equal labels."""
+    """A run's per-frame labels as ``fmt``: csv (with divergences and confidence) or ranges of equal labels."""
     check_format(fmt, PREDICTION_FORMATS)
     if fmt == "csv":
-        return predictions_to_csv(frames, labels, codes, divergences)
+        return predictions_to_csv(frames, labels, codes, divergences, confidence)
     segments = ranges_from_frame_labels(frames, labels)
     version = f"scenemark run {run_id}" if run_id is not None else "scenemark"
     return export_segments(segments, fmt, video=video, categories=categories, predictions=True, model_version=version)

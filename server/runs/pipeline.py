@@ -27,6 +27,14 @@ from annotator.core.anchors import reference_labels
 from annotator.core.atomic import write_atomically
 from annotator.core.errors import UserError
 from annotator.media.framecache import FrameCache, open_cache
+from annotator.method.confidence import (
+    Calibration,
+    calibration_error,
+    doubt_features,
+    error_auroc,
+    errors_found,
+    held_out_calibration,
+)
 from annotator.method.ds import DEFAULT_BINS, ds_histograms
 from annotator.method.embed import embed_frames, load_model, save_embeddings
 from annotator.method.evaluation import VERDICT_FROM_CODE, evaluate
@@ -293,14 +301,28 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         profiles = build_profiles(ds, typical, fit_ref, sigma=profile.sigma, min_members=profile.min_members)
         centroids = class_centroids(z, fit_ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
         save_profiles(profiles_path(data, run.id), profiles, centroids, codes, profile)
+        window = smoothing_window(profile.smooth_seconds, video.fps)
         if profile.rule == "ds_scp":
             scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
         else:
             scores = frame_scores(profile.rule, z, centroids=centroids)
-        labels, divergences = gated_labels(scores, smoothing_window(profile.smooth_seconds, video.fps), codes, motion, gate)
+        labels, divergences = gated_labels(scores, window, codes, motion, gate)
+
+        def fold_labels(fit_labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # The same rule fitted on a fold's reference alone (its held-out segments are -1).
+            if profile.rule == "ds_scp":
+                fitted = build_profiles(ds, typical, fit_labels, sigma=profile.sigma, min_members=profile.min_members)
+                fold_scores = js_divergence_matrix(ds, fitted.profiles)
+            else:
+                fold_centroids = class_centroids(z, fit_labels, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
+                fold_scores = frame_scores(profile.rule, z, centroids=fold_centroids)
+            return fold_scores, gated_labels(fold_scores, window, codes, motion, gate)[0]
+
+        calibration = held_out_calibration(fit_ref, video.fps, fold_labels)
+        confidence = None if calibration is None else calibration.confidence(doubt_features(scores, labels, video.fps))
 
         hooks.say("storing")
-        store.put_predictions(run.id, video.id, labels, divergences, codes=codes)
+        store.put_predictions(run.id, video.id, labels, divergences, codes=codes, confidence=confidence)
         metrics = {
             "losses": [float(x) for x in result.losses],
             "train_seconds": result.seconds,
@@ -311,6 +333,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             "codes": codes,
             "s_tilde": _nan_to_none(category_similarity_matrix(z, ref, len(codes))),
             "motion_gate": None if gate is None else asdict(gate),
+            "calibration": None if calibration is None else asdict(calibration),
             "training_video": evaluate(labels, ref, len(codes), codes=codes, anchor_frames=[a.frame for a in snapshot.anchors]),
         }
         run = store.update_run(
@@ -435,8 +458,17 @@ def predict_video(
         gate = load_transfer_checkpoint(run.checkpoint_path).gate
         motion = None if gate is None else video_features(data, video, device=device).motion  # cached by video_embeddings
     labels, divergences = gated_labels(scores, smoothing_window(stored.smooth_seconds, video.fps), stored.codes, motion, gate)
-    store.put_predictions(run.id, video.id, labels, divergences, codes=stored.codes)
+    calibration = run_calibration(run)
+    confidence = None if calibration is None else calibration.confidence(doubt_features(scores, labels, video.fps))
+    store.put_predictions(run.id, video.id, labels, divergences, codes=stored.codes, confidence=confidence)
     return labels
+
+
+def run_calibration(run: Run) -> Calibration | None:
+    """The confidence calibration a finished run fitted on its own anchors (None for runs made
+    before there was one, or whose anchors left too few frames to hold out)."""
+    found = (run.metrics or {}).get("calibration")
+    return None if found is None else Calibration.from_dict(found)
 
 
 def video_embeddings(
@@ -477,10 +509,30 @@ def report(store: Store, data: DataDir, run_id: int, video_id: int | None = None
     )
     z = video_embeddings(store, data, run, video)
     result["s_tilde"] = _nan_to_none(category_similarity_matrix(z, ref, len(all_codes)))
+    result["confidence"] = confidence_report(pred.confidence, np.asarray(pred.label_index), ref, run_calibration(run))
     result["run"] = run.id
     result["video"] = {"id": video.id, "name": video.name, "frames": video.frame_count}
     result["training_video"] = video.id == run.video_id
     return result
+
+
+def confidence_report(confidence: np.ndarray | None, pred: np.ndarray, ref: np.ndarray,
+                      calibration: Calibration | None) -> dict | None:
+    """How sure the run is of this video and how well that finds its mismatches with the
+    reference: the mean confidence, and over the frames with a reference label, the share of the
+    mismatched frames among the 10/20/50 % least sure (beside frame order) and the AUROC."""
+    if confidence is None:
+        return None
+    known = ref >= 0
+    wrong = pred[known] != ref[known]
+    return {
+        "mean": float(confidence.mean()),
+        "calibration": None if calibration is None else asdict(calibration),
+        "reference_frames": int(known.sum()),
+        "mismatches_found": errors_found(confidence[known], wrong),
+        "mismatch_auroc": error_auroc(confidence[known], wrong),
+        "calibration_error": calibration_error(confidence[known], ~wrong),
+    }
 
 
 def _nan_to_none(m: np.ndarray) -> list:

@@ -402,7 +402,7 @@ class ReviewPanel:
         video = app.store.get_video(self.video_id)
         text = export_predictions(
             fmt, frames=pred.frames, labels=list(pred.labels), codes=list(pred.codes), divergences=pred.divergences,
-            video=VideoInfo(video.name, video.frame_count, video.fps, video.fingerprint),
+            confidence=pred.confidence, video=VideoInfo(video.name, video.frame_count, video.fps, video.fingerprint),
             categories=app.store.categories(), run_id=run.id,
         )
         stem = video.name.rsplit(".", 1)[0]
@@ -434,7 +434,8 @@ class ReviewPanel:
             self._select(index, seek=False)  # inside a mismatch: that is the one F/G/C act on
         heading = score_heading(data.profiles.rule, data.profiles.smooth_seconds) if data.profiles is not None else ("SCP", "JS-D")
         text = frame_markdown(
-            frame, data.codes, names, int(data.pred[frame]), int(data.ref[frame]), data.divergences[frame], heading
+            frame, data.codes, names, int(data.pred[frame]), int(data.ref[frame]), data.divergences[frame], heading,
+            None if data.confidence is None else float(data.confidence[frame]),
         )
         ds = self.hub.frame_ds(data, frame)
         with self.session.writing():

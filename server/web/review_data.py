@@ -62,6 +62,7 @@ class ReviewData:
     z: np.ndarray | None  # this video's embeddings under the run (None when the file is gone)
     z_train: np.ndarray | None
     profiles: StoredProfiles | None
+    confidence: np.ndarray | None = None  # per frame, the run's calibrated P(label right); None: not stored
 
     def scores(self, verdicts: Mapping[tuple[int, int], str]) -> dict:
         """Everything ``evaluate`` reports, with these verdicts (span -> 'AG' | 'FN')."""
@@ -97,6 +98,7 @@ def build_review_data(
     return ReviewData(
         run, predictions.video_id, revision, tuple(codes), len(learned), pred, ref, np.asarray(predictions.divergences),
         tuple(a.frame for a in anchors), tuple(mismatch_spans(pred, ref)), s_tilde, z, z_train, profiles,
+        predictions.confidence,
     )
 
 

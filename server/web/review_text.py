@@ -214,12 +214,15 @@ def score_heading(rule: str, smooth_seconds: float) -> tuple[str, str]:
 
 
 def frame_markdown(frame: int, codes: Sequence[str], names: Mapping[str, str], pred: int, ref: int,
-                   divergences: np.ndarray, heading: tuple[str, str] = ("SCP", "JS-D")) -> str:
-    """The current frame's predicted and reference label and its score for each category
-    (JS-D to each SCP, or distance to each class centroid; lowest wins)."""
+                   divergences: np.ndarray, heading: tuple[str, str] = ("SCP", "JS-D"),
+                   confidence: float | None = None) -> str:
+    """The current frame's predicted and reference label, how sure the run is of it (when the run
+    has a calibration) and its score for each category (JS-D to each SCP, or distance to each
+    class centroid; lowest wins)."""
     ref_text = "none (before the first anchor)" if ref < 0 else f"{codes[ref]} {names.get(codes[ref], '')}"
+    sure = "" if confidence is None else f" ({100 * confidence:.0f} % sure)"
     lines = [
-        f"**Frame {frame}:** predicted **{codes[pred]}** {names.get(codes[pred], '')} · reference {ref_text}",
+        f"**Frame {frame}:** predicted **{codes[pred]}** {names.get(codes[pred], '')}{sure} · reference {ref_text}",
         "",
         f"| {heading[0]} | {heading[1]} |",
         "|---|---|",
