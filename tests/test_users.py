@@ -27,8 +27,10 @@ def test_version_3_file_upgrades_to_users_keeping_every_row(db: Path) -> None:
     before = dump(db)
     with open_store(db, clock=FakeClock()) as s:
         assert user_version(s.db.conn) == len(MIGRATIONS)
-        # Every old row and table is kept; schema 6 adds a column to anchor_history's definition.
-        assert {line for line in before if not line.startswith("CREATE TABLE anchor_history")} <= set(dump(db))
+        # Every old row and table is kept; schema 6 adds a column to anchor_history's definition and
+        # schema 7 one to predictions'.
+        changed = ("CREATE TABLE anchor_history", "CREATE TABLE predictions")
+        assert {line for line in before if not line.startswith(changed)} <= set(dump(db))
         assert s.users() == []
 
 
