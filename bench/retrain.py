@@ -1,12 +1,14 @@
-"""Issue 5's loop on the demo: press Train (fast preset) in the page, wait for the predictions on
-screen; meanwhile measure slider -> frame on the page while the worker trains.
+"""Issue 5's loop on the demo: press Train in the page, wait for the predictions on screen;
+meanwhile measure slider -> frame on the page while the worker trains.
 
-    python bench/retrain.py [--minutes 3] [--preset fast|paper|transfer] [--steps N] [--precision auto|bf16|fp32]
+    python bench/retrain.py [--minutes 3] [--preset auto|fast|paper|transfer] [--steps N] [--precision auto|bf16|fp32]
                             [--json] [--keep DIR]
 
 Drives the page's own handles in-process (the same callbacks a browser fires). Prints seconds from
 the press to the prediction strip being shown, split into the job's stages, and the slider ->
 frame latency p50/p95 while training. Targets: <= 300 s on this 2-core CPU; p95 <= 100 ms.
+``--preset auto`` (the default) presses Train with the page's own default, the machine's choice
+(server.runs.pipeline.choose_preset: fast with AMX or a GPU, transfer elsewhere).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ TARGET_S, TARGET_SCRUB_P95_MS = 300.0, 100.0
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
-    ap.add_argument("--preset", default="fast")
+    ap.add_argument("--preset", default="auto", choices=("auto", "fast", "paper", "transfer"))
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
     ap.add_argument("--precision", choices=("auto", "bf16", "fp32"),
                     help="force one (fp32 on an AMX box stands in for a CPU without fast bf16)")
@@ -59,7 +61,9 @@ def main() -> int:
         page.wait_shown()
         before = {r.id for r in store.list_runs(part1.video.id)}
         review = page.panels["review"]
-        review.handles.preset.value = args.preset
+        if args.preset != "auto":
+            review.handles.preset.value = args.preset
+        out["preset"] = review.handles.preset.value
         t0 = time.perf_counter()
         page.buttons["Train"].value = True
         latencies, stages, rng = [], {}, random.Random(0)
@@ -97,7 +101,7 @@ def main() -> int:
     if args.json:
         print(json.dumps(out, indent=2))
     else:
-        print(f"demo part I, {out['frames']} frames, {args.preset} preset, precision {out['precision']} -> {out['precision_used']} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
+        print(f"demo part I, {out['frames']} frames, {out['preset']} preset (asked: {args.preset}), precision {out['precision']} -> {out['precision_used']} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
         print(f"  Train pressed -> predictions on screen: {out['seconds_to_predictions_on_screen']} s "
               f"(target <= {TARGET_S:.0f} s); stages began at {stages}")
         s = out["scrub_while_training_ms"]

@@ -288,7 +288,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
-PRESET_CHOICES = ("fast", "paper", "transfer")  # = server.runs.pipeline.PRESETS, without importing torch to parse
+PRESET_CHOICES = ("auto", "fast", "paper", "transfer")  # = "auto" + server.runs.pipeline.PRESETS, without importing torch to parse
 DEFAULT_AUTHOR = "browser"
 
 
@@ -481,13 +481,17 @@ def cmd_train(args: argparse.Namespace) -> int:
     store, data = open_data(args)
     with store:
         video = video_ref(store, args.video)
-        settings = pipeline.parse_settings(args.preset, args.set)
-        config = pipeline.train_config_for(args.preset, video.fps, **{"steps": args.steps, "seed": args.seed, **settings})
-        profile = pipeline.profile_config_for(args.preset, rule=args.rule, smooth_seconds=args.smooth)
-        run = pipeline.create_training_run(store, video, args.preset, config, profile)
+        choice = pipeline.resolve_preset(args.preset)
+        if args.preset == pipeline.AUTO_PRESET:
+            print(f"preset auto: {choice.preset} ({choice.reason})", file=sys.stderr)
+        preset = choice.preset
+        settings = pipeline.parse_settings(preset, args.set)
+        config = pipeline.train_config_for(preset, video.fps, **{"steps": args.steps, "seed": args.seed, **settings})
+        profile = pipeline.profile_config_for(preset, rule=args.rule, smooth_seconds=args.smooth)
+        run = pipeline.create_training_run(store, video, preset, config, profile)
         steps = getattr(config, "steps", 0)  # a transfer run trains no network
         work = f"{steps} steps" if steps else "features once per video, then a fit in seconds"
-        print(f"run {run.id}: training {args.preset} preset on video {video.id} ({video.name}), {work}, "
+        print(f"run {run.id}: training {preset} preset on video {video.id} ({video.name}), {work}, "
               f"labelling by {profile.rule}" + (f" smoothed over {profile.smooth_seconds:g} s" if profile.smooth_seconds else ""),
               file=sys.stderr)
         bar = tqdm(total=steps, desc=f"run {run.id} training", unit="step", dynamic_ncols=True, file=sys.stderr)
@@ -742,9 +746,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", parents=[db], help="train an encoder from a video's anchors and label it")
     p.add_argument("video", help="video id, path or name")
-    p.add_argument("--preset", choices=PRESET_CHOICES, default="fast",
+    p.add_argument("--preset", choices=PRESET_CHOICES, default="auto",
                    help="fast or paper: an encoder trained on the anchors; transfer: a frozen ImageNet backbone and the "
-                        "odometry's motion, fitted in seconds (README: what each costs and scores)")
+                        "odometry's motion, fitted in seconds; auto (default): fast on a GPU or a CPU with AMX, else "
+                        "transfer, or $SCENEMARK_PRESET (README: what each costs and scores)")
     p.add_argument("--steps", type=int, help="training steps (default: the preset's)")
     p.add_argument("--seed", type=int)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",

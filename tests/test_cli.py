@@ -246,6 +246,7 @@ def test_train_takes_the_labelling_rule_and_smoothing(env, capsys) -> None:
     assert run("train", "1", "--steps", "2", "--rule", "ds_scp", "--smooth", "0", "--db", str(db)) == 0
     err = capsys.readouterr().err
     assert "labelling by centroid smoothed over 2 s" in err and "labelling by ds_scp," not in err
+    assert "preset auto: fast (SCENEMARK_PRESET=fast)" in err  # the default says what it chose (tests/conftest.py)
     with open_store(db) as store:
         fast, paper_rule = (store.get_run(i).config["profile"] for i in (1, 2))
     assert (fast["rule"], fast["smooth_seconds"], fast["mirror_average"]) == ("centroid", 2.0, True)

@@ -117,6 +117,22 @@ def test_profile_config_for_presets_and_bad_rules() -> None:
         pipeline.ProfileConfig(smooth_seconds=-1)
 
 
+def test_auto_picks_fast_where_it_trains_in_minutes_and_transfer_elsewhere(monkeypatch) -> None:
+    monkeypatch.setattr(pipeline, "amx_is_usable", lambda device: device.type == "cpu")
+    assert pipeline.choose_preset("cpu", environ={}).preset == "fast"
+    monkeypatch.setattr(pipeline, "amx_is_usable", lambda device: False)
+    choice = pipeline.choose_preset("cpu", environ={})
+    assert choice.preset == "transfer" and "no AMX" in choice.reason and "20 minutes" in choice.reason
+    assert pipeline.choose_preset("cuda", environ={}).preset == "fast"  # no GPU needed to decide
+    assert pipeline.choose_preset("cpu", environ={"SCENEMARK_PRESET": "paper"}) == pipeline.PresetChoice("paper", "SCENEMARK_PRESET=paper")
+    with pytest.raises(pipeline.PipelineError, match="SCENEMARK_PRESET='slow': expected one of fast, paper, transfer"):
+        pipeline.choose_preset("cpu", environ={"SCENEMARK_PRESET": "slow"})
+    assert pipeline.resolve_preset("paper").preset == "paper"
+    assert pipeline.resolve_preset("auto").preset == "fast"  # tests/conftest.py pins SCENEMARK_PRESET
+    with pytest.raises(pipeline.PipelineError, match="expected auto or one of"):
+        pipeline.resolve_preset("quick")
+
+
 def test_profiles_saved_before_the_centroid_rule_load_as_the_papers(tmp_path) -> None:
     np.savez(tmp_path / "profiles.npz", profiles=np.full((2, 4), 0.25), codes=np.asarray(["SR", "AT"]), bins=4, sigma=0.05)
     stored = pipeline.load_profiles(tmp_path / "profiles.npz")

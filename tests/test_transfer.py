@@ -39,10 +39,21 @@ def backbone():
     return load_backbone()
 
 
-def test_every_pretrained_weight_finds_its_place(backbone) -> None:
+def test_every_pretrained_weight_finds_its_place() -> None:
     state = torch.load(weights_path(), map_location="cpu", weights_only=True)
-    assert set(backbone.state_dict()) == set(state)  # load_backbone loads strictly; this names the count
+    assert set(load_backbone(fuse=False).state_dict()) == set(state)  # load_backbone loads strictly; this names the count
     assert len(state) == 296
+
+
+def test_folding_the_batch_norms_leaves_the_features_unchanged(backbone) -> None:
+    frames = np.random.default_rng(1).integers(0, 256, (4, INPUT_SIZE, INPUT_SIZE, 3), dtype=np.uint8)
+    unfused = load_backbone(fuse=False)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in backbone.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in unfused.modules()) == 49
+    a, b = backbone_features(backbone, frames), backbone_features(unfused, frames)
+    assert np.abs(a - b).max() <= 1e-4 * np.abs(b).max()
+    with pytest.raises(RuntimeError, match="eval mode"):
+        load_backbone(fuse=False).train().fuse_batch_norms()
 
 
 def test_features_have_the_documented_shape_and_are_deterministic(backbone) -> None:

@@ -227,6 +227,16 @@ def bf16_is_fast(device: torch.device) -> bool:
     return any(check is not None and check() for check in checks)
 
 
+def amx_is_usable(device: torch.device) -> bool:
+    """CUDA, or a CPU with AMX tiles that ``ONEDNN_MAX_CPU_ISA`` does not cap: the machines on which
+    the fast preset's 800 steps train in minutes (222 s on a 2-core AMX Xeon, against about 20
+    minutes in fp32 on 2-core CPUs without it; docs/method.md section 7)."""
+    if device.type == "cuda":
+        return True
+    check = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return device.type == "cpu" and bf16_allowed_by_isa_cap() and check is not None and bool(check())
+
+
 def resolve_precision(device: torch.device, precision: str) -> str:
     """"auto" -> "bf16" where :func:`bf16_is_fast`, else "fp32"; "bf16"/"fp32" unchanged."""
     if precision not in PRECISIONS:

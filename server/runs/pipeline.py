@@ -16,6 +16,7 @@ prediction needs lives in the run folder:
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -52,7 +53,7 @@ from annotator.method.labelling import (
     smoothing_window,
 )
 from annotator.method.sampling import MIN_ANCHORS
-from annotator.method.train import TrainConfig, TrainResult, config_from_dict, resolve_device, train
+from annotator.method.train import TrainConfig, TrainResult, amx_is_usable, config_from_dict, resolve_device, train
 from annotator.method.transfer import (
     MotionGate,
     RawFeatures,
@@ -74,6 +75,8 @@ StepProgress = Callable[[int, int, float, float], None]  # step, total, loss, et
 FrameProgress = Callable[[int, int], None]  # done, total
 PRESETS = ("fast", "paper", "transfer")
 TRANSFER_PRESET = "transfer"  # a frozen backbone and the odometry's motion (annotator.method.transfer)
+AUTO_PRESET = "auto"  # what a run trains when nobody says: choose_preset
+PRESET_ENV = "SCENEMARK_PRESET"  # names the preset "auto" stands for on this machine, overriding the choice
 
 
 class PipelineError(UserError):
@@ -143,6 +146,45 @@ def video_cache(data: DataDir, video: Video) -> FrameCache:
     if cache is None:
         raise PipelineError(f"video {video.id} ({video.name}): its frame cache is missing; run: scenemark ingest {video.path}")
     return cache
+
+
+@dataclass(frozen=True)
+class PresetChoice:
+    """The preset a run trains and why (printed by the CLI, shown beside the page's Train button)."""
+
+    preset: str
+    reason: str
+
+
+def choose_preset(device: str | None = None, environ: dict | None = None) -> PresetChoice:
+    """What ``auto`` (the default) trains here: ``fast`` where its 800 steps take minutes (a CUDA
+    GPU, or a CPU with AMX), ``transfer`` elsewhere, where the fast preset would take about 20
+    minutes and transfer one or two (bench/retrain.py; README "Presets"). SCENEMARK_PRESET names
+    a preset to use instead, so that a team, or a test suite, gets the same one on every machine."""
+    environ = os.environ if environ is None else environ
+    named = environ.get(PRESET_ENV, "").strip()
+    if named:
+        if named not in PRESETS:
+            raise PipelineError(f"{PRESET_ENV}={named!r}: expected one of {', '.join(PRESETS)}")
+        return PresetChoice(named, f"{PRESET_ENV}={named}")
+    import torch
+
+    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if dev.type == "cuda":
+        return PresetChoice("fast", "a CUDA GPU trains the fast preset in minutes")
+    if amx_is_usable(dev):
+        return PresetChoice("fast", "this CPU has AMX: the fast preset trains in about 4 minutes")
+    return PresetChoice(TRANSFER_PRESET, "this CPU has no AMX, where the fast preset takes about 20 minutes "
+                                         "and transfer one or two; ask for fast to wait for it")
+
+
+def resolve_preset(preset: str, device: str | None = None) -> PresetChoice:
+    """``preset`` as given, or for ``auto`` the machine's choice (:func:`choose_preset`)."""
+    if preset == AUTO_PRESET:
+        return choose_preset(device)
+    if preset not in PRESETS:
+        raise PipelineError(f"preset {preset!r}: expected {AUTO_PRESET} or one of {', '.join(PRESETS)}")
+    return PresetChoice(preset, "asked for")
 
 
 def config_class_for(preset: str) -> type:

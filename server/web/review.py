@@ -22,7 +22,7 @@ import viser
 from store import Run
 
 from ..runs.jobs import JobManager, JobProgress
-from ..runs.pipeline import PRESETS
+from ..runs.pipeline import PRESETS, choose_preset
 from .gui import GuiProgressBarHandle, is_echo, set_content
 from .review_data import ReviewData, ReviewError, ReviewHub
 from .review_text import (
@@ -111,7 +111,9 @@ class ReviewPanel:
         gui, s = self.session.gui, self.session
         h: dict[str, Any] = {}
         with gui.add_folder("Train"):
-            h["preset"] = gui.add_dropdown("Preset", PRESETS, initial_value="fast")
+            choice = choose_preset()  # the machine's default, as `scenemark train` takes it
+            h["preset"] = gui.add_dropdown("Preset", PRESETS, initial_value=choice.preset,
+                                           hint=f"{choice.preset} is this machine's default: {choice.reason}")
             s.add_button("Train", lambda: self.train(h["preset"].value), icon=viser.Icon.PLAYER_PLAY,
                       hint="train a new model on this video's anchors, in the background")
             s.add_button("Cancel training", self.cancel, icon=viser.Icon.PLAYER_STOP)
