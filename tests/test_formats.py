@@ -606,6 +606,23 @@ def test_predictions_export_as_ranges_reads_back_frame_for_frame(fmt):
     assert [codes[i] for i in reference_labels(anchors, 10, codes)] == labels
 
 
+def test_labelstudio_predictions_carry_each_ranges_mean_confidence_and_the_tasks():
+    labels = ["SR", "SR", "TR", "TR", "TR"]
+    sure = np.array([0.5, 1.0, 0.25, 0.25, 0.4])
+    common = dict(frames=np.arange(5), labels=labels, codes=["SR", "TR"], divergences=np.zeros((5, 2)),
+                  video=VideoInfo("d.mp4", 5, 10.0), categories=KNOWN, run_id=2)
+    prediction = json.loads(export_predictions("labelstudio", confidence=sure, **common))[0]["predictions"][0]
+    assert [r["score"] for r in prediction["result"]] == [0.75, 0.3] and prediction["score"] == 0.48
+    for missing in (None, np.array([0.5, np.nan, 0.2, 0.2, 0.2])):  # a run from before schema 7
+        prediction = json.loads(export_predictions("labelstudio", confidence=missing, **common))[0]["predictions"][0]
+        assert "score" not in prediction and all("score" not in r for r in prediction["result"])
+    assert json.loads(export_predictions("cvat", confidence=sure, **common))  # no score field there: ignored
+    with pytest.raises(FormatError, match=r"confidence: expected 5 values \(one per frame\), got 2"):
+        export_predictions("labelstudio", confidence=sure[:2], **common)
+    with pytest.raises(ValueError, match="expected 1 \\(one per segment\\), got 2"):
+        labelstudio_tasks([Segment(0, 4, "SR")], VideoInfo("d.mp4", 5, 10.0), predictions=True, scores=[0.1, 0.2])
+
+
 def test_labelstudio_predictions_go_under_predictions_with_the_run():
     tasks = labelstudio_tasks([Segment(0, 9, "SR")], VideoInfo("d.mp4", 10, 10.0), predictions=True,
                               model_version="scenemark run 4")

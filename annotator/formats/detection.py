@@ -54,11 +54,15 @@ def export_segments(
     categories: Sequence[Category],
     predictions: bool = False,
     model_version: str | None = None,
+    scores: Sequence[float] | None = None,
+    prediction_score: float | None = None,
 ) -> str:
-    """``segments`` as the text of ``fmt`` (labelstudio, cvat or via)."""
+    """``segments`` as the text of ``fmt`` (labelstudio, cvat or via); ``scores`` (one per segment)
+    and ``prediction_score`` reach Label Studio's predictions, the one format here with a score."""
     check_format(fmt, ANCHOR_FORMATS)
     if fmt == "labelstudio":
-        tasks = labelstudio_tasks(segments, video, predictions=predictions, model_version=model_version)
+        tasks = labelstudio_tasks(segments, video, predictions=predictions, model_version=model_version,
+                                  scores=scores, prediction_score=prediction_score)
         return json.dumps(tasks, indent=2) + "\n"
     if fmt == "cvat":
         codes = codes_in_order(categories, segments)

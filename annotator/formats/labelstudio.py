@@ -217,6 +217,8 @@ def labelstudio_tasks(
     *,
     predictions: bool = False,
     model_version: str | None = None,
+    scores: Sequence[float] | None = None,
+    prediction_score: float | None = None,
     from_name: str = LS_FROM_NAME,
     to_name: str = LS_TO_NAME,
 ) -> list[dict]:
@@ -225,7 +227,12 @@ def labelstudio_tasks(
     Frames are written 1-based with an inclusive end (Label Studio's video timeline starts at
     frame 1). ``predictions`` puts the result under "predictions" (with ``model_version``)
     instead of "annotations", so Label Studio shows it as a pre-annotation to review.
+    ``scores`` (one per segment, predictions only) become each region's "score", and
+    ``prediction_score`` the prediction's: Label Studio sorts and filters tasks by it, so the
+    least sure drives are reviewed first.
     """
+    if scores is not None and len(scores) != len(segments):
+        raise ValueError(f"scores: expected {len(segments)} (one per segment), got {len(scores)}")
     result = [
         {
             "id": f"sm{i}",
@@ -237,9 +244,14 @@ def labelstudio_tasks(
         }
         for i, s in enumerate(segments)
     ]
+    if predictions and scores is not None:
+        for region, score in zip(result, scores):
+            region["score"] = round(float(score), 6)
     task: dict = {"data": {"video": video.name, "fps": video.fps}}
     if predictions:
         task["predictions"] = [{"model_version": model_version or "scenemark", "result": result}]
+        if prediction_score is not None:
+            task["predictions"][0]["score"] = round(float(prediction_score), 6)
     else:
         task["annotations"] = [{"result": result}]
     return [task]

@@ -77,13 +77,34 @@ def export_predictions(
     run_id: int | None = None,
     confidence: np.ndarray | None = None,
 ) -> str:
-    """A run's per-frame labels as ``fmt``: csv (with divergences and confidence) or ranges of equal labels."""
+    """A run's per-frame labels as ``fmt``: csv (with divergences and confidence) or ranges of equal labels
+    (for Label Studio each range scored by its frames' mean confidence, the task by all frames')."""
     check_format(fmt, PREDICTION_FORMATS)
     if fmt == "csv":
         return predictions_to_csv(frames, labels, codes, divergences, confidence)
     segments = ranges_from_frame_labels(frames, labels)
     version = f"scenemark run {run_id}" if run_id is not None else "scenemark"
-    return export_segments(segments, fmt, video=video, categories=categories, predictions=True, model_version=version)
+    scores, overall = segment_confidence(frames, segments, confidence)
+    return export_segments(segments, fmt, video=video, categories=categories, predictions=True, model_version=version,
+                           scores=scores, prediction_score=overall)
+
+
+def segment_confidence(
+    frames: Sequence[int] | np.ndarray, segments: Sequence[Segment], confidence: np.ndarray | None
+) -> tuple[list[float] | None, float | None]:
+    """Each segment's mean per-frame confidence and the mean over every frame; (None, None) when the
+    run stored none (runs before schema 7) or any frame lacks one."""
+    if confidence is None:
+        return None, None
+    frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+    sure = np.asarray(confidence, dtype=np.float64).reshape(-1)
+    if sure.size != frames.size:
+        raise FormatError(f"confidence: expected {frames.size} values (one per frame), got {sure.size}")
+    if sure.size == 0 or np.isnan(sure).any():
+        return None, None
+    starts = np.searchsorted(frames, [s.start for s in segments])
+    stops = np.searchsorted(frames, [s.end for s in segments], side="right")
+    return [float(sure[a:b].mean()) for a, b in zip(starts, stops)], float(sure.mean())
 
 
 # =============================================================================================
