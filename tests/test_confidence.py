@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from annotator.method.confidence import (
     anchor_segments,
     calibration_error,
     change_distance,
+    clip_folds,
     doubt_features,
     error_auroc,
     errors_found,
@@ -125,6 +127,33 @@ def test_held_out_calibration_labels_each_fold_without_it() -> None:
     # Holding out both 0-segments labels them 1 everywhere: every held-out frame is wrong.
     assert cal.held_out_accuracy == 0.0
     assert held_out_calibration(np.repeat([0, 1], 10), 10.0, label_fold) is None  # nothing can be held out
+
+
+def test_clip_folds_hold_out_each_clip_where_another_clip_has_its_labels() -> None:
+    # Clips at 0, 6, 12: labels 0 0 1 1 -1 -1 | 0 0 0 2 2 2 | 1 1 0 0
+    ref = np.array([0, 0, 1, 1, -1, -1, 0, 0, 0, 2, 2, 2, 1, 1, 0, 0])
+    folds = clip_folds(ref, [0, 6, 12])
+    assert [np.flatnonzero(m).tolist() for m in folds] == [[0, 1, 2, 3], [6, 7, 8], [12, 13, 14, 15]]  # label 2 is only in clip 2
+    assert clip_folds(ref, [0]) == []  # one clip: no label is elsewhere
+    assert [np.flatnonzero(m).tolist() for m in clip_folds(ref, [6, 99])] == [[0, 1, 2, 3], [6, 7, 8, 12, 13, 14, 15]]  # 99 ignored
+
+
+def test_held_out_calibration_leaves_one_clip_out_of_a_joined_video() -> None:
+    ref = np.repeat([0, 1, 0, 1], 10)  # two clips of 20 frames, each with a segment of each label
+    seen: list[list[int]] = []
+
+    def label_fold(fit_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        seen.append(np.flatnonzero(fit_ref < 0).tolist())
+        labels = np.where(fit_ref >= 0, fit_ref, np.repeat([0, 1, 0, 1], 10))  # right everywhere
+        return np.stack([labels == 1, labels == 0], axis=1).astype(float), labels
+
+    cal = held_out_calibration(ref, 10.0, label_fold, n_folds=2, clip_starts=[0, 20])
+    assert seen == [list(range(20)), list(range(20, 40))]
+    assert (cal.held_out, cal.folds, cal.held_out_frames, cal.held_out_accuracy) == ("clips", 2, 40, 1.0)
+    seen.clear()  # a clip list that gives one fold falls back to the segments
+    assert held_out_calibration(ref, 10.0, label_fold, n_folds=2, clip_starts=[0]).held_out == "segments"
+    assert len(seen) == 2 and seen[0] == list(range(0, 10)) + list(range(20, 30))
+    assert Calibration.from_dict({k: v for k, v in asdict(cal).items() if k != "held_out"}).held_out == "segments"
 
 
 def test_doubt_metrics_on_a_tiny_ranking() -> None:

@@ -90,6 +90,7 @@ class Calibration:
     held_out_frames: int  # frames the fit saw (each labelled with its segment left out)
     held_out_accuracy: float  # their share labelled right
     folds: int
+    held_out: str = "segments"  # what each fold left out: "segments" (segment_folds) or "clips" (clip_folds)
 
     def confidence(self, features: np.ndarray) -> np.ndarray:
         """(N,) probabilities in [0, 1] for (N, len(weights)) ``features``."""
@@ -103,14 +104,14 @@ class Calibration:
         """The calibration ``dataclasses.asdict`` wrote (a run's metrics keep it as JSON)."""
         try:
             return cls(tuple(float(w) for w in d["weights"]), float(d["bias"]), int(d["held_out_frames"]),
-                       float(d["held_out_accuracy"]), int(d["folds"]))
+                       float(d["held_out_accuracy"]), int(d["folds"]), str(d.get("held_out", "segments")))
         except (KeyError, TypeError, ValueError) as exc:
             raise ConfidenceError(f"calibration {d!r}: expected weights, bias, held_out_frames, "
                                   f"held_out_accuracy and folds") from exc
 
 
 def fit_calibration(features: np.ndarray, correct: np.ndarray, *, l2: float = 1.0, folds: int = 0,
-                    iterations: int = 50) -> Calibration:
+                    iterations: int = 50, held_out: str = "segments") -> Calibration:
     """Logistic regression of ``correct`` (N,) bool on ``features`` (N, F) by Newton's method, with
     every weight >= 0: a wider margin or a change further away never makes a label less sure.
 
@@ -134,7 +135,8 @@ def fit_calibration(features: np.ndarray, correct: np.ndarray, *, l2: float = 1.
         if not negative.any():
             break
         used[np.flatnonzero(negative)[np.argmin(w[:-1][negative])]] = False  # the most negative first
-    return Calibration(tuple(float(v) for v in w[:-1]), float(w[-1]), int(x.shape[0]), float(y.mean()), int(folds))
+    return Calibration(tuple(float(v) for v in w[:-1]), float(w[-1]), int(x.shape[0]), float(y.mean()), int(folds),
+                       held_out)
 
 
 def _logistic_newton(design: np.ndarray, y: np.ndarray, l2: float, iterations: int) -> np.ndarray:
@@ -180,28 +182,53 @@ def segment_folds(reference: np.ndarray, n_folds: int) -> list[np.ndarray]:
     return masks
 
 
+def clip_folds(reference: np.ndarray, clip_starts: Sequence[int]) -> list[np.ndarray]:
+    """Boolean masks, one per clip of a joined video (clips start at ``clip_starts``, the first at
+    0): the clip's labelled frames whose category is also labelled in another clip, so that each
+    fold is labelled as a new drive would be, from the other drives only. A clip with no such
+    frame gives no fold."""
+    ref = np.asarray(reference)
+    n = ref.shape[0]
+    bounds = sorted({int(b) for b in clip_starts if 0 < int(b) < n})
+    edges = [0, *bounds, n]
+    masks = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        inside = np.zeros(n, bool)
+        inside[a:b] = True
+        elsewhere = np.unique(ref[~inside & (ref >= 0)])
+        held = inside & np.isin(ref, elsewhere)
+        if held.any():
+            masks.append(held)
+    return masks
+
+
 LabelFold = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # reference -> (raw scores (N, C), labels (N,))
 
 
 def held_out_calibration(reference: np.ndarray, fps: float, label_fold: LabelFold,
-                         n_folds: int = DEFAULT_FOLDS) -> Calibration | None:
+                         n_folds: int = DEFAULT_FOLDS, clip_starts: Sequence[int] | None = None) -> Calibration | None:
     """The calibration of a run from its own anchors, or None when too few frames can be held out.
 
     ``label_fold(reference_without_the_fold)`` must label every frame with the run's rule fitted
     on those reference labels only (-1 = no label) and return the raw scores and the labels (the
     index of the category, as ``reference``). Each fold's held-out frames give their doubt
-    features and whether their label matches the reference."""
+    features and whether their label matches the reference. The folds are ``clip_folds`` when
+    ``clip_starts`` splits a joined video into clips that give at least two (a held-out segment's
+    neighbours in its own clip look more like it than any other drive does, so segment folds
+    would test the run on an easier question than a new drive asks), else ``segment_folds``."""
     ref = np.asarray(reference)
     features: list[np.ndarray] = []
     correct: list[np.ndarray] = []
-    masks = segment_folds(ref, n_folds)
+    masks, held_out = (clip_folds(ref, clip_starts), "clips") if clip_starts is not None else ([], "segments")
+    if len(masks) < 2:
+        masks, held_out = segment_folds(ref, n_folds), "segments"
     for held in masks:
         scores, labels = label_fold(np.where(held, -1, ref))
         features.append(doubt_features(scores, labels, fps)[held])
         correct.append(np.asarray(labels)[held] == ref[held])
     if sum(len(c) for c in correct) < MIN_HELD_OUT_FRAMES:
         return None
-    return fit_calibration(np.concatenate(features), np.concatenate(correct), folds=len(masks))
+    return fit_calibration(np.concatenate(features), np.concatenate(correct), folds=len(masks), held_out=held_out)
 
 
 def ranked_by_doubt(confidence: np.ndarray) -> np.ndarray:

@@ -360,7 +360,8 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
                 fold_scores = frame_scores(profile.rule, z, centroids=fold_centroids)
             return fold_scores, gated_labels(fold_scores, window, codes, motion, gate)[0]
 
-        calibration = held_out_calibration(fit_ref, video.fps, fold_labels)
+        clip_starts = [c.start_frame for c in store.clips(video.id)] or None  # a joined video: leave one clip out
+        calibration = held_out_calibration(fit_ref, video.fps, fold_labels, clip_starts=clip_starts)
         confidence = None if calibration is None else calibration.confidence(doubt_features(scores, labels, video.fps))
 
         hooks.say("storing")
