@@ -274,7 +274,7 @@ def test_live_labelling_refuses_a_transfer_run_with_the_reason(transfer_run) -> 
 def test_the_cli_offers_every_preset() -> None:
     from server.cli import PRESET_CHOICES
 
-    assert PRESET_CHOICES == pipeline.PRESETS
+    assert PRESET_CHOICES == (pipeline.AUTO_PRESET, *pipeline.PRESETS)
 
 
 @pytest.mark.slow
