@@ -121,9 +121,11 @@ def encoder_flops(model, size: int) -> int:
     return int(counter.get_total_flops())
 
 
-def matmul_gflops(precision: str, n: int = 2048, reps: int = 5) -> float:
-    """Median GFLOP/s of an n x n matmul in ``precision`` ("fp32" or "bf16"): the ceiling the
-    encoder's convolutions (im2col matmuls in oneDNN) approach on this CPU."""
+def matmul_gflops(precision: str, n: int = 2048, reps: int = 10) -> float:
+    """GFLOP/s of the fastest of ``reps`` n x n matmuls in ``precision`` ("fp32" or "bf16"): the
+    ceiling the encoder's convolutions (im2col matmuls in oneDNN) approach on this CPU. The
+    fastest, not the median: a floor needs the best rate the CPU reaches, and on a shared box the
+    median read 36.9 GFLOP/s where the embedding itself reached 59.7 (AMD EPYC, 2026-12-18)."""
     dtype = torch.bfloat16 if precision == "bf16" else torch.float32
     a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
     a @ b
@@ -132,7 +134,7 @@ def matmul_gflops(precision: str, n: int = 2048, reps: int = 5) -> float:
         t = time.perf_counter()
         a @ b
         times.append(time.perf_counter() - t)
-    return 2 * n ** 3 / float(np.median(times)) / 1e9
+    return 2 * n ** 3 / min(times) / 1e9
 
 
 def step_seconds(preset: str, frames: np.ndarray, anchors: list[int], steps: int = 4) -> float:
