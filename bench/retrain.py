@@ -27,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 from annotator.method.train import resolve_device, resolve_precision
+from server.runs import pipeline
 from server.runs.demo import prepare_demo
 from server.runs.paths import DataDir
 from server.web.app import AnnotatorApp
@@ -39,7 +40,7 @@ TARGET_S, TARGET_SCRUB_P95_MS = 300.0, 100.0
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
-    ap.add_argument("--preset", default="auto", choices=("auto", "fast", "paper", "transfer"))
+    ap.add_argument("--preset", default=pipeline.AUTO_PRESET, choices=(pipeline.AUTO_PRESET, *pipeline.PRESETS))
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
     ap.add_argument("--precision", choices=("auto", "bf16", "fp32"),
                     help="force one (fp32 on an AMX box stands in for a CPU without fast bf16)")
@@ -61,7 +62,7 @@ def main() -> int:
         page.wait_shown()
         before = {r.id for r in store.list_runs(part1.video.id)}
         review = page.panels["review"]
-        if args.preset != "auto":
+        if args.preset != pipeline.AUTO_PRESET:
             review.handles.preset.value = args.preset
         out["preset"] = review.handles.preset.value
         t0 = time.perf_counter()

@@ -96,8 +96,9 @@ class EfficientNetLite0(nn.Module):
         """Fold every batch norm into the convolution before it, in place (eval mode only).
 
         The frozen network then runs no normalisation pass at all: on a 2-core CPU without AMX
-        (AMD EPYC, AVX2) features came 1.17x faster (34.8 against 29.7 frames/s), equal to the
-        unfused network's within 4e-6 of the largest feature. The checkpoint's parameter names
+        (AMD EPYC, AVX2) features came 1.31x faster in batches of 32 (35.2 against 26.8 frames/s,
+        medians of six interleaved rounds), equal to the unfused network's within 4e-6 of the
+        largest feature. The checkpoint's parameter names
         are gone afterwards, so fuse after loading.
         """
         if self.training:
@@ -159,8 +160,8 @@ def backbone_features(
 ) -> np.ndarray:
     """float32 (N, FEATURE_DIM) features of uint8 (N, H, W, 3) RGB frames (any H, W; 224 is native).
 
-    Batches of 16: on 2 CPU cores (AVX2) 1.1x faster than 32 and 1.4x faster than 64, whose
-    activations no longer fit the caches."""
+    Batches of 16: on 2 CPU cores without AMX (AMD EPYC, AVX2), folded, 1.16x faster than 32
+    (40.9 against 35.2 frames/s, six interleaved rounds)."""
     n = len(frames)
     out = np.empty((n, FEATURE_DIM), np.float32)
     for start in range(0, n, batch_size):

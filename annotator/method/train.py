@@ -228,11 +228,9 @@ def bf16_is_fast(device: torch.device) -> bool:
 
 
 def amx_is_usable(device: torch.device) -> bool:
-    """CUDA, or a CPU with AMX tiles that ``ONEDNN_MAX_CPU_ISA`` does not cap: the machines on which
-    the fast preset's 800 steps train in minutes (222 s on a 2-core AMX Xeon, against about 20
+    """A CPU ``device`` with AMX tiles that ``ONEDNN_MAX_CPU_ISA`` does not cap: where the fast
+    preset's 800 steps train in minutes without a GPU (222 s on a 2-core AMX Xeon, against 20-24
     minutes in fp32 on 2-core CPUs without it; docs/method.md section 7)."""
-    if device.type == "cuda":
-        return True
     check = getattr(torch.cpu, "_is_amx_tile_supported", None)
     return device.type == "cpu" and bf16_allowed_by_isa_cap() and check is not None and bool(check())
 
