@@ -19,10 +19,12 @@ Three groups of drives, each scored per preset and per new drive against its tru
 Per new drive: strict accuracy, balanced accuracy (mean recall over the classes its truth has),
 per-class recall, and the majority baseline (the training drive's most common anchor label on
 every frame); beside them the training drive's own strict accuracy, the training seconds and the
-step time. ``--json`` prints one JSON object; the table goes to stderr then.
+step time. ``--online`` also labels each new drive as ``scenemark predict --online`` does, decoded
+from its file one frame at a time, and scores those labels (and their agreement with the offline
+ones) beside them. ``--json`` prints one JSON object; the table goes to stderr then.
 
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
-                               [--train md_s107] [--set FIELD=VALUE ...] [--keep DIR] [--json]
+                               [--train md_s107] [--set FIELD=VALUE ...] [--keep DIR] [--online] [--json]
 """
 
 from __future__ import annotations
@@ -43,7 +45,10 @@ import numpy as np
 from annotator.core.anchors import Anchor, reference_labels
 from annotator.core.machine import cpu_description, machine_line
 from annotator.media.joined import write_manifest
+from annotator.media.video import open_source
 from annotator.method.confidence import calibration_error, error_auroc, errors_found
+from annotator.method.labelling import smoothing_window
+from annotator.method.online import label_stream, model_frames_of, stream_frames_of
 from annotator.method.train import TrainConfig
 from server.runs import pipeline
 from server.runs.demo import prepare_demo
@@ -286,9 +291,26 @@ def preset_settings(presets: list[str], pairs: list[str]) -> dict[str, dict]:
         raise SystemExit(str(exc)) from None
 
 
+def online_labels(store: Store, data: DataDir, run_id: int, drive: Drive) -> tuple[list[str], dict]:
+    """A drive's labels as ``scenemark predict --online`` gives them: decoded from its file one
+    frame at a time and labelled as a stream (pipeline.online_labeler). Also the stream's
+    frames/s and how many frames late its labels came."""
+    labeler, codes, smooth_seconds = pipeline.online_labeler(store, data, run_id)
+    frames = (stream_frames_of if labeler.needs_motion else model_frames_of)(str(drive.path), fps=drive.fps)
+    fps = drive.fps or open_source(str(drive.path)).fps
+    stream = labeler.stream(fps, smoothing_window(smooth_seconds, fps))
+    t = time.perf_counter()
+    results = list(label_stream(stream, frames))
+    seconds = time.perf_counter() - t
+    latency = getattr(stream, "latency_frames", smoothing_window(smooth_seconds, fps) // 2)
+    return [codes[r.label] for r in results], {"frames_per_second": round(len(results) / seconds, 1),
+                                               "latency_seconds": round(latency / fps, 2)}
+
+
 def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Drive], presets: list[str], steps: int | None,
-              overrides: dict, log) -> dict:
-    """Train each preset on ``train``'s anchors, label every new drive, score them all."""
+              overrides: dict, log, online: bool = False) -> dict:
+    """Train each preset on ``train``'s anchors, label every new drive, score them all; with
+    ``online`` also label each new drive as a stream from its file and score that too."""
     videos = {}
     for drive in [train, *new]:
         video = ingest(store, data, drive.path, fps=drive.fps).video
@@ -321,7 +343,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
                   "step_seconds": round(seconds / n_steps, 3) if n_steps else None,
                   "train_drive": drive_scores(list(store.predictions(run.id, video.id).labels), train.truth, majority),
                   "new": {}}
-        pooled, ahead_masks, confidences = [], [], []
+        pooled, ahead_masks, confidences, pooled_online = [], [], [], []
         for drive in new:
             pipeline.predict_video(store, data, run.id, videos[drive.name].id)
             stored = store.predictions(run.id, videos[drive.name].id)
@@ -335,6 +357,13 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
             ahead = None if drive.at_ahead is None else drive.at_ahead[keep]
             result["new"][drive.name]["recall_at_ahead"] = ahead_recall(pred, truth, ahead)
             pooled.append((pred, truth))
+            if online:
+                live, speed = online_labels(store, data, run.id, drive)
+                live = [live[i] for i in keep]
+                scores = drive_scores(live, truth, majority)
+                scores.update(speed, agreement_with_offline=round(float(np.mean(np.asarray(live) == np.asarray(pred))), 4))
+                result["new"][drive.name]["online"] = scores
+                pooled_online.append((live, truth))
             ahead_masks.append(np.zeros(len(keep), bool) if ahead is None else ahead)
         result["new_pooled"] = pooled_scores(pooled, majority)
         result["new_pooled"]["doubt"] = None if any(c is None for c in confidences) else doubt_scores(
@@ -343,6 +372,10 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Dr
         result["new_pooled"]["recall_at_ahead"] = ahead_recall(
             [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t],
             np.concatenate(ahead_masks) if has_causes else None)
+        if online:
+            result["new_pooled"]["online"] = pooled_scores(pooled_online, majority)
+            result["new_pooled"]["online"]["agreement_with_offline"] = round(float(np.mean(
+                [a == b for (p, _), (q, _) in zip(pooled, pooled_online) for a, b in zip(p, q)])), 4)
         result["seconds"] = round(time.perf_counter() - t0, 1)
         out["presets"][preset] = result
         log(format_result(name, preset, result))
@@ -369,12 +402,12 @@ def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
 
 
 def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str], steps: int | None, overrides: dict,
-             log) -> dict:
+             log, online: bool = False) -> dict:
     """Each drive trains in turn and labels all the others (``metadrive:NAME`` groups), then
     ``metadrive:mean``: per preset, the mean over training drives of the pooled new-drive scores.
     Says more than one training drive does: which drive trains moves the figures by 10 points."""
     groups = {f"metadrive:{d.name}": run_group(store, data, f"metadrive:{d.name}", *split_training_drive(drives, d.name),
-                                               presets, steps, overrides, log) for d in drives}
+                                               presets, steps, overrides, log, online) for d in drives}
     mean = rotation_mean(list(groups.values()), presets)
     for preset, m in mean.items():
         log(f"metadrive, each of {len(drives)} drives training in turn · {preset}: mean of the pooled new drives: strict "
@@ -384,6 +417,14 @@ def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str
                f"{100 * m['doubt']['found_at_0.2']:.0f} % of errors (frame order {100 * m['doubt']['frame_order_at_0.2']:.0f} %)"))
     groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "presets": mean}
     return groups
+
+
+def online_row(s: dict) -> str:
+    """The line under a drive's row: its labels when labelled as a stream."""
+    rec = " ".join(f"{c} {100 * v:5.1f}" for c, v in s["recall"].items())
+    speed = f" · {s['frames_per_second']} frames/s, {s['latency_seconds']} s late" if "frames_per_second" in s else ""
+    return (f"    online, as a stream    strict {100 * s['strict']:5.1f}  balanced {100 * s['balanced']:5.1f}  "
+            f"same as offline {100 * s['agreement_with_offline']:5.1f} %  recall {rec}{speed}")
 
 
 def format_result(group: str, preset: str, r: dict) -> str:
@@ -402,8 +443,13 @@ def format_result(group: str, preset: str, r: dict) -> str:
         f"no network trained, {r['train_seconds']} s for features and fit"
     lines = [f"{group} · {preset}: {work}",
              row(f"(train) {r['train_drive']['frames']} f", r["train_drive"])]
-    lines += [row(name, s) for name, s in r["new"].items()]
+    for name, s in r["new"].items():
+        lines.append(row(name, s))
+        if "online" in s:
+            lines.append(online_row(s["online"]))
     lines.append(row("all new drives", r["new_pooled"]))
+    if "online" in r["new_pooled"]:
+        lines.append(online_row(r["new_pooled"]["online"]))
     return "\n".join(lines)
 
 
@@ -418,6 +464,8 @@ def main() -> int:
     ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES), "
                                     "or 'all': each drive in turn, with the mean over them")
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
+    ap.add_argument("--online", action="store_true",
+                    help="also label each new drive as a stream from its file (scenemark predict --online) and score that")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     presets = [p for p in args.presets.split(",") if p]
@@ -440,7 +488,7 @@ def main() -> int:
                     report["groups"][group] = {"skipped": True}
                     continue
                 if args.train == "all":
-                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log))
+                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online))
                     continue
                 train, new = split_training_drive(drives, args.train)
             elif group == "synth":
@@ -453,7 +501,7 @@ def main() -> int:
                 train, new = found
             else:
                 raise SystemExit(f"--groups: {group!r}: expected some of metadrive, synth, real")
-            report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log)
+            report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log, args.online)
     if args.json:
         print(json.dumps(report, indent=1))
     return 0

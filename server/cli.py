@@ -544,7 +544,7 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
 
     from annotator.media.video import open_source
     from annotator.method.labelling import smoothing_window
-    from annotator.method.online import label_stream, model_frames_of, summarize
+    from annotator.method.online import label_stream, model_frames_of, stream_frames_of, summarize
 
     from .runs import pipeline
 
@@ -552,18 +552,21 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
     with store:
         labeler, codes, smooth_seconds = pipeline.online_labeler(store, data, args.run)
         training_fps = store.get_video(store.get_run(args.run).video_id).fps
-    frames = model_frames_of(args.video, fps=args.fps)
+    # A transfer run tracks the car's motion too: each model frame comes with its odometry frame.
+    frames = (stream_frames_of if labeler.needs_motion else model_frames_of)(args.video, fps=args.fps)
     # The run's smoothing window in this source's frames (a camera's rate is unknown: --fps,
-    # else the training video's); labels then come window // 2 frames late.
+    # else the training video's); labels then come window // 2 frames late (a transfer run's a
+    # little later: it waits for the motion around each frame).
     fps = args.fps or (training_fps if str(args.video).strip().isdigit() else open_source(args.video).fps)
     window = smoothing_window(smooth_seconds, fps)
+    stream = labeler.stream(fps, window)
     if args.max_frames is not None:
         import itertools
 
         frames = itertools.islice(frames, args.max_frames)
     results = []
     start = time.perf_counter()
-    for r in label_stream(labeler, frames, window):
+    for r in label_stream(stream, frames):
         results.append(r)
         if args.json:
             print(json.dumps({"frame": r.frame, "label": codes[r.label], "latency_ms": round(r.label_ms, 2),

@@ -239,6 +239,23 @@ def test_online_prediction_prints_each_frame_with_its_latency(env, capsys) -> No
     assert "missing.mp4" in capsys.readouterr().err
 
 
+def test_online_prediction_of_a_transfer_run_labels_every_frame_as_a_stream(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
+    assert run("train", "1", "--preset", "transfer", "--db", str(db)) == 0
+    run_id = int(capsys.readouterr().out.split()[-1])
+    assert run("predict", str(run_id), str(video), "--online", "--json", "--db", str(db)) == 0
+    captured = capsys.readouterr()
+    rows = [json.loads(line) for line in captured.out.splitlines()]
+    assert [r["frame"] for r in rows] == list(range(40))
+    assert all(r["label"] in ("SR", "TR", "AT") for r in rows)
+    assert "40 frames online at" in captured.err
+    with open_store(db) as store:
+        offline = list(store.predictions(run_id, 1).labels)
+    # Running statistics instead of the whole video's: most labels agree (docs/method.md 5d).
+    assert np.mean([r["label"] == o for r, o in zip(rows, offline)]) >= 0.5
+
+
 def test_train_takes_the_labelling_rule_and_smoothing(env, capsys) -> None:
     video, db, tmp = env
     ingest_with_three_anchors(env)

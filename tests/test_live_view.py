@@ -43,3 +43,42 @@ def test_live_labels_follow_playback_and_equal_the_offline_ones(tmp_path) -> Non
     finally:
         app.close()
         store.close()
+
+
+def test_a_transfer_run_labels_playback_as_a_stream_a_little_behind(tmp_path) -> None:
+    from annotator.method.labelling import smoothing_window
+
+    data = DataDir(tmp_path / "scenemark.db")
+    store = open_store(data.db)
+    result = ingest(store, data, make_video(tmp_path / "clip.mp4"))
+    video, cache = result.video, result.cache
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(12, "TR"), Anchor(25, "AT")], None, "test")
+    run = pipeline.create_training_run(store, video, "transfer", pipeline.train_config_for("transfer", video.fps),
+                                       pipeline.profile_config_for("transfer"))
+    pipeline.execute_run(store, data, run.id)
+    labeler, codes, smooth_seconds = pipeline.online_labeler(store, data, run.id)
+    reference = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps))
+    expected = {}
+    for k in range(video.frame_count):
+        expected.update(reference.push(np.asarray(cache.model_frames[k]), cache.display_frame(k)))
+    app = AnnotatorApp.start(store, data, video, cache, port=0, per_client=False)
+    try:
+        session = app.open_session(app.server.gui, None)
+        live = session.panels["live"]
+        live.handles.toggle.value = True
+        live.on_frame(0)
+        assert "Gathering motion from frame 0" in live.handles.status.content
+        latency = live.stream.latency_frames
+        for frame in range(1, latency + 3):
+            live.on_frame(frame)
+        labelled = latency + 2 - latency
+        content = live.handles.status.content
+        assert f"Live label of frame {labelled}: **{codes[int(np.argmin(expected[labelled]))]}**" in content
+        assert f"{latency} frames behind" in content
+        live.on_frame(latency + 6)  # frames the listener skipped are pushed from the cache
+        assert f"Live label of frame 6: **{codes[int(np.argmin(expected[6]))]}**" in live.handles.status.content
+        live.on_frame(2)  # a seek back starts a new stream there
+        assert "Gathering motion from frame 2" in live.handles.status.content
+    finally:
+        app.close()
+        store.close()

@@ -11,7 +11,7 @@ import torch
 from annotator.core.anchors import Anchor
 from annotator.method.backbone import FEATURE_DIM, INPUT_SIZE, backbone_features, load_backbone, to_input, weights_path
 from annotator.method.features import feature_stride
-from annotator.method.labelling import labels_from_scores
+from annotator.method.labelling import labels_from_scores, smoothing_window
 from annotator.method.transfer import (
     CHECKPOINT_FORMAT,
     MotionGate,
@@ -29,6 +29,7 @@ from annotator.method.transfer import (
     save_raw_features,
     save_transfer_checkpoint,
 )
+from annotator.method.transfer_stream import VideoStatistics
 from server.runs import pipeline
 from tests.demo_runs import demo_run, demo_truth
 
@@ -264,11 +265,47 @@ def test_a_gated_run_labels_its_category_by_the_turn_rate_on_its_drive_and_a_new
         assert np.array_equal(store.predictions(run.id, part.video.id).label_index, labels)
 
 
+def _stream_labels(stream, cache) -> tuple[list[int], np.ndarray]:
+    """Frames and labels of a cached video pushed through a transfer stream, with the display
+    frames the offline odometry reads."""
+    got = []
+    for k in range(cache.n_frames):
+        got += stream.push(np.asarray(cache.model_frames[k]), cache.display_frame(k))
+    got += stream.finish()
+    return [f for f, _ in got], np.array([int(np.argmin(s)) for _, s in got])
+
+
 @pytest.mark.slow
-def test_live_labelling_refuses_a_transfer_run_with_the_reason(transfer_run) -> None:
-    store, data, _, _, outcome = transfer_run
-    with pytest.raises(pipeline.PipelineError, match="transfer run: its motion features need the whole video"):
-        pipeline.online_labeler(store, data, outcome.run.id)
+def test_a_transfer_stream_given_the_videos_statistics_labels_as_predict_does(transfer_run) -> None:
+    store, data, _, part2, outcome = transfer_run
+    labeler, codes, smooth_seconds = pipeline.online_labeler(store, data, outcome.run.id)
+    assert labeler.needs_motion and list(labeler.codes) == list(codes)
+    offline = pipeline.predict_video(store, data, outcome.run.id, part2.video.id)
+    raw = pipeline.video_features(data, part2.video)
+    cache = pipeline.video_cache(data, part2.video)
+    window = smoothing_window(smooth_seconds, cache.fps)
+    # Given the video's own statistics and a lookahead long enough for every odometry step, the
+    # stream's vectors are the offline ones; the default lookahead is checked beside it.
+    stream = labeler.stream(cache.fps, window, statistics=VideoStatistics.of(raw), lookahead=int(10 * cache.fps))
+    frames, labels = _stream_labels(stream, cache)
+    assert frames == list(range(cache.n_frames))
+    assert stream.latency_frames == stream.lookahead + window // 2
+    assert np.array_equal(labels, offline)
+    quick = labeler.stream(cache.fps, window, statistics=VideoStatistics.of(raw))
+    assert quick.latency_frames < stream.latency_frames
+    assert float((_stream_labels(quick, cache)[1] == offline).mean()) >= 0.97
+
+
+@pytest.mark.slow
+def test_a_transfer_stream_on_its_own_statistics_mostly_agrees_with_predict(transfer_run) -> None:
+    store, data, _, part2, outcome = transfer_run
+    labeler, _, smooth_seconds = pipeline.online_labeler(store, data, outcome.run.id)
+    offline = store.predictions(outcome.run.id, part2.video.id)
+    offline = pipeline.predict_video(store, data, outcome.run.id, part2.video.id) if offline is None else offline.label_index
+    cache = pipeline.video_cache(data, part2.video)
+    _, labels = _stream_labels(labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps)), cache)
+    agree = float((labels == np.asarray(offline)).mean())
+    assert agree >= 0.8, agree  # the first seconds' statistics are rough (docs/method.md 5d measures it)
 
 
 def test_the_cli_offers_every_preset() -> None:

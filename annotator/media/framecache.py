@@ -443,13 +443,22 @@ def iter_model_frames(
     The same sequential decode and the same scaling (through the display frame when it covers
     the model size), so online labelling sees exactly the pixels the offline pipeline embeds.
     """
+    for _, model_rgb in iter_display_and_model_frames(source, display_size, model_size):
+        yield model_rgb
+
+
+def iter_display_and_model_frames(
+    source: FrameSource, display_size: Size = DEFAULT_DISPLAY_BOX, model_size: int = DEFAULT_MODEL_SIZE
+):
+    """(display frame, model frame) pairs of ``source``, one per frame, as :func:`build_cache`
+    makes them: the display frame as :class:`I420` planes (or RGB where the model frame does not
+    come from it), the model frame as (S, S, 3) RGB."""
     display = fit_within((source.width, source.height), display_size)
     if _model_from_display(display, model_size):
         for (planes,) in source.iter_resized([display], formats=["i420"]):
-            yield _model_frame(planes, model_size)
+            yield planes, _model_frame(planes, model_size)
     else:
-        for _, model_rgb in source.iter_resized([display, (model_size, model_size)]):
-            yield model_rgb
+        yield from source.iter_resized([display, (model_size, model_size)])
 
 
 def _frame_job(

@@ -4,27 +4,31 @@ A frame is embedded and scored under the run's rule -- the paper's JS(ds(q), scp
 against the *training* video's embeddings, or the distance to each class centroid -- one frame
 at a time, with the latency of each step measured. A run that smooths its scores over a window
 of w frames labels frame t once frame t + w // 2 has arrived (exactly the offline labels, half a
-window late). Frames are
-reduced to the model's cache resolution exactly as the frame cache does it
-(:func:`annotator.media.framecache.iter_model_frames` for files; :func:`annotator.media.video.downscale` for
-cameras), so a stored video labelled
-online gets the labels the offline pipeline gives it.
+window late). Frames are reduced to the model's cache resolution exactly as the frame cache does
+it (:func:`annotator.media.framecache.iter_model_frames` for files;
+:func:`annotator.media.video.downscale` for cameras), so a stored video labelled online gets the
+labels the offline pipeline gives it.
+
+A ``transfer`` run needs the car's motion too, so its stream (``transfer_stream.TransferStream``)
+takes each model frame with an odometry frame beside it (:func:`stream_frames_of`) and labels a
+little later; :func:`label_stream` drives either kind.
 """
 
 from __future__ import annotations
 
 import time
-from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import Protocol
 
 import cv2
 import numpy as np
 import torch
 
 from ..core.errors import UserError
-from ..media.framecache import iter_model_frames
-from ..media.video import VideoError, downscale, open_source
+from ..media.framecache import iter_display_and_model_frames, iter_model_frames
+from ..media.video import I420, VideoError, downscale, open_source, rgb_from_i420
+from ..odometry.visual import WORK_WIDTH, work_size
 from .ds import unit_embeddings
 from .embed import mirror_averaged
 from .labelling import RULES, StreamSmoother, frame_scores
@@ -67,6 +71,7 @@ class OnlineLabeler:
     rule: str = "ds_scp"
     centroids: np.ndarray | None = None
     mirror_average: bool = False  # embed as embed_frames(..., mirror_average=True) did offline
+    needs_motion = False  # takes model frames alone (a transfer run's labeler takes odometry frames too)
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
@@ -88,6 +93,11 @@ class OnlineLabeler:
         self.model = self.model.to(self._device).eval()
         # Checked once here, not on every frame (the check costs as much as a frame's DS).
         self._train = unit_embeddings(self.train_z)
+
+    def stream(self, fps: float, smooth_window: int = 1) -> "SmoothedStream":
+        """A stream of model frames smoothed over ``smooth_window`` frames (``fps`` is not needed
+        here; transfer runs' ``stream`` takes the same arguments)."""
+        return SmoothedStream(self, smooth_window)
 
     def label(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B, H, W, 3) uint8 RGB frames at model resolution (or any size) -> (labels (B,), divergences (B, C))."""
@@ -112,8 +122,8 @@ def file_model_frames(path: str, fps: float | None = None) -> Iterator[np.ndarra
     return iter_model_frames(open_source(path, fps=fps), model_size=MODEL_FRAME_SIZE)
 
 
-def camera_model_frames(index: int, max_frames: int | None = None) -> Iterator[np.ndarray]:
-    """Frames of camera ``index`` (OpenCV), RGB at model resolution, until it stops or ``max_frames``."""
+def camera_frames(index: int, max_frames: int | None = None) -> Iterator[np.ndarray]:
+    """Full-size RGB frames of camera ``index`` (OpenCV), until it stops or ``max_frames``."""
     capture = cv2.VideoCapture(index)
     if not capture.isOpened():
         raise OnlineError(f"camera {index}: cannot be opened; expected a camera index OpenCV can read (0, 1, ...)")
@@ -125,11 +135,52 @@ def camera_model_frames(index: int, max_frames: int | None = None) -> Iterator[n
                 if count == 0:
                     raise OnlineError(f"camera {index}: opened but delivered no frame")
                 return
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            yield downscale(rgb, (MODEL_FRAME_SIZE, MODEL_FRAME_SIZE))
+            yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             count += 1
     finally:
         capture.release()
+
+
+def camera_model_frames(index: int, max_frames: int | None = None) -> Iterator[np.ndarray]:
+    """Frames of camera ``index`` (OpenCV), RGB at model resolution, until it stops or ``max_frames``."""
+    for rgb in camera_frames(index, max_frames):
+        yield downscale(rgb, (MODEL_FRAME_SIZE, MODEL_FRAME_SIZE))
+
+
+def file_stream_frames(path: str, fps: float | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(model frame, odometry frame) pairs of a video file or image folder, decoded sequentially:
+    what a transfer run's stream takes. The model frame is the frame cache's; the odometry frame
+    is the display frame at the odometry's working width, as the offline odometry sees it."""
+    source = open_source(path, fps=fps)
+    return _with_odometry_frames(iter_display_and_model_frames(source, model_size=MODEL_FRAME_SIZE))
+
+
+def _with_odometry_frames(pairs) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    size = None
+    for display, model_rgb in pairs:
+        if size is None:
+            h, w = (display.y if isinstance(display, I420) else display).shape[:2]
+            size = work_size((w, h), WORK_WIDTH)
+        yield model_rgb, rgb_from_i420(display, size) if isinstance(display, I420) else downscale(display, size)
+
+
+def camera_stream_frames(index: int, max_frames: int | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(model frame, odometry frame) pairs of camera ``index`` (OpenCV), until it stops or ``max_frames``."""
+    size = None
+    for rgb in camera_frames(index, max_frames):
+        size = size or work_size((rgb.shape[1], rgb.shape[0]), WORK_WIDTH)
+        yield downscale(rgb, (MODEL_FRAME_SIZE, MODEL_FRAME_SIZE)), downscale(rgb, size)
+
+
+def stream_frames_of(source: str, fps: float | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """:func:`model_frames_of` with each model frame's odometry frame beside it (for transfer runs)."""
+    text = str(source).strip()
+    if text.isdigit():
+        return camera_stream_frames(int(text))
+    try:
+        return file_stream_frames(text, fps=fps)
+    except VideoError as exc:
+        raise OnlineError(str(exc)) from exc
 
 
 def model_frames_of(source: str, fps: float | None = None) -> Iterator[np.ndarray]:
@@ -143,40 +194,77 @@ def model_frames_of(source: str, fps: float | None = None) -> Iterator[np.ndarra
         raise OnlineError(str(exc)) from exc
 
 
-def label_stream(labeler: OnlineLabeler, frames: Iterable[np.ndarray], window: int = 1) -> Iterator[OnlineLabel]:
+class SmoothedStream:
+    """An :class:`OnlineLabeler` as a frame stream: ``push(model_frame)`` labels the frame and
+    returns the (frame, smoothed scores) that became final (the frame ``window // 2`` back);
+    ``finish()`` the rest. The labels equal the offline ones exactly."""
+
+    def __init__(self, labeler: OnlineLabeler, window: int = 1):
+        self.labeler = labeler
+        self._smoother = StreamSmoother(window)
+        self._pushed = 0
+        self._emitted = 0
+
+    def _out(self, scores: np.ndarray) -> tuple[int, np.ndarray]:
+        self._emitted += 1
+        return self._emitted - 1, scores
+
+    def push(self, frame: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """Label one model frame; the (frame, scores) that are final now."""
+        _, scores = self.labeler.label(np.asarray(frame)[None])
+        self._pushed += 1
+        smoothed = self._smoother.push(scores[0])
+        return [] if smoothed is None else [self._out(smoothed)]
+
+    def finish(self) -> list[tuple[int, np.ndarray]]:
+        """The (frame, scores) still due when the stream ends."""
+        return [self._out(s) for s in self._smoother.finish()]
+
+
+class FrameStream(Protocol):
+    """What :func:`label_stream` drives: a ``SmoothedStream`` or a ``transfer_stream.TransferStream``."""
+
+    def push(self, *frame: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """Take one frame (its parts as the stream wants them); the (frame, scores) now final."""
+        ...
+
+    def finish(self) -> list[tuple[int, np.ndarray]]:
+        """The (frame, scores) still due when the stream ends."""
+        ...
+
+
+def label_stream(labeler: OnlineLabeler | FrameStream, frames: Iterable, window: int = 1) -> Iterator[OnlineLabel]:
     """Label each frame as it arrives, yielding as soon as its label is known (never batching ahead).
 
-    With ``window`` > 1 (odd) the scores are smoothed as the offline pipeline smooths them, so
-    frame t is yielded when frame t + window // 2 has been labelled (the last ones when the
-    stream ends); each result keeps its own frame's wait and label times.
+    ``labeler``: an :class:`OnlineLabeler` (then ``frames`` are model frames and ``window`` > 1,
+    odd, smooths the scores as the offline pipeline does, so frame t is yielded when frame
+    t + window // 2 has been labelled) or a ready :class:`FrameStream` (which smooths itself;
+    ``frames`` are then whatever it pushes: a tuple is spread over ``push``'s arguments). The
+    last labels come when the stream ends; each result keeps its own frame's wait and label times.
     """
     clock = time.perf_counter
-    smoother = StreamSmoother(window)
-    timings: deque[tuple[float, float]] = deque()  # (wait_ms, label_ms) of frames not yielded yet
-    emitted = 0
+    stream = SmoothedStream(labeler, window) if isinstance(labeler, OnlineLabeler) else labeler
+    timings: dict[int, tuple[float, float]] = {}  # frame -> (wait_ms, label_ms) of frames not yielded yet
 
-    def result(scores: np.ndarray) -> OnlineLabel:
-        nonlocal emitted
-        wait_ms, label_ms = timings.popleft()
-        out = OnlineLabel(emitted, int(np.argmin(scores)), scores, wait_ms, label_ms)
-        emitted += 1
-        return out
+    def results(pairs: list[tuple[int, np.ndarray]]) -> Iterator[OnlineLabel]:
+        for frame, scores in pairs:
+            wait_ms, label_ms = timings.pop(frame)
+            yield OnlineLabel(frame, int(np.argmin(scores)), scores, wait_ms, label_ms)
 
     iterator = iter(frames)
+    index = 0
     while True:
         t0 = clock()
         try:
-            frame = next(iterator)
+            item = next(iterator)
         except StopIteration:
             break
         t1 = clock()
-        _, scores = labeler.label(frame[None])
-        timings.append(((t1 - t0) * 1e3, (clock() - t1) * 1e3))
-        smoothed = smoother.push(scores[0])
-        if smoothed is not None:
-            yield result(smoothed)
-    for smoothed in smoother.finish():
-        yield result(smoothed)
+        pairs = stream.push(*item) if isinstance(item, tuple) else stream.push(item)
+        timings[index] = ((t1 - t0) * 1e3, (clock() - t1) * 1e3)
+        index += 1
+        yield from results(pairs)
+    yield from results(stream.finish())
 
 
 @dataclass(frozen=True)

@@ -174,7 +174,7 @@ def _to_gray(frame: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return gray
 
 
-def _work_size(input_size: tuple[int, int], work_width: int) -> tuple[int, int]:
+def work_size(input_size: tuple[int, int], work_width: int) -> tuple[int, int]:
     """(width, height) of the grey working image: ``work_width`` wide (never upscaled), same aspect."""
     w_in, h_in = input_size
     ww = min(int(work_width), w_in)
@@ -186,7 +186,7 @@ def _frames_of(frames, work_width: int) -> tuple[Iterator[np.ndarray], tuple[int
     if isinstance(frames, ResizingSource) and not isinstance(frames, np.ndarray):
         # Let the decoder scale straight to the working size (far cheaper than full-size RGB).
         size = (int(frames.width), int(frames.height))
-        work = _work_size(size, work_width)
+        work = work_size(size, work_width)
         return (item[0] for item in frames.iter_resized([work])), size, getattr(frames, "frame_count_hint", None)
     if isinstance(frames, IndexedSource):
         n = int(frames.n_frames)
@@ -310,7 +310,7 @@ def _derotated_parallax(p0: np.ndarray, p1: np.ndarray, rotation: np.ndarray, k:
 
 
 @dataclass
-class _Step:
+class OdometryStep:
     """Motion from the previous keyframe to keyframe ``frame`` (``frames`` frames later), planar."""
 
     frame: int
@@ -322,7 +322,7 @@ class _Step:
 
 
 def _relative_step(p0: np.ndarray, p1: np.ndarray, k: np.ndarray, height: int, min_parallax_px: float,
-                   motion: _MotionFrame, frame: int, frames: int) -> _Step | None:
+                   motion: _MotionFrame, frame: int, frames: int) -> OdometryStep | None:
     """The planar motion of the current frame from the keyframe, or None when tracking is lost.
 
     Planar and non-holonomic: a car turns about the road's up axis and moves along the chord of
@@ -341,7 +341,7 @@ def _relative_step(p0: np.ndarray, p1: np.ndarray, k: np.ndarray, height: int, m
         if _derotated_parallax(p0[ransac_in], p1[ransac_in], rot, k) < 0.5 * min_parallax_px:
             yaw, axis, angle = motion.yaw(rot)
             motion.learn(axis, angle, None)
-            return _Step(frame, frames, "rotation", yaw, 0.0, float(ransac_in.mean()))
+            return OdometryStep(frame, frames, "rotation", yaw, 0.0, float(ransac_in.mean()))
     _, rot, t, mask_pose = cv2.recoverPose(e, p0, p1, k, mask=mask.copy())
     inliers = mask_pose.ravel() > 0
     ratio = float(inliers.sum()) / len(p0)
@@ -356,7 +356,114 @@ def _relative_step(p0: np.ndarray, p1: np.ndarray, k: np.ndarray, height: int, m
         chord = -chord  # reversing
     height_units = _ground_height(p0[inliers], p1[inliers], rot, -(rot @ chord), k, up, height)
     length = float("nan") if height_units is None else 1.0 / height_units
-    return _Step(frame, frames, "pose", yaw, length, ratio)
+    return OdometryStep(frame, frames, "pose", yaw, length, ratio)
+
+
+def _check_settings(fps, step, focal_px, principal_px, work_width, min_parallax_px) -> None:
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise OdometryError(f"fps: expected a positive frame rate, got {fps!r}")
+    if not isinstance(step, (int, np.integer)) or step < 1:
+        raise OdometryError(f"step: expected an integer >= 1, got {step!r}")
+    if focal_px is not None and not (math.isfinite(focal_px) and focal_px > 0):
+        raise OdometryError(f"focal_px: expected a positive number of pixels, got {focal_px!r}")
+    if principal_px is not None and not (len(principal_px) == 2 and all(math.isfinite(v) for v in principal_px)):
+        raise OdometryError(f"principal_px: expected two finite pixel coordinates (x, y), got {principal_px!r}")
+    if not isinstance(work_width, (int, np.integer)) or work_width < 64:
+        raise OdometryError(f"work_width: expected an integer >= 64 pixels, got {work_width!r}")
+    if not (math.isfinite(min_parallax_px) and min_parallax_px > 0):
+        raise OdometryError(f"min_parallax_px: expected a positive number of pixels, got {min_parallax_px!r}")
+
+
+class OdometryStream:
+    """:func:`estimate_trajectory` one frame at a time, for a camera or a video being decoded.
+
+    ``push(frame)`` takes the next frame (RGB or grey uint8, any size; every frame, also those
+    ``step`` skips) and returns the keyframe step it completed, if any: its ``frame``, the
+    ``frames`` it spans, ``yaw`` (radians, left positive; NaN when tracking was lost) and
+    ``length`` (camera heights; NaN when unknown). ``result()`` assembles the track of the frames
+    pushed so far, exactly as :func:`estimate_trajectory` does for the same frames.
+    """
+
+    def __init__(self, fps: float, focal_px: float | None = None, step: int = 1, *,
+                 principal_px: tuple[float, float] | None = None, input_size: tuple[int, int] | None = None,
+                 work_width: int = WORK_WIDTH, min_parallax_px: float = MIN_PARALLAX_PX):
+        _check_settings(fps, step, focal_px, principal_px, work_width, min_parallax_px)
+        self.fps, self.step = float(fps), int(step)
+        self.focal_px, self.principal_px = focal_px, principal_px
+        self.input_size = input_size  # (width, height) of the frames; from the first frame when None
+        self.work_width, self.min_parallax_px = int(work_width), float(min_parallax_px)
+        self.steps: list[OdometryStep] = []
+        self.n_frames = 0
+        self._motion = _MotionFrame()
+        self._n_tracked: list[int] = []
+        self.work_size = (0, 0)
+        self._k_work = np.eye(3)
+        self._scale_px = 1.0
+        self._key_frame = 0
+        self._key_points = np.zeros((0, 2), np.float32)
+        self._points = np.zeros((0, 2), np.float32)
+        self._prev_gray: np.ndarray | None = None
+
+    def _start(self, frame: np.ndarray) -> None:
+        arr = np.asarray(frame)
+        if arr.ndim not in (2, 3) or arr.shape[0] < 16 or arr.shape[1] < 16:
+            raise OdometryError(f"frame 0: expected an image of at least 16x16 pixels, got shape {arr.shape}")
+        if self.input_size is None:
+            self.input_size = (int(arr.shape[1]), int(arr.shape[0]))
+        w_in, h_in = self.input_size
+        self.work_size = work_size(self.input_size, self.work_width)
+        self._scale_px = scale = self.work_size[0] / w_in
+        f_in = default_focal_px(w_in) if self.focal_px is None else float(self.focal_px)
+        cx_in, cy_in = (0.5 * w_in, 0.5 * h_in) if self.principal_px is None else self.principal_px
+        self._k_work = np.array([[f_in * scale, 0.0, cx_in * scale], [0.0, f_in * scale, cy_in * scale], [0.0, 0.0, 1.0]])
+
+    def push(self, frame: np.ndarray) -> OdometryStep | None:
+        """Take the next frame; the step it completed (a new keyframe), or None."""
+        index = self.n_frames
+        if index == 0:
+            self._start(frame)
+        self.n_frames += 1
+        if index % self.step != 0:
+            self._n_tracked.append(-1)  # not looked at: filled in from the neighbours
+            return None
+        gray = _to_gray(frame, self.work_size)
+        if self._prev_gray is None:
+            self._key_frame, self._key_points = index, _detect(gray)
+            self._points, self._prev_gray = self._key_points.copy(), gray
+            self._n_tracked.append(len(self._points))
+            return None
+        ok = _track(self._prev_gray, gray, self._points)
+        self._key_points, self._points, self._prev_gray = self._key_points[ok], self._points[ok], gray
+        self._n_tracked.append(len(self._points))
+        p0, p1 = self._key_points.astype(np.float64), self._points.astype(np.float64)
+        parallax = float(np.median(np.linalg.norm(p1 - p0, axis=1))) if len(p0) else 0.0
+        enough_tracks = len(p0) >= MIN_TRACKS
+        if enough_tracks and parallax < self.min_parallax_px:
+            return None  # too little parallax: keep the keyframe and wait for more motion
+        frames_since = index - self._key_frame
+        if not enough_tracks and len(p0) >= MIN_STILL_TRACKS and parallax < self.min_parallax_px:
+            # Tracks fade (traffic passing a stopped car) before any parallax built up: the car
+            # stood still since the keyframe; start again from fresh features here.
+            found = OdometryStep(index, frames_since, "still", 0.0, 0.0, float("nan"))
+        else:
+            found = None
+            if enough_tracks:
+                found = _relative_step(p0, p1, self._k_work, self.work_size[1], self.min_parallax_px, self._motion,
+                                       index, frames_since)
+            found = found or OdometryStep(index, frames_since, "lost", float("nan"), float("nan"), float("nan"))
+        self.steps.append(found)
+        self._key_frame, self._key_points = index, _detect(gray)
+        self._points = self._key_points.copy()
+        return found
+
+    def result(self) -> VoResult:
+        """The track of the frames pushed so far (the frames after the last keyframe held still)."""
+        if self.n_frames < 2:
+            raise OdometryError(f"frames: expected a video of at least 2 frames, got {self.n_frames}")
+        focal = float(self._k_work[0, 0] / self._scale_px)
+        principal = (float(self._k_work[0, 2] / self._scale_px), float(self._k_work[1, 2] / self._scale_px))
+        return _assemble(self.steps, self._n_tracked, self.n_frames, self.step, self.fps, focal, principal,
+                         self.input_size or (0, 0))
 
 
 def estimate_trajectory(frames, fps: float, focal_px: float | None = None, step: int = 1,
@@ -370,87 +477,23 @@ def estimate_trajectory(frames, fps: float, focal_px: float | None = None, step:
     input frames (default: 70 degree horizontal view, image centre). ``step``: use every
     step-th frame (the others are interpolated); ``progress(done, total_or_None)`` is called
     every 30 frames and at the end. ``work_width``: width in pixels of the grey working image;
-    ``min_parallax_px`` is in those pixels.
+    ``min_parallax_px`` is in those pixels. :class:`OdometryStream` does the same one frame at a time.
     """
-    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
-        raise OdometryError(f"fps: expected a positive frame rate, got {fps!r}")
-    if not isinstance(step, (int, np.integer)) or step < 1:
-        raise OdometryError(f"step: expected an integer >= 1, got {step!r}")
-    if focal_px is not None and not (math.isfinite(focal_px) and focal_px > 0):
-        raise OdometryError(f"focal_px: expected a positive number of pixels, got {focal_px!r}")
-    if principal_px is not None and not (len(principal_px) == 2 and all(math.isfinite(v) for v in principal_px)):
-        raise OdometryError(f"principal_px: expected two finite pixel coordinates (x, y), got {principal_px!r}")
-    if not isinstance(work_width, (int, np.integer)) or work_width < 64:
-        raise OdometryError(f"work_width: expected an integer >= 64 pixels, got {work_width!r}")
-    if not (math.isfinite(min_parallax_px) and min_parallax_px > 0):
-        raise OdometryError(f"min_parallax_px: expected a positive number of pixels, got {min_parallax_px!r}")
+    _check_settings(fps, step, focal_px, principal_px, work_width, min_parallax_px)
     iterator, input_size, total = _frames_of(frames, work_width)
-
-    motion = _MotionFrame()
-    steps: list[_Step] = []
-    n_tracked: list[int] = []
-    work_size = (0, 0)
-    k_work = np.eye(3)
-    scale_px = 1.0
-    key_frame, key_points, points = 0, np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
-    prev_gray: np.ndarray | None = None
-    n = 0
-    for n, frame in enumerate(iterator, start=1):
-        index = n - 1
-        if prev_gray is None and index == 0:
-            arr = np.asarray(frame)
-            if arr.ndim not in (2, 3) or arr.shape[0] < 16 or arr.shape[1] < 16:
-                raise OdometryError(f"frame 0: expected an image of at least 16x16 pixels, got shape {arr.shape}")
-            if input_size is None:
-                input_size = (int(arr.shape[1]), int(arr.shape[0]))
-            w_in, h_in = input_size
-            work_size = _work_size(input_size, work_width)
-            scale_px = work_size[0] / w_in
-            f_in = default_focal_px(w_in) if focal_px is None else float(focal_px)
-            cx_in, cy_in = (0.5 * w_in, 0.5 * h_in) if principal_px is None else principal_px
-            k_work = np.array([[f_in * scale_px, 0.0, cx_in * scale_px], [0.0, f_in * scale_px, cy_in * scale_px],
-                               [0.0, 0.0, 1.0]])
-        if progress is not None and n % 30 == 0:
-            progress(n, total)
-        if index % step != 0:
-            n_tracked.append(-1)  # not looked at: filled in from the neighbours
-            continue
-        gray = _to_gray(frame, work_size)
-        if prev_gray is None:
-            key_frame, key_points = index, _detect(gray)
-            points, prev_gray = key_points.copy(), gray
-            n_tracked.append(len(points))
-            continue
-        ok = _track(prev_gray, gray, points)
-        key_points, points, prev_gray = key_points[ok], points[ok], gray
-        n_tracked.append(len(points))
-        p0, p1 = key_points.astype(np.float64), points.astype(np.float64)
-        parallax = float(np.median(np.linalg.norm(p1 - p0, axis=1))) if len(p0) else 0.0
-        enough_tracks = len(p0) >= MIN_TRACKS
-        if enough_tracks and parallax < min_parallax_px:
-            continue  # too little parallax: keep the keyframe and wait for more motion
-        frames_since = index - key_frame
-        if not enough_tracks and len(p0) >= MIN_STILL_TRACKS and parallax < min_parallax_px:
-            # Tracks fade (traffic passing a stopped car) before any parallax built up: the car
-            # stood still since the keyframe; start again from fresh features here.
-            steps.append(_Step(index, frames_since, "still", 0.0, 0.0, float("nan")))
-        else:
-            found = None
-            if enough_tracks:
-                found = _relative_step(p0, p1, k_work, work_size[1], min_parallax_px, motion, index, frames_since)
-            steps.append(found or _Step(index, frames_since, "lost", float("nan"), float("nan"), float("nan")))
-        key_frame, key_points = index, _detect(gray)
-        points = key_points.copy()
+    stream = OdometryStream(fps, focal_px, step, principal_px=principal_px, input_size=input_size,
+                            work_width=work_width, min_parallax_px=min_parallax_px)
+    for frame in iterator:
+        stream.push(frame)
+        if progress is not None and stream.n_frames % 30 == 0:
+            progress(stream.n_frames, total)
+    n = stream.n_frames
     if progress is not None and not (n % 30 == 0 and total == n):
         progress(n, n)  # the count is known now, whatever the source said before
-    if n < 2:
-        raise OdometryError(f"frames: expected a video of at least 2 frames, got {n}")
-    focal = float(k_work[0, 0] / scale_px)
-    principal = (float(k_work[0, 2] / scale_px), float(k_work[1, 2] / scale_px))
-    return _assemble(steps, n_tracked, n, step, float(fps), focal, principal, input_size or (0, 0))
+    return stream.result()
 
 
-def _step_speeds(steps: list[_Step]) -> tuple[np.ndarray, int]:
+def _step_speeds(steps: list[OdometryStep]) -> tuple[np.ndarray, int]:
     """Speed (camera heights per frame) of each step: measured where a ground was found,
     interpolated over steps without one, then a running median over SPEED_MEDIAN_STEPS steps
     (single triangulations scatter by about 30 %; a car's speed changes slowly). Lost steps get
@@ -473,11 +516,15 @@ def _step_speeds(steps: list[_Step]) -> tuple[np.ndarray, int]:
     return out, n_filled
 
 
-def _assemble(steps: list[_Step], n_tracked_raw: list[int], n: int, step: int, fps: float, focal: float,
-              principal: tuple[float, float], input_size: tuple[int, int]) -> VoResult:
-    """Integrate the planar steps into per-keyframe positions and headings, then fill every frame."""
-    speeds, n_filled = _step_speeds(steps)
-    key_frames, key_xy, key_heading = [0], [np.zeros(2)], [0.0]
+def track_from_steps(steps: Sequence[OdometryStep], n_frames: int, first_frame: int = 0
+                     ) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]], int]:
+    """Positions (n, 2) and headings (n,) of frames ``first_frame`` .. ``first_frame + n - 1``,
+    integrated from ``steps`` (in order, each ending after ``first_frame``) as
+    :func:`estimate_trajectory` integrates them: (0, 0) and heading 0 at ``first_frame``, frames
+    between keyframes interpolated, frames after the last one held still. Also the held runs of
+    frames (tracking lost) and the number of steps whose speed was interpolated."""
+    speeds, n_filled = _step_speeds(list(steps))
+    key_frames, key_xy, key_heading = [first_frame], [np.zeros(2)], [0.0]
     heading, pos = 0.0, np.zeros(2)
     yaw_rate, speed = 0.0, 0.0  # per frame, of the last step that was not lost
     held: list[tuple[int, int]] = []
@@ -496,10 +543,18 @@ def _assemble(steps: list[_Step], n_tracked_raw: list[int], n: int, step: int, f
         key_heading.append(heading)
     kf = np.asarray(key_frames, dtype=np.float64)
     kxy = np.asarray(key_xy)
-    all_frames = np.arange(n)
+    all_frames = np.arange(first_frame, first_frame + n_frames)
     # Frames after the last keyframe had too little parallax: the car is taken as stopped there.
     xy = np.column_stack([np.interp(all_frames, kf, kxy[:, 0]), np.interp(all_frames, kf, kxy[:, 1])])
     headings = np.interp(all_frames, kf, np.asarray(key_heading))
+    return xy, headings, held, n_filled
+
+
+def _assemble(steps: list[OdometryStep], n_tracked_raw: list[int], n: int, step: int, fps: float, focal: float,
+              principal: tuple[float, float], input_size: tuple[int, int]) -> VoResult:
+    """Integrate the planar steps into per-keyframe positions and headings, then fill every frame."""
+    xy, headings, held, n_filled = track_from_steps(steps, n)
+    all_frames = np.arange(n)
     tracked = np.asarray(n_tracked_raw, dtype=np.int64)
     if step > 1:
         looked = np.flatnonzero(tracked >= 0)

@@ -587,15 +587,19 @@ def dumps(obj: dict) -> str:
 
 
 def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None = None):
-    """An OnlineLabeler for a finished run (its encoder, training embeddings, SCPs, centroids and
-    rule), its codes, and the run's smoothing in seconds (turn it into frames with the source's fps)."""
+    """A labeler of streams for a finished run, its codes, and the run's smoothing in seconds
+    (turn it into frames with the source's fps). An encoder run gives an ``OnlineLabeler`` (its
+    encoder, training embeddings, SCPs, centroids and rule), a transfer run a ``TransferLabeler``
+    (its fitted space, gate and centroids); both start streams with ``stream(fps, window)``."""
     from annotator.method.online import OnlineLabeler
+    from annotator.method.transfer_stream import TransferLabeler
 
     run = finished_run(store, run_id)
-    if run.preset == TRANSFER_PRESET:
-        raise PipelineError(f"run {run.id} is a {TRANSFER_PRESET} run: its motion features need the whole video, so it "
-                            "labels stored videos only (scenemark predict); live labelling takes a fast or paper run")
     stored = load_profiles(profiles_path(data, run.id))
+    if run.preset == TRANSFER_PRESET:
+        labeler = TransferLabeler(load_transfer_checkpoint(run.checkpoint_path), stored.centroids, tuple(stored.codes),
+                                  device=device)
+        return labeler, stored.codes, stored.smooth_seconds
     z_train = np.load(embeddings_path(data, run.id, run.video_id))
     model = load_model(run.checkpoint_path, device=device)
     labeler = OnlineLabeler(

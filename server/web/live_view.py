@@ -6,6 +6,13 @@ the training video and the SCPs one at a time (``annotator.method.online``), exa
 used. The panel shows the live label, its JS-D to each category and the latency. Frames arrive
 through the session's frame listener (newest wins), so when labelling is slower than playback,
 frames are skipped rather than queued, as with a real camera.
+
+A ``transfer`` run labels a stream, not single frames: it needs the car's motion around each
+frame (``annotator.method.transfer_stream``). So playback feeds it every frame from where play
+(or a seek) started, the frames the listener skipped included (taken from the cache, as a camera
+would have delivered them), and the panel shows the newest label the stream has made, for the
+frame it belongs to, about 1.7 s behind the one shown. A jump of more than
+``STREAM_CATCH_UP_SECONDS`` (a seek, or labelling that fell that far behind) starts a new stream.
 """
 
 from __future__ import annotations
@@ -22,6 +29,8 @@ import viser
 from .session import ClientSession
 
 log = logging.getLogger(__name__)
+
+STREAM_CATCH_UP_SECONDS = 2.0  # a transfer stream pushes at most this much skipped video to catch up
 
 
 def live_markdown(frame: int, codes: list[str], label: int, divergences: np.ndarray, ms: float, score: str = "JS-D") -> str:
@@ -48,6 +57,12 @@ class LiveView:
     codes: list[str] = field(default_factory=list)
     run_id: int | None = None
     last_ms: float | None = None
+    smooth_seconds: float = 0.0
+    stream: Any = None  # a transfer run's TransferStream, fed by playback
+    stream_start: int = 0  # the frame the stream began at
+    stream_next: int = 0  # the next frame it wants
+    _stream_cache: Any = None  # the video cache the stream reads (a new video starts a new stream)
+    _stream_last: Any = None  # the stream's newest (frame from its start, scores)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @classmethod
@@ -70,7 +85,7 @@ class LiveView:
     def set_run(self, run: Any) -> None:
         """Forget the loaded model when the reviewed run changes (it loads again when needed)."""
         with self._lock:
-            self.labeler, self.codes = None, []
+            self.labeler, self.codes, self.stream = None, [], None
             self.run_id = run.id if run is not None and getattr(run, "status", None) == "done" else None
 
     def on_toggle(self) -> None:
@@ -88,9 +103,39 @@ class LiveView:
         from server.runs.pipeline import online_labeler
 
         app = self.session.app
-        # Frames come in any order as the user scrubs: each is labelled on its own (no smoothing).
-        self.labeler, self.codes, _ = online_labeler(app.store, app.data, self.run_id)
+        # An encoder run: frames come in any order as the user scrubs, each labelled on its own (no
+        # smoothing). A transfer run: a stream smoothed as the run smooths (see the module docstring).
+        self.labeler, self.codes, self.smooth_seconds = online_labeler(app.store, app.data, self.run_id)
+        self.stream = None
         return True
+
+    def _label_stream(self, frame: int) -> str:
+        """Feed a transfer run's stream up to ``frame``; the panel text."""
+        from annotator.method.labelling import smoothing_window
+
+        cache = self.session.app.cache
+        fps = float(cache.fps)
+        fresh = (self.stream is None or self._stream_cache is not cache or frame < self.stream_next - 1
+                 or frame > self.stream_next + round(STREAM_CATCH_UP_SECONDS * fps))
+        if fresh:
+            self.stream = self.labeler.stream(fps, smoothing_window(self.smooth_seconds, fps))
+            self.stream_start = self.stream_next = frame
+            self._stream_cache = cache
+            self._stream_last = None
+        t = time.perf_counter()
+        for k in range(self.stream_next, frame + 1):
+            for made in self.stream.push(np.asarray(cache.model_frames[k]), cache.display_frame(k)):
+                self._stream_last = made
+        self.stream_next = max(self.stream_next, frame + 1)
+        self.last_ms = (time.perf_counter() - t) * 1e3
+        if self._stream_last is None:
+            due = self.stream_start + self.stream.latency_frames - frame
+            return (f"Gathering motion from frame {self.stream_start}: a transfer run labels a stream, the first "
+                    f"label comes {due} frames on. Play on.")
+        index, scores = self._stream_last
+        labelled = self.stream_start + index
+        text = live_markdown(labelled, list(self.codes), int(np.argmin(scores)), scores, self.last_ms, "centroid distance")
+        return f"{text} · {frame - labelled} frames behind the one shown (the motion around it had to arrive)"
 
     def on_frame(self, frame: int) -> None:
         """Label ``frame`` from its cached model pixels when *Label live* is on (a frame listener)."""
@@ -99,6 +144,9 @@ class LiveView:
         with self._lock:
             try:
                 if not self._load():
+                    return
+                if self.labeler.needs_motion:
+                    self.handles.status.content = self._label_stream(frame)
                     return
                 pixels = np.asarray(self.session.app.cache.model_frames[frame])[None]
                 t = time.perf_counter()
