@@ -277,6 +277,23 @@ def test_rgb_frames_from_a_frame_cache_like_source(left_turn_clip):
     assert from_cache.principal_px == (160.0, 90.0)
 
 
+def test_a_frame_cache_like_source_decodes_only_the_frames_the_step_looks_at(left_turn_clip):
+    rgb = np.repeat(left_turn_clip.frames[:30, :, :, None], 3, axis=3)
+    asked: list[int] = []
+
+    class Cache:
+        n_frames = 30
+
+        def display_frame(self, k: int) -> np.ndarray:
+            asked.append(k)
+            return rgb[k]
+
+    from_cache = estimate_trajectory(Cache(), 15.0, focal_px=left_turn_clip.focal_px, step=3)
+    every = estimate_trajectory(iter(rgb), 15.0, focal_px=left_turn_clip.focal_px, step=3)
+    assert asked == list(range(0, 30, 3))  # a JPEG decode saved on each skipped frame
+    assert np.array_equal(from_cache.xy, every.xy) and np.array_equal(from_cache.heading, every.heading)
+
+
 def test_an_h264_file_through_frame_source_scaled_by_the_decoder(left_turn_clip, tmp_path):
     from annotator.media.video import open_source
     from annotator.media.videowrite import write_h264

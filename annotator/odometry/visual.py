@@ -181,8 +181,10 @@ def work_size(input_size: tuple[int, int], work_width: int) -> tuple[int, int]:
     return ww, max(16, int(round(h_in * ww / w_in)))
 
 
-def _frames_of(frames, work_width: int) -> tuple[Iterator[np.ndarray], tuple[int, int] | None, int | None]:
-    """(iterator of frames, input size if known before decoding, frame count if known)."""
+def _frames_of(frames, work_width: int, step: int = 1
+               ) -> tuple[Iterator[np.ndarray | None], tuple[int, int] | None, int | None]:
+    """(iterator of frames, input size if known before decoding, frame count if known). Frames
+    of an indexed source that ``step`` skips come as None: nothing reads them, so none is decoded."""
     if isinstance(frames, ResizingSource) and not isinstance(frames, np.ndarray):
         # Let the decoder scale straight to the working size (far cheaper than full-size RGB).
         size = (int(frames.width), int(frames.height))
@@ -190,7 +192,7 @@ def _frames_of(frames, work_width: int) -> tuple[Iterator[np.ndarray], tuple[int
         return (item[0] for item in frames.iter_resized([work])), size, getattr(frames, "frame_count_hint", None)
     if isinstance(frames, IndexedSource):
         n = int(frames.n_frames)
-        return (frames.display_frame(k) for k in range(n)), None, n
+        return (frames.display_frame(k) if k % step == 0 else None for k in range(n)), None, n
     if isinstance(frames, np.ndarray):
         if frames.ndim not in (3, 4):
             raise OdometryError(f"frames: expected an (N, H, W[, 3]) array, got shape {frames.shape}")
@@ -417,15 +419,19 @@ class OdometryStream:
         cx_in, cy_in = (0.5 * w_in, 0.5 * h_in) if self.principal_px is None else self.principal_px
         self._k_work = np.array([[f_in * scale, 0.0, cx_in * scale], [0.0, f_in * scale, cy_in * scale], [0.0, 0.0, 1.0]])
 
-    def push(self, frame: np.ndarray) -> OdometryStep | None:
-        """Take the next frame; the step it completed (a new keyframe), or None."""
+    def push(self, frame: np.ndarray | None) -> OdometryStep | None:
+        """Take the next frame; the step it completed (a new keyframe), or None. A frame that
+        ``step`` skips is not looked at and may be None."""
         index = self.n_frames
+        if index % self.step != 0:
+            self.n_frames += 1
+            self._n_tracked.append(-1)  # not looked at: filled in from the neighbours
+            return None
+        if frame is None:
+            raise OdometryError(f"frame {index}: expected an image (every {self.step}th frame is looked at), got None")
         if index == 0:
             self._start(frame)
         self.n_frames += 1
-        if index % self.step != 0:
-            self._n_tracked.append(-1)  # not looked at: filled in from the neighbours
-            return None
         gray = _to_gray(frame, self.work_size)
         if self._prev_gray is None:
             self._key_frame, self._key_points = index, _detect(gray)
@@ -480,7 +486,7 @@ def estimate_trajectory(frames, fps: float, focal_px: float | None = None, step:
     ``min_parallax_px`` is in those pixels. :class:`OdometryStream` does the same one frame at a time.
     """
     _check_settings(fps, step, focal_px, principal_px, work_width, min_parallax_px)
-    iterator, input_size, total = _frames_of(frames, work_width)
+    iterator, input_size, total = _frames_of(frames, work_width, int(step))
     stream = OdometryStream(fps, focal_px, step, principal_px=principal_px, input_size=input_size,
                             work_width=work_width, min_parallax_px=min_parallax_px)
     for frame in iterator:
