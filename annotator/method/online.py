@@ -174,22 +174,20 @@ def camera_stream_frames(index: int, max_frames: int | None = None) -> Iterator[
 
 def stream_frames_of(source: str, fps: float | None = None) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """:func:`model_frames_of` with each model frame's odometry frame beside it (for transfer runs)."""
-    text = str(source).strip()
-    if text.isdigit():
-        return camera_stream_frames(int(text))
-    try:
-        return file_stream_frames(text, fps=fps)
-    except VideoError as exc:
-        raise OnlineError(str(exc)) from exc
+    return _frames_of(source, fps, camera_stream_frames, file_stream_frames)
 
 
 def model_frames_of(source: str, fps: float | None = None) -> Iterator[np.ndarray]:
     """A camera when ``source`` is a whole number ("0"), else a video file or image folder."""
+    return _frames_of(source, fps, camera_model_frames, file_model_frames)
+
+
+def _frames_of(source: str, fps: float | None, camera, file):
     text = str(source).strip()
     if text.isdigit():
-        return camera_model_frames(int(text))
+        return camera(int(text))
     try:
-        return file_model_frames(text, fps=fps)
+        return file(text, fps=fps)
     except VideoError as exc:
         raise OnlineError(str(exc)) from exc
 
