@@ -112,6 +112,15 @@ def test_running_statistics_equal_numpy_over_the_rows_so_far() -> None:
     assert np.allclose((rows - stats.mean) / stats.sd, expected)
 
 
+def test_the_running_median_speed_keeps_a_bounded_recent_window() -> None:
+    speeds = np.random.default_rng(3).uniform(0, 10, 40)
+    stats = _RunningStatistics(1, speed_frames=7)
+    for k, v in enumerate(speeds, start=1):
+        stats.add_speed(v)
+        assert stats.median_speed == pytest.approx(np.median(speeds[max(0, k - 7):k]))
+    assert len(stats._speeds) == 7
+
+
 def test_video_statistics_are_those_the_feature_space_standardises_by() -> None:
     rng = np.random.default_rng(1)
     raw = RawFeatures(rng.normal(size=(20, 6)).astype(np.float32), rng.normal(size=(20, 2)).astype(np.float32), 1)

@@ -11,7 +11,8 @@ deviation, the speed divided by the video's median speed. A stream has only the 
   no keyframes, and its frames count as still until one comes, as offline counts the frames
   after the last keyframe;
 - the appearance is standardised by the mean and deviation of the backbone frames seen so far
-  (Welford's running sums), the speed divided by the median of the speeds so far. The first
+  (Welford's running sums), the speed divided by the median of the speeds so far (of the last
+  hour's, so a camera left on keeps bounded memory). The first
   seconds of a stream so get rough statistics, which settle as it goes on (docs/method.md 5d
   measures the agreement with the offline labels). Given a video's own statistics
   (``VideoStatistics``), the stream gives the offline labels;
@@ -39,6 +40,7 @@ from .labelling import StreamSmoother, centroid_distances
 from .train import autocast_for, resolve_device, resolve_precision
 from .transfer import RawFeatures, TransferModel, gated_scores
 
+SPEED_MEDIAN_FRAMES = 108_000  # the running median speed forgets frames older than this (an hour at 30 fps)
 SPEED_CONTEXT_STEPS = 64  # how far back a step without a ground speed looks for one with (offline: any distance)
 
 
@@ -138,13 +140,17 @@ class VideoStatistics:
 
 
 class _RunningStatistics:
-    """Mean and deviation of the rows so far (Welford), and the median of the speeds so far."""
+    """Mean and deviation of the rows so far (Welford), and the median of the last
+    ``speed_frames`` speeds (all of them in any stored video; a camera left on for days keeps a
+    bounded, recent window)."""
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, speed_frames: int = SPEED_MEDIAN_FRAMES):
         self.count = 0
         self.mean = np.zeros(dim)
         self._m2 = np.zeros(dim)
-        self._speeds: list[float] = []
+        self._speeds: list[float] = []  # sorted
+        self._arrived: deque[float] = deque()  # the same speeds in arrival order
+        self._speed_frames = int(speed_frames)
 
     def add_row(self, row: np.ndarray) -> None:
         self.count += 1
@@ -157,7 +163,11 @@ class _RunningStatistics:
         return np.sqrt(self._m2 / max(self.count, 1))
 
     def add_speed(self, speed: float) -> None:
-        bisect.insort(self._speeds, abs(float(speed)))
+        value = abs(float(speed))
+        bisect.insort(self._speeds, value)
+        self._arrived.append(value)
+        if len(self._arrived) > self._speed_frames:
+            del self._speeds[bisect.bisect_left(self._speeds, self._arrived.popleft())]
 
     @property
     def median_speed(self) -> float:
