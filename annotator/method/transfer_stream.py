@@ -12,10 +12,10 @@ deviation, the speed divided by the video's median speed. A stream has only the 
   after the last keyframe;
 - the appearance is standardised by the mean and deviation of the backbone frames seen so far
   (Welford's running sums), the speed divided by the median of the speeds so far (of the last
-  hour's, so a camera left on keeps bounded memory). The first
-  seconds of a stream so get rough statistics, which settle as it goes on (docs/method.md 5d
-  measures the agreement with the offline labels). Given a video's own statistics
-  (``VideoStatistics``), the stream gives the offline labels;
+  hour's, so a camera left on keeps bounded memory). The first seconds of a stream so get rough
+  statistics, which settle as it goes on (docs/method.md 5d measures the agreement with the
+  offline labels). Given a video's own statistics (``VideoStatistics``) and a lookahead that
+  holds every odometry step, the stream gives the offline labels;
 - the scores are smoothed as offline (``StreamSmoother``) and the motion gate applied after.
 
 A label therefore comes ``lookahead + smooth_window // 2`` frames after its frame (about 1.7 s
