@@ -6,11 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from annotator.method.features import motion_features, standardise
-from annotator.method.transfer import RawFeatures
+from annotator.method.backbone import FEATURE_DIM
+from annotator.method.features import FeatureSpace, motion_features, standardise
+from annotator.method.transfer import RawFeatures, TransferConfig, TransferModel, unit_rows
 from annotator.method.transfer_stream import (
     StreamError,
     StreamingMotion,
+    TransferLabeler,
     VideoStatistics,
     _RunningStatistics,
     motion_window,
@@ -142,3 +144,26 @@ def test_the_odometry_one_frame_at_a_time_gives_the_offline_track() -> None:
     assert completed == stream.steps and len(completed) > 5
     assert np.array_equal(online.xy, offline.xy) and np.array_equal(online.heading, offline.heading)
     assert online.notes == offline.notes
+
+
+def test_a_zero_vector_becomes_the_mean_moving_frame_and_others_keep_their_direction() -> None:
+    v = np.array([[3.0, 0.0, 4.0], [0.0, 0.0, 0.0]], np.float32)
+    z = unit_rows(v)
+    assert np.allclose(z, [[0.6, 0.0, 0.8], [0.0, 0.0, 1.0]]) and z.dtype == np.float32
+
+
+@pytest.mark.parametrize("frames", [1, 2, 5])
+def test_a_stream_of_a_few_frames_labels_each_of_them(frames) -> None:
+    rng = np.random.default_rng(frames)
+    space = FeatureSpace(rng.normal(size=(FEATURE_DIM, 4)) / 50, 3.0)
+    centroids = rng.normal(size=(3, space.dim))
+    centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
+    stream = TransferLabeler(TransferModel(TransferConfig(precision="fp32"), space), centroids, ("SR", "TR", "AT")).stream(10.0, 5)
+    got = []
+    for _ in range(frames):
+        got += stream.push(rng.integers(0, 256, (224, 224, 3), dtype=np.uint8), rng.integers(0, 256, (90, 160), dtype=np.uint8))
+    got += stream.finish()
+    assert [f for f, _ in got] == list(range(frames))
+    assert all(s.shape == (3,) and np.isfinite(s).all() for _, s in got)
+    with pytest.raises(StreamError, match="expected a uint8 \\(H, W, 3\\) RGB model frame"):
+        stream.push(np.zeros((224, 224), np.uint8), np.zeros((90, 160), np.uint8))

@@ -241,9 +241,18 @@ class TransferModel:
 
     def embed(self, raw: RawFeatures) -> np.ndarray:
         """Unit vectors (N, dim) float32 of a video, comparable with those of the training video."""
-        v = self.space.vectors(raw.appearance, raw.motion)
-        norms = np.linalg.norm(v, axis=1, keepdims=True)
-        return (v / np.where(norms > 1e-12, norms, 1.0)).astype(np.float32)
+        return unit_rows(self.space.vectors(raw.appearance, raw.motion))
+
+
+def unit_rows(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` (N, dim) scaled to length 1, float32. A zero row (a frame at its video's mean
+    appearance, standing still, or the first frame of a stream) carries no direction; it becomes
+    the speed column's unit vector, the vector of a mean frame moving at the median speed."""
+    v = np.asarray(v, dtype=np.float32)
+    norms = np.linalg.norm(v, axis=1, keepdims=True)
+    out = (v / np.where(norms > 1e-12, norms, 1.0)).astype(np.float32)
+    out[norms[:, 0] <= 1e-12] = np.eye(v.shape[1], dtype=np.float32)[-1]
+    return out
 
 
 def fit_transfer(raw: RawFeatures, anchors: Sequence[Anchor], config: TransferConfig, fps: float) -> TransferModel:

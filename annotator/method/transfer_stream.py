@@ -38,7 +38,7 @@ from .backbone import EfficientNetLite0, backbone_features, load_backbone
 from .features import MOTION_WINDOW_SECONDS, TURN_RATE_SCALE, feature_stride, motion_features
 from .labelling import StreamSmoother, centroid_distances
 from .train import autocast_for, resolve_device, resolve_precision
-from .transfer import RawFeatures, TransferModel, gated_scores
+from .transfer import RawFeatures, TransferModel, gated_scores, unit_rows
 
 SPEED_MEDIAN_FRAMES = 108_000  # the running median speed forgets frames older than this (an hour at 30 fps)
 SPEED_CONTEXT_STEPS = 64  # how far back a step without a ground speed looks for one with (offline: any distance)
@@ -287,8 +287,7 @@ class TransferStream:
         standard = (a - mean) / np.where(sd > 1e-8, sd, 1.0)
         moving = np.array([abs(float(motion[0])) / TURN_RATE_SCALE, float(motion[1]) / (median if median > 1e-8 else 1.0)])
         v = np.concatenate([standard @ self.model.space.axes, self.model.space.motion_weight * moving]).astype(np.float32)
-        norm = float(np.linalg.norm(v))
-        z = (v / (norm if norm > 1e-12 else 1.0)).astype(np.float32)
+        z = unit_rows(v[None])[0]
         self._waiting.append((t, motion))
         smoothed = self._smoother.push(centroid_distances(z[None], self.centroids)[0])
         return [] if smoothed is None else [self._gated(smoothed)]
