@@ -181,9 +181,10 @@ class _RunningStatistics:
 class TransferStream:
     """Labels a stream of frames with a finished transfer run: ``push(model_frame, odometry_frame)``
     per frame (the 224 px RGB model frame, and the frame the odometry tracks: RGB or grey, any
-    size, the same for every frame), each call returning the ``(frame, scores)`` pairs that became
-    final, in order; ``finish()`` the rest when the stream ends. ``scores`` (C,) are the smoothed
-    and gated centroid distances (lower = closer), as ``transfer.gated_labels`` gives offline."""
+    size, the same for every frame; None where ``stride`` skips the frame, which saves decoding
+    it), each call returning the ``(frame, scores)`` pairs that became final, in order;
+    ``finish()`` the rest when the stream ends. ``scores`` (C,) are the smoothed and gated
+    centroid distances (lower = closer), as ``transfer.gated_labels`` gives offline."""
 
     model: TransferModel
     centroids: np.ndarray  # (C, dim) the run's class centroids
@@ -234,7 +235,7 @@ class TransferStream:
         self._appearance.append((frame, row))
         self._running.add_row(row.astype(np.float64))
 
-    def push(self, model_frame: np.ndarray, odometry_frame: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    def push(self, model_frame: np.ndarray, odometry_frame: np.ndarray | None) -> list[tuple[int, np.ndarray]]:
         """Take the next frame; the (frame, scores) that are final now."""
         model_frame = np.asarray(model_frame)
         if model_frame.ndim != 3 or model_frame.shape[2] != 3 or model_frame.dtype != np.uint8:

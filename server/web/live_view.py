@@ -124,7 +124,8 @@ class LiveView:
             self._stream_last = None
         t = time.perf_counter()
         for k in range(self.stream_next, frame + 1):
-            for made in self.stream.push(np.asarray(cache.model_frames[k]), cache.display_frame(k)):
+            looked_at = (k - self.stream_start) % self.stream.stride == 0  # the odometry skips the others
+            for made in self.stream.push(np.asarray(cache.model_frames[k]), cache.display_frame(k) if looked_at else None):
                 self._stream_last = made
         self.stream_next = max(self.stream_next, frame + 1)
         self.last_ms = (time.perf_counter() - t) * 1e3
