@@ -74,22 +74,24 @@ class JobTable:
 
     def create_training_job(
         self,
-        video_id: int,
+        video_id: int | Sequence[int],
         preset: str,
         config: Mapping[str, Any],
         anchor_revision: int | None = None,
         *,
         now: float | None = None,
     ) -> Job:
-        """Queue a training run on ``video_id`` and its job, in one transaction.
+        """Queue a training run on ``video_id`` and its job, in one transaction. Several video ids:
+        a run on all of them (``create_run``), its job on the first.
 
         Raises JobConflictError when a job is queued or running on the video ("run 7 is already
         training video 3 ..."); then no run is created.
         """
+        ids = list(video_id) if isinstance(video_id, (list, tuple)) else [video_id]
         with self._write() as conn:
-            video = self._video_by_id(conn, video_id)
+            video = self._video_by_id(conn, ids[0] if ids else None)
             self._refuse_busy_video(conn, video.id)
-            run = self.create_run(video.id, preset, config, anchor_revision)  # joins this transaction
+            run = self.create_run(ids if len(ids) > 1 else video.id, preset, config, anchor_revision)  # joins this transaction
             return self._insert_job(conn, "train", run.id, video.id, now)
 
     def create_prediction_job(self, run_id: int, video_id: int, *, now: float | None = None) -> Job:

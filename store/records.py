@@ -102,7 +102,8 @@ class UndoStep:
 
 @dataclass(frozen=True)
 class Run:
-    """A training run on one video; its predictions may cover other videos too."""
+    """A training run on one video or several (``training_videos``, ``video_id`` first); its
+    predictions may cover other videos too."""
 
     id: int
     video_id: int
@@ -117,6 +118,11 @@ class Run:
     embeddings_path: str | None
     anchor_revision: int  # anchor_history id the run's anchors were read at
     metrics: dict[str, Any] | None
+    training_videos: tuple[int, ...] = ()  # every video it trains on, in order (video_id first)
+
+    def trains_on(self, video_id: int) -> bool:
+        """Whether ``video_id`` is one of the run's training videos."""
+        return int(video_id) in (self.training_videos or (self.video_id,))
 
 
 @dataclass(frozen=True, eq=False)

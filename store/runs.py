@@ -37,22 +37,48 @@ class RunTable:
     # ---------------------------------------------------------------- runs
 
     def create_run(
-        self, video_id: int, preset: str, config: Mapping[str, Any], anchor_revision: int | None = None
+        self, video_id: int | Sequence[int], preset: str, config: Mapping[str, Any], anchor_revision: int | None = None
     ) -> Run:
-        """Queue a training run on ``video_id``; ``anchor_revision`` defaults to the video's current one."""
+        """Queue a training run on ``video_id``, or on several videos (a sequence of ids, the first
+        one the run's ``video_id``). ``anchor_revision`` (one video only) defaults to the video's
+        current one; each video's revision is recorded in ``run_videos``."""
         preset_text = check.text(preset, "run preset", max_len=80)
         config_json = check.json_object(config, "run config")
         if config_json is None:
             raise StoreError("run config None: expected a mapping (dict)")
+        ids = list(video_id) if isinstance(video_id, (list, tuple)) else [video_id]
+        if not ids:
+            raise StoreError("a run needs at least one training video, got none")
+        if len(ids) > 1 and anchor_revision is not None:
+            raise StoreError("anchor_revision is for a run on one video; a run on several reads each video's current one")
         with self._write() as conn:
-            video = self._video_by_id(conn, video_id)
-            revision = self._revision(conn, video.id) if anchor_revision is None else self._checked_revision(anchor_revision)
+            videos = [self._video_by_id(conn, v) for v in ids]
+            seen = [v.id for v in videos]
+            if len(set(seen)) != len(seen):
+                raise StoreError(f"training videos {seen}: each video may be listed once")
+            revisions = [self._revision(conn, v.id) for v in videos]
+            if anchor_revision is not None:
+                revisions[0] = self._checked_revision(anchor_revision)
             cursor = conn.execute(
                 "INSERT INTO runs (video_id, preset, config_json, status, created_at, anchor_revision) "
                 "VALUES (?, ?, ?, 'queued', ?, ?)",
-                (video.id, preset_text, config_json, self._clock(), revision),
+                (videos[0].id, preset_text, config_json, self._clock(), revisions[0]),
             )
-            return self._run(conn, int(cursor.lastrowid))
+            run_id = int(cursor.lastrowid)
+            conn.executemany(
+                "INSERT INTO run_videos (run_id, position, video_id, anchor_revision) VALUES (?, ?, ?, ?)",
+                [(run_id, i, v.id, r) for i, (v, r) in enumerate(zip(videos, revisions))],
+            )
+            return self._run(conn, run_id)
+
+    def run_videos(self, run_id: int) -> dict[int, int]:
+        """``{video id: anchor revision}`` of every video ``run_id`` trains on, in the run's order."""
+        with self._read() as conn:
+            run = self._run(conn, run_id)
+            rows = conn.execute(
+                "SELECT video_id, anchor_revision FROM run_videos WHERE run_id = ? ORDER BY position", (run.id,)
+            ).fetchall()
+            return {int(v): int(r) for v, r in rows} or {run.video_id: run.anchor_revision}
 
     @staticmethod
     def _checked_revision(revision: Any) -> int:
@@ -71,11 +97,17 @@ class RunTable:
         embeddings_path: str | os.PathLike[str] | None = None,
         metrics: Mapping[str, Any] | None = None,
         anchor_revision: int | None = None,
+        anchor_revisions: Mapping[int, int] | None = None,
     ) -> Run:
         """Change a run's status (queued -> running -> done|failed|cancelled) and results; None = unchanged.
 
         Entering 'running' stamps ``started_at``; entering a finished status stamps ``finished_at``.
+        ``anchor_revision`` is the run's first video's, ``anchor_revisions`` ``{video id: revision}``
+        of any of its training videos (the revisions it really read when it started).
         """
+        revisions = {}
+        for vid, rev in (anchor_revisions or {}).items():
+            revisions[check.as_int(vid, "video id")] = self._checked_revision(rev)
         updates: dict[str, Any] = {}
         if error is not None:
             updates["error"] = check.text(error, "run error", max_len=20000)
@@ -103,9 +135,19 @@ class RunTable:
                     updates["started_at"] = now
                 if status in FINISHED_RUN_STATUSES:
                     updates["finished_at"] = now
+            trained = set(self._training_videos(conn, run.id)) or {run.video_id}
+            if revisions.keys() - trained:
+                raise StoreError(f"run {run.id} does not train on video(s) {sorted(revisions.keys() - trained)}; "
+                                 f"its videos are {sorted(trained)}")
+            if "anchor_revision" in updates:
+                revisions.setdefault(run.video_id, updates["anchor_revision"])
+            elif run.video_id in revisions:
+                updates["anchor_revision"] = revisions[run.video_id]
             if updates:
                 assignments = ", ".join(f"{column} = ?" for column in updates)
                 conn.execute(f"UPDATE runs SET {assignments} WHERE id = ?", (*updates.values(), run.id))
+            conn.executemany("UPDATE run_videos SET anchor_revision = ? WHERE run_id = ? AND video_id = ?",
+                             [(rev, run.id, vid) for vid, rev in revisions.items()])
             if status is not None:
                 # Its training job (if any) follows in the same transaction: the two never disagree.
                 self._sync_training_job(conn, run.id, status, updates.get("error"), now)
@@ -117,18 +159,23 @@ class RunTable:
             return self._run(conn, run_id)
 
     def list_runs(self, video_id: int | None = None, status: str | None = None) -> list[Run]:
-        """Runs, newest first, optionally only those trained on ``video_id`` and/or with ``status``."""
+        """Runs, newest first, optionally only those trained on ``video_id`` (alone or among
+        others) and/or with ``status``."""
         where, params = [], []
         if status is not None:
             where.append("status = ?")
             params.append(check.one_of(status, RUN_STATUSES, "run status"))
         with self._read() as conn:
             if video_id is not None:
-                where.append("video_id = ?")
-                params.append(self._video_by_id(conn, video_id).id)
+                where.append("(video_id = ? OR id IN (SELECT run_id FROM run_videos WHERE video_id = ?))")
+                vid = self._video_by_id(conn, video_id).id
+                params += [vid, vid]
             clause = f"WHERE {' AND '.join(where)}" if where else ""
             rows = self._rows(conn, f"SELECT * FROM runs {clause} ORDER BY id DESC", params)
-            return [self._run_from_row(row) for row in rows]
+            trained: dict[int, list[int]] = {}
+            for run_id, vid in conn.execute("SELECT run_id, video_id FROM run_videos ORDER BY run_id, position"):
+                trained.setdefault(int(run_id), []).append(int(vid))
+            return [self._run_from_row(row, trained.get(int(row["id"]))) for row in rows]
 
     def _run(self, conn: sqlite3.Connection, run_id: Any) -> Run:
         identifier = check.as_int(run_id, "run id")
@@ -136,15 +183,19 @@ class RunTable:
         if row is None:
             ids = [r[0] for r in conn.execute("SELECT id FROM runs ORDER BY id DESC LIMIT 10")]
             raise StoreError(f"unknown run id {identifier}: expected one of the stored runs (latest: {ids})")
-        return self._run_from_row(row)
+        return self._run_from_row(row, self._training_videos(conn, identifier))
 
     @staticmethod
-    def _run_from_row(row: sqlite3.Row) -> Run:
+    def _training_videos(conn: sqlite3.Connection, run_id: int) -> list[int]:
+        return [int(v) for (v,) in conn.execute("SELECT video_id FROM run_videos WHERE run_id = ? ORDER BY position", (run_id,))]
+
+    @staticmethod
+    def _run_from_row(row: sqlite3.Row, training_videos: Sequence[int] | None) -> Run:
         values = dict(row)
         values["config"] = json.loads(values.pop("config_json"))
         metrics_json = values.pop("metrics_json")
         values["metrics"] = None if metrics_json is None else json.loads(metrics_json)
-        return Run(**values)
+        return Run(**values, training_videos=tuple(training_videos or (values["video_id"],)))
 
     # ---------------------------------------------------------------- predictions
 

@@ -299,6 +299,23 @@ _V7_CONFIDENCE = """
 ALTER TABLE predictions ADD COLUMN confidence REAL CHECK (confidence IS NULL OR (confidence >= 0 AND confidence <= 1));
 """
 
+# Runs trained on several videos (issue 17): one row per training video in the order the run was
+# asked for; position 0 is ``runs.video_id`` (the video its jobs and the page's run list key on) and
+# its ``anchor_revision`` repeats the run's. Every run made before has its one video copied here, so
+# "which videos trained run R" has one answer for every run.
+_V8_RUN_VIDEOS = """
+CREATE TABLE run_videos (
+    run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    position INTEGER NOT NULL CHECK (position >= 0),
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    anchor_revision INTEGER NOT NULL CHECK (anchor_revision >= 0),
+    PRIMARY KEY (run_id, position),
+    UNIQUE (run_id, video_id)
+);
+CREATE INDEX run_videos_video ON run_videos (video_id);
+INSERT INTO run_videos (run_id, position, video_id, anchor_revision) SELECT id, 0, video_id, anchor_revision FROM runs;
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
@@ -307,6 +324,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     sql_migration(5, "history indexes for many edits", _V5_HISTORY_INDEXES),
     sql_migration(6, "edit counts that do not read the whole history", _V6_HISTORY_COUNTS),
     sql_migration(7, "a confidence per predicted frame", _V7_CONFIDENCE),
+    sql_migration(8, "runs trained on several videos", _V8_RUN_VIDEOS),
 )
 
 

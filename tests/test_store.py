@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 7
+        assert user_version(conn) == len(MIGRATIONS) == 8
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -111,11 +111,11 @@ def test_reopen_runs_no_migration_and_keeps_edits(db_path: Path) -> None:
     migrations = [counting(m, calls) for m in MIGRATIONS]
     with open_store(db_path, migrations=migrations) as s:
         s.rename_category("SR", "straight")
-    assert calls == [1, 2, 3, 4, 5, 6, 7]
+    assert calls == list(range(1, len(MIGRATIONS) + 1))
     with open_store(db_path, migrations=migrations) as s:
         assert s.categories()[0] == Category("SR", "straight", "#3b82f6")
         assert len(s.categories()) == 3  # not seeded twice
-    assert calls == [1, 2, 3, 4, 5, 6, 7]
+    assert calls == list(range(1, len(MIGRATIONS) + 1))
 
 
 FAKE_V1 = sql_migration(1, "notes table", "CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT NOT NULL);")
@@ -678,17 +678,24 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
     with open_store(db_path, migrations=MIGRATIONS[:1], clock=FakeClock()) as s:
         video = add_demo_video(s, frames=10)
         old_schema_anchors(s, video, [(0, "SR"), (5, "TR")])
-        done = s.create_run(video, "fast", {"steps": 3})
-        # update_run of this code also writes the jobs table, which a version-1 file lacks: raw SQL here.
-        s.db.conn.execute("UPDATE runs SET status = 'done', metrics_json = '{\"acc\": 0.5}' WHERE id = ?", (done.id,))
+        # create_run and update_run of this code also write schema 8's run_videos and schema 2's jobs
+        # tables, which a version-1 file lacks: raw SQL here.
+        def old_run(config: str) -> int:
+            return int(s.db.conn.execute(
+                "INSERT INTO runs (video_id, preset, config_json, status, created_at, anchor_revision) "
+                "VALUES (?, 'fast', ?, 'queued', 't', 0)", (video, config)).lastrowid)
+
+        done_id = old_run('{"steps": 3}')
+        s.db.conn.execute("UPDATE runs SET status = 'done', metrics_json = '{\"acc\": 0.5}' WHERE id = ?", (done_id,))
         # put_predictions of this code writes schema 7's confidence column: raw SQL here too.
         s.db.conn.execute("INSERT INTO prediction_sets (run_id, video_id, codes_json, created_at) VALUES (?, ?, ?, 't')",
-                          (done.id, video, '["SR", "TR", "AT"]'))
+                          (done_id, video, '["SR", "TR", "AT"]'))
         s.db.conn.executemany(
             "INSERT INTO predictions (run_id, video_id, frame, label, divergences_json) VALUES (?, ?, ?, ?, '[0, 0, 0]')",
-            [(done.id, video, f, "SR" if f < 5 else "TR") for f in range(10)])
-        s.set_verdict(done.id, video, 2, 4, "AG", "fine", "ann")
-        s.create_run(video, "fast", {"steps": 4})  # a queued run from before jobs existed
+            [(done_id, video, f, "SR" if f < 5 else "TR") for f in range(10)])
+        s.db.conn.execute("INSERT INTO verdicts (run_id, video_id, start_frame, end_frame, verdict, note, author, created_at, "
+                          "updated_at) VALUES (?, ?, 2, 4, 'AG', 'fine', 'ann', 't', 't')", (done_id, video))
+        old_run('{"steps": 4}')  # a queued run from before jobs existed
         assert user_version(s.db.conn) == 1
     before = dump(db_path)
     with open_store(db_path, clock=FakeClock()) as s:
@@ -703,8 +710,11 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
         assert sorted(l for l in after if l.startswith('INSERT INTO "predictions"')) == [
             l.removesuffix(");") + ",NULL);" for l in old_rows] and len(old_rows) == 10
         added = [line for line in after if line not in before and line.startswith("INSERT")]
-        assert all(line.startswith(('INSERT INTO "anchor_history"', 'INSERT INTO "anchor_undo"', 'INSERT INTO "predictions"'))
+        assert all(line.startswith(('INSERT INTO "anchor_history"', 'INSERT INTO "anchor_undo"', 'INSERT INTO "predictions"',
+                                    'INSERT INTO "run_videos"'))
                    for line in added), added
+        done = s.get_run(done_id)  # schema 8: each old run trains on its one video
+        assert done.training_videos == (video,) and s.run_videos(done_id) == {video: 0}
         assert [(h.frame_after, h.label_after, h.group_id) for h in s.history(video)] == [(0, "SR", 1), (5, "TR", 2)]
         assert s.undo_counts(video) == (2, 0) and s.edits_since(video, 0) == 2 and s.edits_since(video, 1) == 1
         assert s.list_jobs() == [] and s.training_job(done.id) is None
@@ -809,7 +819,12 @@ def test_version_2_file_upgrades_to_clips_keeping_every_row(db_path: Path) -> No
     with open_store(db_path, migrations=MIGRATIONS[:2], clock=FakeClock()) as s:
         video = add_demo_video(s, frames=10)
         old_schema_anchors(s, video, [(0, "SR")])
-        s.create_training_job(video, "fast", {"steps": 3}, now=1.0)
+        # A run and its training job as a version-2 file holds them (this code's create_training_job
+        # also writes schema 8's run_videos).
+        run = s.db.conn.execute("INSERT INTO runs (video_id, preset, config_json, status, created_at, anchor_revision) "
+                                "VALUES (?, 'fast', '{\"steps\": 3}', 'queued', 't', 0)", (video,)).lastrowid
+        s.db.conn.execute("INSERT INTO jobs (kind, run_id, video_id, status, created_at, heartbeat_at) "
+                          "VALUES ('train', ?, ?, 'queued', 't', 1.0)", (run, video))
     before = dump(db_path)
     with open_store(db_path, migrations=MIGRATIONS[:3], clock=FakeClock()) as s:
         assert user_version(s.db.conn) == 3
@@ -954,3 +969,36 @@ def test_a_version_5_history_gets_its_group_numbers_and_undo_count_from_migratio
             ends = [0, 1, 2, 3, 4, 5, 7, 8]  # revisions fall between groups (id 6 is inside group 6)
             assert [s.edits_since(video, r) for r in ends] == [recounted(s, video, r)[2] for r in ends]
         assert s.undo_counts(a) == (2, 1) and s.undo_counts(b) == (1, 0)
+
+
+def test_a_version_7_run_gets_its_one_training_video_from_migration_8(db_path: Path) -> None:
+    with open_store(db_path, migrations=MIGRATIONS[:7], clock=FakeClock()) as s:
+        video = add_demo_video(s, frames=10)
+        s.db.conn.execute("INSERT INTO runs (video_id, preset, config_json, status, created_at, anchor_revision) "
+                          "VALUES (?, 'transfer', '{}', 'done', 't', 4)", (video,))
+    with open_store(db_path, clock=FakeClock()) as s:
+        (run,) = s.list_runs(video_id=video)
+        assert run.training_videos == (video,) and s.run_videos(run.id) == {video: 4} and run.trains_on(video)
+
+
+def test_a_run_on_several_videos_records_each_one_and_its_revision(store: Store) -> None:
+    a, b = add_demo_video(store, frames=10), add_demo_video(store, frames=10, fingerprint="fp-b", name="b.mp4")
+    c = add_demo_video(store, frames=10, fingerprint="fp-c", name="c.mp4")
+    store.set_anchor(b, 3, "SR", "ann")
+    run = store.create_run([b, a], "transfer", {"train": {}})
+    assert (run.video_id, run.training_videos, run.anchor_revision) == (b, (b, a), store.anchor_revision(b))
+    assert store.run_videos(run.id) == {b: store.anchor_revision(b), a: 0}
+    assert [r.id for r in store.list_runs(video_id=a)] == [run.id] == [r.id for r in store.list_runs(video_id=b)]
+    assert store.list_runs(video_id=c) == [] and run.trains_on(a) and not run.trains_on(c)
+    store.set_anchor(a, 1, "TR", "ann")
+    moved = store.update_run(run.id, status="running", anchor_revisions={a: store.anchor_revision(a)})
+    assert store.run_videos(run.id)[a] == store.anchor_revision(a) and moved.anchor_revision == store.anchor_revision(b)
+    with pytest.raises(StoreError, match=rf"run {run.id} does not train on video\(s\) \[{c}\]"):
+        store.update_run(run.id, anchor_revisions={c: 0})
+    with pytest.raises(StoreError, match="each video may be listed once"):
+        store.create_run([a, a], "transfer", {})
+    with pytest.raises(StoreError, match="at least one training video"):
+        store.create_run([], "transfer", {})
+    with pytest.raises(StoreError, match="unknown video id 99"):
+        store.create_run([a, 99], "transfer", {})
+    assert [r.id for r in store.list_runs()] == [run.id]  # the refused runs left nothing behind
