@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from annotator.method.sampling import (
+    video_windows,
     SamplingError,
     Window,
     anchor_windows,
@@ -188,3 +189,34 @@ def test_category_pairing_falls_back_to_the_own_window_and_needs_two_labels():
         sample_by_category(plan, [1, 1, 1], 2, 2, np.random.default_rng(0))
     with pytest.raises(SamplingError, match="one label per window"):
         sample_by_category(plan, [0, 1], 2, 2, np.random.default_rng(0))
+
+
+def test_windows_of_several_videos_stay_in_their_video_and_number_frames_end_to_end():
+    # Video 1: 10 frames, anchors 0, 6; video 2: 8 frames, anchors 0, 3, 7 (frames 10, 13, 17 end to end).
+    plan = video_windows([[0, 6], [3, 0, 7]], [10, 8], delta=4)
+    assert [(w.anchor_index, w.start, w.end, w.video) for w in plan.windows] == [
+        (0, 0, 4, 0), (1, 6, 9, 0), (2, 10, 12, 1), (3, 13, 16, 1), (4, 17, 17, 1)]
+    assert plan.notes == ["video 1: anchor 1 (frame 6): window clipped to 6..9 (4 of 5 frames) by the video end (last frame 9)",
+                          "video 2: anchor 0 (frame 0): window clipped to 0..2 (3 of 5 frames) by the next anchor at frame 3",
+                          "video 2: anchor 1 (frame 3): window clipped to 3..6 (4 of 5 frames) by the next anchor at frame 7",
+                          "video 2: anchor 2 (frame 7): window clipped to 7..7 (1 of 5 frames) by the video end (last frame 7)"]
+    # Anchor 1 ends video 1 and anchor 2 starts video 2: neither is the other's neighbour.
+    assert [w.anchor_index for w in plan.neighbours(1)] == [0]
+    assert [w.anchor_index for w in plan.neighbours(2)] == [3]
+    batch = sample_from_plan(plan, 50, 16, np.random.default_rng(0))
+    video_of = np.array([0] * 10 + [1] * 8)
+    assert (video_of[batch[:, 2:]] == video_of[batch[:, :1]]).all()  # every negative from the query's own video
+
+
+def test_a_video_without_anchors_or_alone_with_one_is_named():
+    with pytest.raises(SamplingError, match="training video 2 has no anchors"):
+        video_windows([[0, 5, 9], []], [10, 10], delta=2)
+    with pytest.raises(SamplingError, match="training needs at least 3 anchors .* got 2 in 2 videos"):
+        video_windows([[0], [4]], [10, 10], delta=2)
+    with pytest.raises(SamplingError, match=r"training video 2: anchor at frame 12 is outside the video \(0..9\)"):
+        video_windows([[0, 5], [12]], [10, 10], delta=2)
+    lonely = video_windows([[0, 5], [4]], [10, 10], delta=2)
+    with pytest.raises(SamplingError, match=r"training video 2 has one anchor: its window has no neighbouring"):
+        lonely.check_neighbours()
+    with pytest.raises(SamplingError, match="training video 2 has one anchor"):
+        sample_from_plan(lonely, 20, 4, np.random.default_rng(1))

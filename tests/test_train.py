@@ -12,14 +12,17 @@ import torch
 
 from annotator.core.anchors import Anchor
 from annotator.method.embed import embed_frames, load_model
+from annotator.method.sampling import SamplingError
 from annotator.method.train import (
     CHECKPOINT_NAME,
     CheckpointError,
     TrainConfig,
     learning_rate,
     read_checkpoint,
+    ConcatenatedFrames,
     save_checkpoint,
     train,
+    train_on_videos,
 )
 
 ANCHORS = [0, 12, 24, 36]
@@ -247,3 +250,29 @@ def test_cosine_learning_rate_falls_from_lr_to_zero_and_constant_stays():
     assert (TrainConfig.fast().lr_schedule, TrainConfig.paper().lr_schedule) == ("cosine", "constant")
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         TrainConfig(lr_schedule="step")
+
+
+def test_concatenated_frames_read_several_videos_as_one_sequence():
+    a, b = FRAMES[:5], FRAMES[5:12]
+    joined = ConcatenatedFrames([a, b])
+    assert joined.shape == (12, 64, 64, 3) and len(joined) == 12
+    idx = np.array([11, 0, 5, 4, 6, 11])
+    assert np.array_equal(joined[idx], FRAMES[:12][idx])
+    with pytest.raises(IndexError, match="0..11"):
+        joined[np.array([12])]
+    with pytest.raises(ValueError, match="one size"):
+        ConcatenatedFrames([a, toy_frames(n=2, size=32)])
+
+
+def test_training_on_two_videos_draws_from_both_and_records_the_anchors_end_to_end(tmp_path):
+    # The toy drive cut in two: 24 frames with anchors 0, 12 and 24 frames with anchors 0, 12.
+    first, second = FRAMES[:24], FRAMES[24:]
+    result = train_on_videos([(first, [0, 12]), (second, [0, 12])], replace(TINY, steps=10), out_dir=tmp_path, device="cpu")
+    assert result.steps == 10 and np.mean(result.losses[-3:]) < 0.5 * result.losses[0]
+    ckpt = read_checkpoint(result.checkpoint_path)
+    assert ckpt["anchors"] == [0, 12, 24, 36] and ckpt["n_frames"] == 48
+    # One video is exactly train's run.
+    one = train_on_videos([(FRAMES, ANCHORS)], replace(TINY, steps=3), out_dir=tmp_path / "one", device="cpu")
+    assert one.losses == train(FRAMES, ANCHORS, replace(TINY, steps=3), out_dir=tmp_path / "two", device="cpu").losses
+    with pytest.raises(SamplingError, match="training video 2 has one anchor"):
+        train_on_videos([(first, [0, 12]), (second, [5])], TINY, out_dir=tmp_path / "lonely", device="cpu")

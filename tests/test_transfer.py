@@ -20,7 +20,9 @@ from annotator.method.transfer import (
     TransferError,
     anchors_moved_earlier,
     fit_motion_gate,
+    fit_motion_gate_on,
     fit_transfer,
+    fit_transfer_on,
     gated_labels,
     gated_scores,
     is_transfer_checkpoint,
@@ -139,6 +141,45 @@ def test_the_gate_finds_how_late_the_anchors_are_and_fits_where_the_turns_are() 
     # Anchors already on the changes: no lag is found (ties go to the smaller lag).
     on_time = anchors_moved_earlier(late, 3)
     assert fit_motion_gate(_motion(rates), on_time, min_balanced=0.5, max_lag_frames=5).lag_frames == 0
+
+
+def test_a_fit_on_two_videos_pools_their_frames_each_standardised_by_its_own_statistics() -> None:
+    raw = _raw()
+    anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
+    config = TransferConfig(components=4, motion_weight=2.0, motion_gate=0.75)
+    one = fit_transfer(raw, anchors, config, fps=1.0)
+    # The same drive filmed brighter and with more contrast: standardised, it is the same drive, so
+    # the pooled axes are the single video's (up to each axis' sign) and so is the gate.
+    brighter = RawFeatures(3.0 * raw.appearance + 5.0, raw.motion, 1)
+    two = fit_transfer_on([(raw, anchors, 1.0), (brighter, anchors, 1.0)], config)
+    signs = np.sign(np.sum(one.space.axes * two.space.axes, axis=0))
+    assert np.allclose(two.space.axes * signs, one.space.axes, atol=1e-6)
+    assert two.gate == one.gate
+    assert np.allclose(np.abs(two.embed(brighter) @ one.embed(raw).T), np.abs(one.embed(raw) @ one.embed(raw).T), atol=1e-5)
+    with pytest.raises(TransferError, match=r"outside the video's 30 frames \(training video 2 of 2\)"):
+        fit_transfer_on([(raw, anchors, 1.0), (raw, [Anchor(30, "SR")], 1.0)], config)
+    with pytest.raises(TransferError, match="at least two labels"):
+        fit_transfer_on([(raw, [Anchor(0, "SR")], 1.0), (raw, [Anchor(3, "SR")], 1.0)], config)
+    with pytest.raises(TransferError, match="at least one training video"):
+        fit_transfer_on([], config)
+
+
+def test_a_gate_over_two_videos_finds_one_lag_in_time_whatever_their_frame_rates() -> None:
+    # Turns at 12 deg/s with a 5 deg/s tail after each, as above; video B is video A at twice the
+    # frame rate. The driver marks 3 frames late in A, so 6 frames late in B: the same 0.3 s.
+    def drive(scale: int) -> tuple[np.ndarray, list[Anchor]]:
+        rates = np.ones(60 * scale)
+        for start in (10, 40):
+            rates[start * scale:(start + 10) * scale] = 12.0
+            rates[(start + 10) * scale:(start + 13) * scale] = 5.0
+        late = [Anchor(f * scale, label) for f, label in ((0, "SR"), (13, "TR"), (23, "SR"), (43, "TR"), (53, "SR"))]
+        return _motion(rates), late
+
+    (a, late_a), (b, late_b) = drive(1), drive(2)
+    gate = fit_motion_gate_on([(a, late_a, 10.0), (b, late_b, 20.0)], 0.5, max_lag_frames=5)
+    assert (gate.label, gate.lag_frames, gate.balanced_accuracy) == ("TR", 3, 1.0)
+    assert 5.0 <= gate.min_rate < 12.0
+    assert fit_motion_gate_on([(a, late_a, 10.0)], 0.5, 5) == fit_motion_gate(a, late_a, 0.5, 5)
 
 
 def test_no_gate_when_no_threshold_reaches_the_balanced_accuracy() -> None:
@@ -322,3 +363,37 @@ def test_a_cancelled_transfer_run_stops_before_its_fit_and_points_at_no_checkpoi
     outcome = pipeline.execute_run(store, data, run.id, pipeline.RunHooks(should_stop=lambda: True))
     assert outcome.run.status == "cancelled" and outcome.labels is None
     assert outcome.run.checkpoint_path is None and not (data.run_dir(run.id) / "checkpoint.pt").exists()
+
+
+@pytest.mark.slow
+def test_a_run_on_two_videos_labels_both_and_predict_gives_the_labels_it_stored(transfer_run) -> None:
+    store, data, part1, part2, _ = transfer_run
+    codes = [c.code for c in store.categories()]
+    truth2 = demo_truth(data, "part2", codes)
+    changes = [0, *np.flatnonzero(np.diff(truth2)) + 1]  # part II's anchors: its true changes, 4 frames late
+    store.replace_anchors(part2.video.id, [Anchor(min(int(f) + 4 * (f > 0), len(truth2) - 1), codes[truth2[f]])
+                                           for f in changes], None, "test")
+    config = pipeline.train_config_for("transfer", part1.video.fps)
+    run = pipeline.create_training_run(store, [part1.video, part2.video], "transfer", config,
+                                       pipeline.profile_config_for("transfer"))
+    outcome = pipeline.execute_run(store, data, run.id)
+    run = outcome.run
+    assert run.status == "done" and run.training_videos == (part1.video.id, part2.video.id)
+    assert store.run_videos(run.id) == {v: store.anchor_revision(v) for v in run.training_videos}
+    assert sorted(store.predicted_videos(run.id)) == sorted(run.training_videos)
+    assert set(run.metrics["training_videos"]) == {str(part1.video.id), str(part2.video.id)}
+    assert outcome.labels.shape == (part1.video.frame_count + part2.video.frame_count,)
+    for part, name in ((part1, "part1"), (part2, "part2")):
+        stored = store.predictions(run.id, part.video.id)
+        truth = demo_truth(data, name, codes)
+        assert np.mean(stored.label_index == truth) > np.bincount(truth).max() / len(truth) + 0.05
+        # Labelling a training video again (its stored embeddings, the stored centroids and gate)
+        # gives exactly the labels the run stored.
+        again = pipeline.predict_video(store, data, run.id, part.video.id)
+        assert again.tolist() == stored.label_index.tolist()
+    assert pipeline.training_embeddings(data, run).shape[0] == part1.video.frame_count + part2.video.frame_count
+    # The reference of either video is the one the run trained on; an edit on either makes it stale.
+    assert pipeline.report(store, data, run.id, part2.video.id)["training_video"] is True
+    store.set_anchor(part2.video.id, 3, codes[0], "test")
+    from server.runs.jobs import JobManager
+    assert JobManager(data, store=store).staleness(run.id) == 1

@@ -8,6 +8,10 @@ delimit windows, and successive anchors are assumed to differ in meaning.
 
 A window is clipped to the video end and to the frame before the next anchor, so it never crosses
 into another segment (a positive from the next segment would teach the opposite of the truth).
+
+Several training videos (``video_windows``) are laid end to end: every window stays inside its own
+video, and the neighbours that give a query its negatives are the neighbouring anchors *of the same
+video*, as eq. (1) has them in one video. Beyond the paper, which trains on one drive.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ class Window:
     anchor_index: int
     start: int
     end: int
+    video: int = 0  # which training video (0 for a run on one video)
 
     @property
     def length(self) -> int:
@@ -56,6 +61,20 @@ class WindowPlan:
     def total_frames(self) -> int:
         """How many frames the windows hold together (they never overlap)."""
         return sum(w.length for w in self.windows)
+
+    def neighbours(self, i: int) -> list[Window]:
+        """The windows of anchor i's neighbouring anchors in its own video (one at either end)."""
+        w = self.windows
+        return [w[j] for j in (i - 1, i + 1) if 0 <= j < len(w) and w[j].video == w[i].video]
+
+    def check_neighbours(self) -> None:
+        """SamplingError naming the first anchor that is alone in its video: its window has no
+        neighbouring window to draw the paper's negatives from."""
+        for i, w in enumerate(self.windows):
+            if not self.neighbours(i):
+                raise SamplingError(f"training video {w.video + 1} has one anchor: its window has no "
+                                    "neighbouring window to draw negatives from; mark another anchor there, or use "
+                                    "category pairing")
 
 
 def default_delta(fps: float, window_seconds: float = DEFAULT_WINDOW_SECONDS) -> int:
@@ -76,11 +95,11 @@ def default_delta(fps: float, window_seconds: float = DEFAULT_WINDOW_SECONDS) ->
     return max(1, math.floor(window_seconds * fps + 0.5))
 
 
-def _checked_anchor_frames(anchor_frames: Sequence[int], n_frames: int) -> np.ndarray:
+def _checked_anchor_frames(anchor_frames: Sequence[int], n_frames: int, minimum: int = MIN_ANCHORS) -> np.ndarray:
     frames = np.asarray(anchor_frames)
     if frames.ndim != 1 or (frames.size and not np.issubdtype(frames.dtype, np.integer)):
         raise SamplingError(f"anchor_frames must be a flat list of integer frame numbers, got {anchor_frames!r}")
-    if frames.size < MIN_ANCHORS:
+    if frames.size < minimum:
         raise SamplingError(
             f"training needs at least {MIN_ANCHORS} anchors (negatives come from the neighbouring "
             f"anchors' windows), got {frames.size}"
@@ -95,7 +114,8 @@ def _checked_anchor_frames(anchor_frames: Sequence[int], n_frames: int) -> np.nd
     return frames
 
 
-def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int, guard: int = 0) -> WindowPlan:
+def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int, guard: int = 0,
+                   _minimum: int = MIN_ANCHORS) -> WindowPlan:
     """The window [k_i, k_i + delta] of every anchor, clipped to the next anchor and the video end.
 
     ``guard`` > 0 (beyond the paper) also leaves out the ``guard`` frames just before the next
@@ -110,7 +130,7 @@ def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int, guar
         raise SamplingError(f"delta must be an integer >= 0 (frames after the anchor), got {delta!r}")
     if int(guard) != guard or guard < 0:
         raise SamplingError(f"guard must be an integer >= 0 (frames before the next anchor), got {guard!r}")
-    frames = _checked_anchor_frames(anchor_frames, int(n_frames))
+    frames = _checked_anchor_frames(anchor_frames, int(n_frames), _minimum)
     windows: list[Window] = []
     notes: list[str] = []
     bounds = window_bounds(frames.tolist(), int(n_frames), int(delta))
@@ -130,6 +150,34 @@ def anchor_windows(anchor_frames: Sequence[int], n_frames: int, delta: int, guar
                 f"({end - k + 1} of {int(delta) + 1} frames) by {reason}"
             )
         windows.append(Window(i, k, end))
+    return WindowPlan(windows, notes)
+
+
+def video_windows(anchor_sets: Sequence[Sequence[int]], n_frames: Sequence[int], delta: int, guard: int = 0) -> WindowPlan:
+    """``anchor_windows`` of several videos laid end to end: video v's frames are numbered from the
+    sum of the earlier videos' ``n_frames``, each window stays inside its video and records which
+    one (``Window.video``), and ``WindowPlan.neighbours`` never crosses from one video into the
+    next. Each video needs one anchor at least, all of them MIN_ANCHORS together; notes name the
+    video (1-based) of each clipped window."""
+    if len(anchor_sets) != len(n_frames) or not anchor_sets:
+        raise SamplingError(f"expected one anchor list per video, got {len(anchor_sets)} for {len(n_frames)} videos")
+    total = sum(len(a) for a in anchor_sets)
+    if total < MIN_ANCHORS:
+        raise SamplingError(f"training needs at least {MIN_ANCHORS} anchors (negatives come from the neighbouring "
+                            f"anchors' windows), got {total} in {len(anchor_sets)} videos")
+    windows: list[Window] = []
+    notes: list[str] = []
+    offset = 0
+    for v, (frames, n) in enumerate(zip(anchor_sets, n_frames)):
+        if len(frames) == 0:
+            raise SamplingError(f"training video {v + 1} has no anchors; each training video needs one at least")
+        try:
+            plan = anchor_windows(frames, n, delta, guard, _minimum=1)
+        except SamplingError as exc:
+            raise SamplingError(f"training video {v + 1}: {exc}") from None
+        windows += [Window(len(windows) + w.anchor_index, offset + w.start, offset + w.end, v) for w in plan.windows]
+        notes += [f"video {v + 1}: {note}" for note in plan.notes]
+        offset += int(n)
     return WindowPlan(windows, notes)
 
 
@@ -167,7 +215,9 @@ def sample_from_plan(
             p_off += p_off >= q_off  # skip the query itself
         else:
             p_off = q_off
-        neighbours = [windows[j] for j in (i - 1, i + 1) if 0 <= j < n_anchors]
+        neighbours = plan.neighbours(i)
+        if not neighbours:
+            plan.check_neighbours()  # names the lonely anchor's video
         out[row, 0] = w.start + q_off
         out[row, 1] = w.start + p_off
         out[row, 2:] = _draw_from_ranges(neighbours, int(n_negatives), rng)

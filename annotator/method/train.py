@@ -61,6 +61,7 @@ from .sampling import (
     sample_by_category,
     sample_from_plan,
     sample_pairs_by_category,
+    video_windows,
 )
 
 log = logging.getLogger(__name__)
@@ -274,8 +275,41 @@ def crop_and_resize(frames: np.ndarray, size: int, crop_scale_min: float, rng: n
     return out
 
 
+class ConcatenatedFrames:
+    """Several videos' (N_i, H, W, 3) uint8 frames (arrays or memmaps) read as one sequence, frame
+    ``sum(N_0..N_{v-1}) + t`` being video v's frame t, without copying them: ``frames[idx]`` for an
+    integer array gathers from each video. What ``train_on_videos`` samples batches from."""
+
+    def __init__(self, parts: Sequence[np.ndarray]) -> None:
+        if not parts:
+            raise ValueError("ConcatenatedFrames needs one video at least")
+        shapes = {tuple(p.shape[1:]) for p in parts}
+        if len(shapes) != 1 or any(p.dtype != np.uint8 or p.ndim != 4 for p in parts):
+            raise ValueError(f"every video's frames must be (N, H, W, 3) uint8 of one size, got {sorted(shapes)}")
+        self.parts = list(parts)
+        self.starts = np.cumsum([0] + [int(p.shape[0]) for p in parts])
+        self.shape = (int(self.starts[-1]), *shapes.pop())
+        self.dtype = np.dtype(np.uint8)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx) -> np.ndarray:
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.ndim != 1:
+            raise IndexError("ConcatenatedFrames takes a flat integer array of frame numbers")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.shape[0]):
+            raise IndexError(f"frame numbers must lie in 0..{self.shape[0] - 1}")
+        out = np.empty((idx.size, *self.shape[1:]), np.uint8)
+        video = np.searchsorted(self.starts, idx, side="right") - 1
+        for v in np.unique(video).tolist():
+            rows = np.flatnonzero(video == v)
+            out[rows] = self.parts[v][idx[rows] - self.starts[v]]
+        return out
+
+
 def load_batch(
-    frames: np.ndarray, idx: np.ndarray, model: FrameEncoder, config: TrainConfig,
+    frames: np.ndarray | ConcatenatedFrames, idx: np.ndarray, model: FrameEncoder, config: TrainConfig,
     rng: np.random.Generator, device: torch.device,
 ) -> torch.Tensor:
     """Frames ``idx`` (any shape, flattened) -> augmented, normalised channels_last input on ``device``.
@@ -422,16 +456,70 @@ def train(
     step) and at the end. ``progress(step, total, loss, eta_s)`` is called after every step.
     ``resume_from`` continues a run from its checkpoint; only ``config.steps`` may differ.
     """
+    _check_frames(frames)
+    plan = anchor_windows(_anchor_frames(anchors), int(frames.shape[0]), config.delta, guard=config.guard)
+    return _train(frames, plan, anchors, config, out_dir=out_dir, progress=progress, should_stop=should_stop,
+                  resume_from=resume_from, device=device)
+
+
+def train_on_videos(
+    videos: Sequence[tuple[np.ndarray, Sequence[Anchor]]],
+    config: TrainConfig,
+    *,
+    out_dir: str | os.PathLike,
+    progress: ProgressFn | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    resume_from: str | os.PathLike | None = None,
+    device: str | torch.device | None = None,
+) -> TrainResult:
+    """``train`` on several videos at once, each ``(frames, anchors)``: batches draw anchors from
+    every video, a query's positive from its own window and its negatives from the neighbouring
+    windows of its own video (``sampling.video_windows``); category pairing takes positives and
+    negatives from any video. The checkpoint records the anchors as frames of the videos laid end
+    to end. One video trains exactly as ``train`` does."""
+    if not videos:
+        raise ValueError("train_on_videos needs one video at least")
+    for frames, _ in videos:
+        _check_frames(frames)
+    if len(videos) == 1:
+        return train(videos[0][0], videos[0][1], config, out_dir=out_dir, progress=progress, should_stop=should_stop,
+                     resume_from=resume_from, device=device)
+    lengths = [int(f.shape[0]) for f, _ in videos]
+    plan = video_windows([_anchor_frames(a) for _, a in videos], lengths, config.delta, guard=config.guard)
+    offsets = np.cumsum([0] + lengths)
+    pooled = [Anchor(int(offsets[v]) + int(a.frame), a.label) if isinstance(a, Anchor) else int(offsets[v]) + int(a)
+              for v, (_, anchors) in enumerate(videos) for a in anchors]
+    return _train(ConcatenatedFrames([f for f, _ in videos]), plan, pooled, config, out_dir=out_dir, progress=progress,
+                  should_stop=should_stop, resume_from=resume_from, device=device)
+
+
+def _check_frames(frames) -> None:
     if not isinstance(frames, np.ndarray) or frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         shape = getattr(frames, "shape", None)
         raise ValueError(f"frames must be a (N, H, W, 3) uint8 array, got {type(frames).__name__} of shape {shape}")
+
+
+def _train(
+    frames: np.ndarray | ConcatenatedFrames,
+    plan: WindowPlan,
+    anchors: Sequence[int | Anchor],
+    config: TrainConfig,
+    *,
+    out_dir: str | os.PathLike,
+    progress: ProgressFn | None,
+    should_stop: Callable[[], bool] | None,
+    resume_from: str | os.PathLike | None,
+    device: str | torch.device | None,
+) -> TrainResult:
+    """The training loop over the windows of ``plan`` (frames numbered as ``frames`` is indexed)."""
     started = time.perf_counter()
     device = resolve_device(device)
     n_frames = int(frames.shape[0])
     anchor_frames = _anchor_frames(anchors)
     label_names = _window_labels(anchors, config)
     window_labels = None if label_names is None else [sorted(set(label_names)).index(x) for x in label_names]
-    plan: WindowPlan = anchor_windows(anchor_frames, n_frames, config.delta, guard=config.guard)
+    if config.pairing == "window" and config.negatives != "batch":
+        plan.check_neighbours()
     for note in plan.notes:
         log.info("sampling: %s", note)
     steps_per_epoch = math.ceil(plan.total_frames / config.batch_queries)

@@ -40,7 +40,7 @@ from ..core.atomic import write_atomically
 from ..core.errors import UserError
 from .backbone import FEATURE_DIM, backbone_features, load_backbone
 from .labelling import labels_from_scores, smooth_over_time
-from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames
+from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames, standardise
 from .train import PRECISIONS, autocast_for, read_versioned, save_checkpoint
 
 CHECKPOINT_FORMAT = "scenemark.transfer-checkpoint"
@@ -190,11 +190,24 @@ def fit_motion_gate(motion: np.ndarray, anchors: Sequence[Anchor], min_balanced:
     kept (``lag_frames``): the threshold is then fitted where the turns really are, not on the
     slow tail a late anchor adds to each turn. Ties go to the smaller lag, the first label in sorted
     order and the lower threshold."""
-    rate = np.abs(np.asarray(motion, dtype=np.float64)[:, 0])
-    labels = sorted({a.label for a in anchors})
+    return fit_motion_gate_on([(motion, anchors, 1.0)], min_balanced, max_lag_frames)
+
+
+def fit_motion_gate_on(videos: Sequence[tuple[np.ndarray, Sequence[Anchor], float]], min_balanced: float,
+                       max_lag_frames: int = 0) -> MotionGate | None:
+    """``fit_motion_gate`` over several training videos at once, each ``(motion, anchors, fps)``:
+    their frames pooled, one threshold and one lag for all. The lag counts frames of the first
+    video; a video at another frame rate moves its anchors by the same time."""
+    if not videos:
+        raise TransferError("the motion gate needs at least one training video")
+    rate = np.abs(np.concatenate([np.asarray(m, dtype=np.float64)[:, 0] for m, _, _ in videos]))
+    labels = sorted({a.label for _, anchors, _ in videos for a in anchors})
+    first_fps = float(videos[0][2])
     best: MotionGate | None = None
     for lag in range(max(0, int(max_lag_frames)) + 1):
-        ref = reference_labels(anchors_moved_earlier(anchors, lag), len(rate), labels)
+        ref = np.concatenate([
+            reference_labels(anchors_moved_earlier(anchors, int(round(lag * fps / first_fps))), len(m), labels)
+            for m, anchors, fps in videos])
         known = ref >= 0
         if not known.any():
             continue
@@ -259,13 +272,32 @@ def fit_transfer(raw: RawFeatures, anchors: Sequence[Anchor], config: TransferCo
     """The training video's feature space and motion gate (``fps``: the video's, for the gate's
     lag search). The anchors are checked (two labels at least) but the axes come from all its
     frames: they describe the video, the anchors only name its parts."""
-    if len({a.label for a in anchors}) < 2:
+    return fit_transfer_on([(raw, anchors, fps)], config)
+
+
+def fit_transfer_on(videos: Sequence[tuple[RawFeatures, Sequence[Anchor], float]], config: TransferConfig) -> TransferModel:
+    """``fit_transfer`` over several training videos, each ``(raw features, anchors, fps)``. Each
+    video's appearance is standardised by its own statistics (as every video is when embedded), and
+    the principal axes are those of all their frames together: what tells scenes apart in all of
+    them, not what tells one drive's places apart. The gate pools their frames too
+    (``fit_motion_gate_on``; its lag counts frames of the first video). One video gives exactly
+    the single-video fit."""
+    if not videos:
+        raise TransferError("a transfer run needs at least one training video")
+    if len({a.label for _, anchors, _ in videos for a in anchors}) < 2:
         raise TransferError("the transfer preset needs anchors of at least two labels")
-    if any(not 0 <= a.frame < raw.n_frames for a in anchors):
-        raise TransferError(f"an anchor lies outside the video's {raw.n_frames} frames")
-    components = min(config.components, raw.n_frames - 1, raw.appearance.shape[1])
-    gate = fit_motion_gate(raw.motion, anchors, config.motion_gate, int(round(config.gate_max_lag_s * fps)))
-    return TransferModel(config, FeatureSpace.fit(raw.appearance, components, config.motion_weight), gate)
+    for number, (raw, anchors, _) in enumerate(videos):
+        if any(not 0 <= a.frame < raw.n_frames for a in anchors):
+            where = "" if len(videos) == 1 else f" (training video {number + 1} of {len(videos)})"
+            raise TransferError(f"an anchor lies outside the video's {raw.n_frames} frames{where}")
+    if len(videos) == 1:
+        appearance = videos[0][0].appearance
+    else:
+        appearance = np.concatenate([standardise(raw.appearance) for raw, _, _ in videos])
+    components = min(config.components, appearance.shape[0] - 1, appearance.shape[1])
+    max_lag = int(round(config.gate_max_lag_s * videos[0][2]))
+    gate = fit_motion_gate_on([(raw.motion, anchors, fps) for raw, anchors, fps in videos], config.motion_gate, max_lag)
+    return TransferModel(config, FeatureSpace.fit(appearance, components, config.motion_weight), gate)
 
 
 def save_transfer_checkpoint(path: str | os.PathLike, model: TransferModel, anchors: Sequence[Anchor],
