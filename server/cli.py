@@ -90,6 +90,27 @@ def video_ref(store: Store, ref: str) -> Video:
         raise CliError(f"{exc}{hint}") from exc
 
 
+def training_videos(store: Store, refs: list[str], all_anchored: bool) -> list[Video]:
+    """The videos ``scenemark train`` trains on: those named (ids, paths or names, in order), or
+    with ``all_anchored`` every stored video that has anchors (in id order)."""
+    if all_anchored:
+        if refs:
+            raise CliError("train: give videos or --all-anchored, not both")
+        found = [v for v in sorted(store.list_videos(), key=lambda v: v.id) if store.anchors(v.id)]
+        if not found:
+            raise CliError("train --all-anchored: no stored video has anchors; mark some, or import them "
+                           "(scenemark anchors import VIDEO FILE)")
+        return found
+    if not refs:
+        raise CliError("train: name a video (id, path or name), several, or --all-anchored")
+    videos = [video_ref(store, ref) for ref in refs]
+    ids = [v.id for v in videos]
+    if len(set(ids)) != len(ids):
+        twice = next(v for v in videos if ids.count(v.id) > 1)
+        raise CliError(f"train: video {twice.id} ({twice.name}) is named twice")
+    return videos
+
+
 def format_duration(frames: int, fps: float) -> str:
     seconds = frames / fps if fps else 0.0
     return f"{int(seconds // 60)}:{seconds % 60:05.2f}"
@@ -480,7 +501,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     store, data = open_data(args)
     with store:
-        video = video_ref(store, args.video)
+        named = training_videos(store, args.video, args.all_anchored)
+        # Of several named videos, those without anchors train nothing: they are labelled after.
+        videos = [v for v in named if store.anchors(v.id)] if len(named) > 1 else named
+        videos = videos or named[:1]  # none has anchors: the first one's error says so
+        unanchored = [v for v in named if v not in videos]
+        for v in unanchored:
+            print(f"video {v.id} ({v.name}) has no anchors: not trained on; it is labelled by the run", file=sys.stderr)
+        video = videos[0]
         choice = pipeline.resolve_preset(args.preset)
         if args.preset == pipeline.AUTO_PRESET:
             print(f"preset auto: {choice.preset} ({choice.reason})", file=sys.stderr)
@@ -488,10 +516,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         settings = pipeline.parse_settings(preset, args.set)
         config = pipeline.train_config_for(preset, video.fps, **{"steps": args.steps, "seed": args.seed, **settings})
         profile = pipeline.profile_config_for(preset, rule=args.rule, smooth_seconds=args.smooth)
-        run = pipeline.create_training_run(store, video, preset, config, profile)
+        run = pipeline.create_training_run(store, videos if len(videos) > 1 else video, preset, config, profile)
         steps = getattr(config, "steps", 0)  # a transfer run trains no network
         work = f"{steps} steps" if steps else "features once per video, then a fit in seconds"
-        print(f"run {run.id}: training {preset} preset on video {video.id} ({video.name}), {work}, "
+        on = f"video {video.id} ({video.name})" if len(videos) == 1 else \
+            f"{len(videos)} videos ({', '.join(f'{v.id} {v.name}' for v in videos)})"
+        print(f"run {run.id}: training {preset} preset on {on}, {work}, "
               f"labelling by {profile.rule}" + (f" smoothed over {profile.smooth_seconds:g} s" if profile.smooth_seconds else ""),
               file=sys.stderr)
         bar = tqdm(total=steps, desc=f"run {run.id} training", unit="step", dynamic_ncols=True, file=sys.stderr)
@@ -513,6 +543,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             outcome = pipeline.execute_run(store, data, run.id, pipeline.RunHooks(on_step, on_frames, stage=on_stage))
         finally:
             bar.close()
+        if outcome.run.status == "done" and unanchored:
+            with progress_bar("embedding") as update:
+                for v in unanchored:
+                    labels = pipeline.predict_video(store, data, run.id, v.id, progress=update)
+                    print(f"run {run.id} on video {v.id} ({v.name}): {len(labels)} frames labelled", file=sys.stderr)
     if outcome.run.status == "cancelled":
         print(f"run {run.id}: cancelled")
         return 1
@@ -521,6 +556,59 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"run {run.id}: done in {m.get('train_seconds', 0):.0f} s training; accuracy vs anchors' reference labels "
           f"{acc:.1%}" if acc is not None else f"run {run.id}: done")
     print(run.id)
+    return 0
+
+
+def drive_paths(paths: list[str]) -> list[Path]:
+    """The drives ``scenemark label`` labels: each named file, and of each named folder, the folder
+    itself when it holds images (an image folder is one drive), else its video files and the drives
+    of its subfolders, by name. A name that does not exist is kept: ingest reports it."""
+    from annotator.media.video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+
+    out: list[Path] = []
+    for path in map(Path, paths):
+        if not path.is_dir():
+            out.append(path)
+            continue
+        entries = sorted(e for e in path.iterdir() if not e.name.startswith("."))
+        if any(e.is_file() and e.suffix.lower() in IMAGE_EXTENSIONS for e in entries):
+            out.append(path)
+            continue
+        out += [e for e in entries if e.is_file() and e.suffix.lower() in VIDEO_EXTENSIONS]
+        out += drive_paths([str(e) for e in entries if e.is_dir()])
+    return out
+
+
+def cmd_label(args: argparse.Namespace) -> int:
+    from .runs import pipeline
+
+    drives = drive_paths(args.paths)
+    if not drives:
+        raise CliError(f"label: no video files or image folders in {', '.join(args.paths)}")
+    store, data = open_data(args)
+    failed: list[str] = []
+    with store:
+        pipeline.finished_run(store, args.run)  # an unknown or unfinished run is refused before any decoding
+        codes = pipeline.load_profiles(pipeline.profiles_path(data, args.run)).codes
+        overall = tqdm(total=len(drives), desc=f"run {args.run} labelling", unit="video", dynamic_ncols=True, file=sys.stderr)
+        try:
+            for path in drives:
+                try:
+                    with progress_bar(f"{path.name}") as update:
+                        video = ingest(store, data, path, fps=args.fps, progress=update).video
+                        labels = pipeline.predict_video(store, data, args.run, video.id, progress=update)
+                except UserError as exc:  # this drive only: the others still land
+                    failed.append(f"{path}: {exc}")
+                    overall.write(f"{path}: skipped: {exc}", file=sys.stderr)
+                else:
+                    counts = ", ".join(f"{c} {int((labels == i).sum())}" for i, c in enumerate(codes))
+                    overall.write(f"video {video.id} ({video.name}): {len(labels)} frames labelled: {counts}", file=sys.stdout)
+                overall.update(1)
+        finally:
+            overall.close()
+    if failed:
+        print(f"scenemark: {len(failed)} of {len(drives)} drives not labelled:\n  " + "\n  ".join(failed), file=sys.stderr)
+        return 1
     return 0
 
 
@@ -747,8 +835,9 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("name")
     u.set_defaults(func=cmd_users_revoke)
 
-    p = sub.add_parser("train", parents=[db], help="train an encoder from a video's anchors and label it")
-    p.add_argument("video", help="video id, path or name")
+    p = sub.add_parser("train", parents=[db], help="train a run from the anchors of one video or several and label them")
+    p.add_argument("video", nargs="*", help="video id, path or name; several: one run from all their anchors (transfer)")
+    p.add_argument("--all-anchored", action="store_true", help="train on every stored video that has anchors")
     p.add_argument("--preset", choices=PRESET_CHOICES, default="auto",
                    help="fast or paper: an encoder trained on the anchors; transfer: a frozen ImageNet backbone and the "
                         "odometry's motion, fitted in seconds; auto (default): fast on a GPU or a CPU with AMX, else "
@@ -763,6 +852,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--smooth", type=float, metavar="SECONDS",
                    help="average the per-category scores over a centred window this long; 0 = per frame (default: the preset's)")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("label", parents=[db], help="label many drives with a finished run (ingesting what is new)")
+    p.add_argument("run", type=int)
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="video files, image folders, or folders of drives (their videos and image folders)")
+    p.add_argument("--fps", type=float, help="frame rate of image folders (default: 10)")
+    p.set_defaults(func=cmd_label)
 
     p = sub.add_parser("predict", parents=[db], help="label every frame of a video with a finished run")
     p.add_argument("run", type=int)

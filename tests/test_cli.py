@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -354,3 +355,68 @@ def test_the_report_says_how_sure_the_run_is_and_how_much_of_the_mismatch_the_le
         "AUROC 0.73",
     ]
     assert confidence_lines(None)[0].startswith("  confidence: none stored")
+
+
+def test_train_on_several_videos_pools_their_anchors_and_labels_each_one(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
+    second = make_video(tmp / "second.mp4", n=30)
+    third = make_video(tmp / "third.mp4", n=20)
+    for path in (second, third):
+        assert run("ingest", str(path), "--db", str(db)) == 0
+    (tmp / "b.csv").write_text("frame,label\n0,TR\n15,SR\n")
+    assert run("anchors", "import", "2", str(tmp / "b.csv"), "--db", str(db)) == 0
+    capsys.readouterr()
+    # Video 3 has no anchors: it trains nothing, and is labelled by the run.
+    assert run("train", "1", "2", "3", "--preset", "transfer", "--db", str(db)) == 0
+    captured = capsys.readouterr()
+    run_id = int(captured.out.split()[-1])
+    assert "training transfer preset on 2 videos (1 clip.mp4, 2 second.mp4)" in captured.err
+    assert "video 3 (third.mp4) has no anchors: not trained on" in captured.err
+    with open_store(db) as store:
+        trained = store.get_run(run_id)
+        assert trained.training_videos == (1, 2) and store.predicted_videos(run_id) == [1, 2, 3]
+        assert set(trained.metrics["training_videos"]) == {"1", "2"}
+        assert len(store.predictions(run_id, 3).labels) == 20
+    assert run("train", "--all-anchored", "--preset", "transfer", "--db", str(db)) == 0
+    with open_store(db) as store:
+        assert store.get_run(int(capsys.readouterr().out.split()[-1])).training_videos == (1, 2)
+    # An encoder trains on both too: windows from each video, negatives from its own.
+    assert run("train", "1", "2", "--preset", "fast", "--steps", "2", "--db", str(db)) == 0
+    with open_store(db) as store:
+        fast = store.get_run(int(capsys.readouterr().out.split()[-1]))
+        assert (fast.preset, fast.training_videos, store.predicted_videos(fast.id)) == ("fast", (1, 2), [1, 2])
+    assert run("train", "1", "1", "--db", str(db)) == 1
+    assert "video 1 (clip.mp4) is named twice" in capsys.readouterr().err
+    assert run("train", "1", "--all-anchored", "--db", str(db)) == 1
+    assert "give videos or --all-anchored, not both" in capsys.readouterr().err
+    assert run("train", "--db", str(db)) == 1
+    assert "name a video" in capsys.readouterr().err
+    with open_store(db) as store:
+        assert len(store.list_runs()) == 3  # the refused calls queued nothing
+
+
+def test_label_labels_every_drive_of_a_folder_and_skips_one_that_cannot_be_decoded(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
+    assert run("train", "1", "--preset", "transfer", "--db", str(db)) == 0
+    run_id = int(capsys.readouterr().out.split()[-1])
+    fleet = tmp / "fleet"
+    (fleet / "day2" / "cam").mkdir(parents=True)
+    make_video(fleet / "a.mp4", n=25)
+    (fleet / "b.mp4").write_bytes(b"not a video")
+    (fleet / "notes.csv").write_text("not a drive\n")  # neither a video nor an image: not listed
+    for i in range(12):  # an image folder is one drive
+        cv2.imwrite(str(fleet / "day2" / "cam" / f"{i:03d}.png"), np.full((48, 64, 3), 20 * i, np.uint8))
+    assert run("label", str(run_id), str(fleet), str(video), "--db", str(db)) == 1
+    captured = capsys.readouterr()
+    assert "video 2 (a.mp4): 25 frames labelled: " in captured.out
+    assert "video 3 (cam): 12 frames labelled: " in captured.out
+    assert "video 1 (clip.mp4): 40 frames labelled: " in captured.out  # already stored: labelled, not ingested again
+    assert "1 of 4 drives not labelled" in captured.err and "b.mp4" in captured.err
+    with open_store(db) as store:
+        assert sorted(store.predicted_videos(run_id)) == [1, 2, 3]
+        assert [v.name for v in store.list_videos()] == ["clip.mp4", "a.mp4", "cam"]  # the broken file left nothing
+    assert run("label", "99", str(video), "--db", str(db)) == 1
+    assert "unknown run id 99" in capsys.readouterr().err
+    assert run("label", str(run_id), str(tmp / "fleet" / "day2" / "nothing"), "--db", str(db)) == 1

@@ -402,6 +402,28 @@ def test_train_cancel_switch_restart_and_label_another_video(env, tmp_path) -> N
         app.close()
 
 
+def test_the_page_trains_one_run_on_every_video_with_anchors(env, tmp_path) -> None:
+    store, data, video = env
+    other = ingest(store, data, write_barcode_video(tmp_path / "other.mp4", 30, first=100)).video
+    store.replace_anchors(other.id, [Anchor(0, "TR"), Anchor(15, "SR")], None, "driver")
+    ingest(store, data, write_barcode_video(tmp_path / "bare.mp4", 20, first=50))  # no anchors: left out
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        handles = page.panels["review"].handles
+        handles.train_on.value = rv.TRAIN_ON[1]
+        handles.preset.value = "transfer"
+        page.buttons["Train"].value = True
+        run = store.list_runs()[0]
+        assert run.training_videos == (video.id, other.id)
+        assert page.status == f"run {run.id} started (transfer on 2 videos); the page switches to it when it is done"
+        wait_for(lambda: store.get_run(run.id).status == "done", what="the run on both videos")
+        assert sorted(store.predicted_videos(run.id)) == sorted([video.id, other.id])
+        wait_for(lambda: page.review_run is not None and page.review_run.id == run.id, what="the switch to the new run")
+    finally:
+        app.close()
+
+
 def test_predictions_download_in_every_format(env) -> None:
     store, data, video = env
     run, _ = fake_run(store, data, video)

@@ -37,6 +37,10 @@ Size = tuple[int, int]
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")
 """File types an image folder may hold (case-insensitive); other files are ignored."""
 
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts")
+"""File types taken for videos when a folder of drives is listed (``scenemark label``); any file
+PyAV reads can still be named directly."""
+
 DEFAULT_FPS = 10.0
 """Frame rate given to image folders (and the rare video without one) when ``fps`` is not passed.
 

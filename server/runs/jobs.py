@@ -24,7 +24,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 from annotator.core.atomic import pid_alive
 from annotator.core.errors import UserError
@@ -34,7 +34,7 @@ from .paths import DataDir
 from .pipeline import (
     PipelineError,
     ProfileConfig,
-    check_anchor_count,
+    check_training_anchors,
     profile_config_for,
     train_config_for,
     video_cache,
@@ -191,8 +191,10 @@ class JobManager:
 
     # ------------------------------------------------------------------ starting jobs
 
-    def start(self, video_id: int, preset: str = "fast", *, profile: ProfileConfig | None = None, **overrides) -> Run:
+    def start(self, video_id: int, preset: str = "fast", *, profile: ProfileConfig | None = None,
+              more_videos: Sequence[int] = (), **overrides) -> Run:
         """Queue a training run of ``video_id`` with ``preset`` (TrainConfig ``overrides``) and start its worker.
+        ``more_videos``: further training videos (one run on all of them; the job is ``video_id``'s).
 
         Refused (JobConflictError, a ValueError) while a job is queued or running on the video:
         "run 7 is already training video 3 (running); …". PipelineError for an unknown preset, too
@@ -201,12 +203,16 @@ class JobManager:
         with self._lock:
             self._reconcile_jobs(self.store.list_jobs(video_id, active_only=True))  # a dead job must not block
             video = self.store.get_video(video_id)
+            videos = [video, *(self.store.get_video(v) for v in more_videos)]
             config = train_config_for(preset, video.fps, **overrides)  # PipelineError for an option it lacks
-            check_anchor_count(video, self.store.anchors(video.id))  # execute_run checks it too; refused now
-            video_cache(self.data, video)  # PipelineError naming the ingest command when it is missing
+            # execute_run checks these too; refused now
+            check_training_anchors(videos, [self.store.anchors(v.id) for v in videos])
+            for v in videos:
+                video_cache(self.data, v)  # PipelineError naming the ingest command when it is missing
             profile = profile or profile_config_for(preset)
             settings = {"train": asdict(config), "profile": asdict(profile)}  # as create_training_run
-            job = self.store.create_training_job(video.id, preset, settings, now=self._clock())
+            ids = video.id if len(videos) == 1 else [v.id for v in videos]
+            job = self.store.create_training_job(ids, preset, settings, now=self._clock())
             self._launch(job, [str(job.run_id)])
             return self.store.get_run(job.run_id)
 
@@ -304,9 +310,8 @@ class JobManager:
         return None if job is None else self.job_progress(job.id)
 
     def staleness(self, run_id: int) -> int:
-        """Anchor edits (user actions) on the run's video since the anchors it trained on."""
-        run = self.store.get_run(run_id)
-        return self.store.edits_since(run.video_id, run.anchor_revision)
+        """Anchor edits (user actions) on the run's training videos since the anchors it trained on."""
+        return sum(self.store.edits_since(video, revision) for video, revision in self.store.run_videos(run_id).items())
 
     def wait(self, run_id: int, timeout_s: float, poll_s: float = 0.2) -> JobProgress:
         """Poll until run ``run_id``'s job is finished; TimeoutError after ``timeout_s`` seconds."""

@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from annotator.core.anchors import reference_labels
+from annotator.core.anchors import Anchor, reference_labels
 from annotator.core.atomic import write_atomically
 from annotator.core.errors import UserError
 from annotator.media.framecache import FrameCache, open_cache
@@ -53,13 +53,20 @@ from annotator.method.labelling import (
     smoothing_window,
 )
 from annotator.method.sampling import MIN_ANCHORS
-from annotator.method.train import TrainConfig, TrainResult, amx_is_usable, config_from_dict, resolve_device, train
+from annotator.method.train import (
+    TrainConfig,
+    TrainResult,
+    amx_is_usable,
+    config_from_dict,
+    resolve_device,
+    train_on_videos,
+)
 from annotator.method.transfer import (
     MotionGate,
     RawFeatures,
     TransferConfig,
     anchors_moved_earlier,
-    fit_transfer,
+    fit_transfer_on,
     gated_labels,
     load_raw_features,
     load_transfer_checkpoint,
@@ -257,6 +264,13 @@ def embeddings_path(data: DataDir, run_id: int, video_id: int) -> Path:
     return data.run_dir(run_id) / f"embeddings-v{video_id:04d}.npy"
 
 
+def training_embeddings(data: DataDir, run: Run, mmap: bool = False) -> np.ndarray:
+    """z of every training frame of ``run``: its training videos' embeddings one after the other
+    (the frames DS histograms and SCPs are measured against)."""
+    parts = [np.load(embeddings_path(data, run.id, v), mmap_mode="r" if mmap else None) for v in run.training_videos]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
 def profiles_path(data: DataDir, run_id: int) -> Path:
     """The run's profiles.npz (see ``save_profiles``)."""
     return data.run_dir(run_id) / "profiles.npz"
@@ -268,39 +282,102 @@ def check_anchor_count(video: Video, anchors) -> None:
         raise PipelineError(f"video {video.id} ({video.name}) has {len(anchors)} anchors; training needs at least {MIN_ANCHORS}")
 
 
-def create_training_run(store: Store, video: Video, preset: str, config: TrainConfig, profile: ProfileConfig) -> Run:
-    """A queued run row holding the configuration and the anchor revision it will train on."""
-    return store.create_run(
-        video.id,
-        preset,
-        {"train": asdict(config), "profile": asdict(profile)},
-        anchor_revision=store.anchor_revision(video.id),
-    )
+def check_training_anchors(videos: list[Video], anchor_sets: list) -> None:
+    """PipelineError unless the training videos' anchors can train a run: one video needs
+    MIN_ANCHORS; of several, each needs one at least (a video without anchors has no reference to
+    train on) and all of them MIN_ANCHORS together."""
+    if len(videos) == 1:
+        return check_anchor_count(videos[0], anchor_sets[0])
+    for video, anchors in zip(videos, anchor_sets):
+        if not anchors:
+            raise PipelineError(f"video {video.id} ({video.name}) has no anchors; leave it out of the training videos "
+                                "or mark some first")
+    total = sum(len(a) for a in anchor_sets)
+    if total < MIN_ANCHORS:
+        raise PipelineError(f"the {len(videos)} training videos have {total} anchors together; training needs at least {MIN_ANCHORS}")
+
+
+def create_training_run(store: Store, video: Video | list[Video], preset: str, config: TrainConfig | TransferConfig,
+                        profile: ProfileConfig) -> Run:
+    """A queued run row holding the configuration and the anchor revision(s) it will train on.
+    ``video`` may be a list: a run on several videos, the first one its ``video_id``; each
+    video's anchors are read when the run starts."""
+    videos = video if isinstance(video, list) else [video]
+    settings = {"train": asdict(config), "profile": asdict(profile)}
+    if len(videos) == 1:
+        return store.create_run(videos[0].id, preset, settings, anchor_revision=store.anchor_revision(videos[0].id))
+    return store.create_run([v.id for v in videos], preset, settings)
+
+
+@dataclass(frozen=True)
+class TrainingSet:
+    """A run's training videos read together: each video's frame cache and snapshot, and where
+    each one's frames start in their concatenation (the pooled arrays a run fits on)."""
+
+    videos: list[Video]
+    caches: list[FrameCache]
+    snapshots: list
+
+    @property
+    def starts(self) -> list[int]:
+        """First frame of each video in the concatenation."""
+        return np.concatenate([[0], np.cumsum([c.n_frames for c in self.caches])[:-1]]).astype(int).tolist()
+
+    @property
+    def n_frames(self) -> int:
+        return int(sum(c.n_frames for c in self.caches))
+
+    def pooled_reference(self, codes: list[str], lag_frames: int = 0) -> np.ndarray:
+        """Reference labels of all frames, video after video, the anchors moved ``lag_frames``
+        earlier (frames of the first video; the others by the same time)."""
+        fps0 = self.videos[0].fps
+        return np.concatenate([
+            reference_labels(anchors_moved_earlier(s.anchors, int(round(lag_frames * v.fps / fps0))), c.n_frames, codes)
+            for v, c, s in zip(self.videos, self.caches, self.snapshots)])
+
+    def pooled_typical(self) -> dict[str, int]:
+        """Typical frames as frames of the concatenation (the first video that has one wins)."""
+        out: dict[str, int] = {}
+        for start, snap in zip(self.starts, self.snapshots):
+            for code, frame in snap.typical_frames.items():
+                out.setdefault(code, start + int(frame))
+        return out
+
+    def split(self, rows: np.ndarray) -> list[np.ndarray]:
+        """Pooled per-frame ``rows`` cut back into one array per video."""
+        return np.split(np.asarray(rows), self.starts[1:])
 
 
 def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None = None, device: str | None = None) -> RunOutcome:
-    """Train, embed, profile and label the training video of a queued run; the row tracks each outcome."""
+    """Train, embed, profile and label the training video(s) of a queued run; the row tracks each outcome.
+
+    A run on several videos trains on all of them (an encoder: windows from every video, negatives
+    from the same video's neighbouring windows, ``train_on_videos``; transfer: one feature space and
+    one gate from their frames pooled), builds its centroids and SCPs from all their anchor
+    segments, and labels each video on its own (smoothing never crosses from one video into the
+    next), storing the predictions of each."""
     hooks = hooks or RunHooks()
     run = store.get_run(run_id)
-    video = store.get_video(run.video_id)
+    videos = [store.get_video(v) for v in run.training_videos]
     transfer = run.preset == TRANSFER_PRESET
     config = TransferConfig(**run.config["train"]) if transfer else config_from_dict(run.config["train"])
     profile = ProfileConfig(**run.config["profile"])
-    snapshot = store.training_snapshot(video.id)
-    store.update_run(run.id, status="running", anchor_revision=snapshot.anchor_revision)
+    snapshots = [store.training_snapshot(v.id) for v in videos]
+    store.update_run(run.id, status="running", anchor_revisions={s.video.id: s.anchor_revision for s in snapshots})
     try:
-        check_anchor_count(video, snapshot.anchors)
-        cache = video_cache(data, video)
-        codes = run_codes(store, snapshot.anchors, snapshot.typical_frames)
+        check_training_anchors(videos, [s.anchors for s in snapshots])
+        training = TrainingSet(videos, [video_cache(data, v) for v in videos], snapshots)
+        all_anchors = [a for snap in snapshots for a in snap.anchors]
+        codes = run_codes(store, all_anchors, training.pooled_typical())
         out_dir = data.run_dir(run.id)
-        gate, motion = None, None
+        gate, motions = None, [None] * len(videos)
         if transfer:
-            result, z, gate, motion = _fit_transfer_run(data, video, cache, list(snapshot.anchors), config, out_dir, hooks, device)
+            result, zs, gate, motions = _fit_transfer_run(data, training, config, out_dir, hooks, device)
         else:
             hooks.say("training")
-            result = train(
-                cache.model_frames,
-                list(snapshot.anchors),  # Anchor objects: category pairing needs their labels
+            result = train_on_videos(
+                # Anchor objects: category pairing needs their labels
+                [(c.model_frames, list(snap.anchors)) for c, snap in zip(training.caches, snapshots)],
                 config,
                 out_dir=out_dir,
                 progress=hooks.train_progress,
@@ -325,47 +402,64 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         if not transfer:
             hooks.say("embedding")
             model = load_model(result.checkpoint_path, device=device)
-            z = embed_frames(
-                model, cache.model_frames, progress=hooks.embed_progress, device=device, mirror_average=profile.mirror_average
-            )
-        z_path = save_embeddings(embeddings_path(data, run.id, video.id), z)
+            zs = [embed_frames(model, c.model_frames, progress=hooks.embed_progress, device=device,
+                               mirror_average=profile.mirror_average) for c in training.caches]
+        z_paths = [save_embeddings(embeddings_path(data, run.id, v.id), z) for v, z in zip(videos, zs)]
+        z = zs[0] if len(zs) == 1 else np.concatenate(zs)
 
         if (out := stopped()) is not None:
             return out
         hooks.say("profiling")
-        ref = reference_labels(snapshot.anchors, cache.n_frames, codes)
+        ref = training.pooled_reference(codes)
         # Profiles and centroids from the segments where the driver meant them: a transfer run's
         # gate found how late the anchors are (0 for other runs); the review's reference stays as marked.
-        lag = 0 if gate is None else gate.lag_frames
-        fit_ref = reference_labels(anchors_moved_earlier(snapshot.anchors, lag), cache.n_frames, codes)
+        fit_ref = training.pooled_reference(codes, 0 if gate is None else gate.lag_frames)
         ds = ds_histograms(z, z, bins=profile.bins)
-        typical = {i: snapshot.typical_frames.get(code) for i, code in enumerate(codes)}
+        pooled_typical = training.pooled_typical()
+        typical = {i: pooled_typical.get(code) for i, code in enumerate(codes)}
         profiles = build_profiles(ds, typical, fit_ref, sigma=profile.sigma, min_members=profile.min_members)
         centroids = class_centroids(z, fit_ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
         save_profiles(profiles_path(data, run.id), profiles, centroids, codes, profile)
-        window = smoothing_window(profile.smooth_seconds, video.fps)
-        if profile.rule == "ds_scp":
-            scores = js_divergence_matrix(ds, profiles.profiles)  # the DS above, not a second one
-        else:
-            scores = frame_scores(profile.rule, z, centroids=centroids)
-        labels, divergences = gated_labels(scores, window, codes, motion, gate)
+        windows = [smoothing_window(profile.smooth_seconds, v.fps) for v in videos]
+
+        def scores_of(fitted_profiles: Profiles, fitted_centroids: np.ndarray) -> np.ndarray:
+            if profile.rule == "ds_scp":
+                return js_divergence_matrix(ds, fitted_profiles.profiles)  # the DS above, not a second one
+            return frame_scores(profile.rule, z, centroids=fitted_centroids)
+
+        def labels_of(pooled_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            # Each video labelled on its own: the smoothing window never spans two videos.
+            parts = [gated_labels(sc, w, codes, m, gate) for sc, w, m in zip(training.split(pooled_scores), windows, motions)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+        scores = scores_of(profiles, centroids)
+        labels, divergences = labels_of(scores)
 
         def fold_labels(fit_labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # The same rule fitted on a fold's reference alone (its held-out segments are -1).
             if profile.rule == "ds_scp":
-                fitted = build_profiles(ds, typical, fit_labels, sigma=profile.sigma, min_members=profile.min_members)
-                fold_scores = js_divergence_matrix(ds, fitted.profiles)
+                fold_scores = scores_of(build_profiles(ds, typical, fit_labels, sigma=profile.sigma,
+                                                       min_members=profile.min_members), centroids)
             else:
-                fold_centroids = class_centroids(z, fit_labels, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
-                fold_scores = frame_scores(profile.rule, z, centroids=fold_centroids)
-            return fold_scores, gated_labels(fold_scores, window, codes, motion, gate)[0]
+                fold_scores = scores_of(profiles, class_centroids(z, fit_labels, len(codes),
+                                                                  fallback_frames=dict(enumerate(profiles.typical_frames))))
+            return fold_scores, labels_of(fold_scores)[0]
 
-        clip_starts = [c.start_frame for c in store.clips(video.id)] or None  # a joined video: leave one clip out
-        calibration = held_out_calibration(fit_ref, video.fps, fold_labels, clip_starts=clip_starts)
-        confidence = None if calibration is None else calibration.confidence(doubt_features(scores, labels, video.fps))
+        # Leave one clip out of a joined video, or one video out of several: the held-out part is
+        # then as new to the fold as another drive would be.
+        if len(videos) > 1:
+            clip_starts = training.starts
+        else:
+            clip_starts = [c.start_frame for c in store.clips(videos[0].id)] or None
+        calibration = held_out_calibration(fit_ref, videos[0].fps, fold_labels, clip_starts=clip_starts)
+        confidence = None if calibration is None else calibration.confidence(doubt_features(scores, labels, videos[0].fps))
 
         hooks.say("storing")
-        store.put_predictions(run.id, video.id, labels, divergences, codes=codes, confidence=confidence)
+        per_video = list(zip(videos, training.split(labels), training.split(divergences),
+                             [None] * len(videos) if confidence is None else training.split(confidence)))
+        for video, video_labels, video_divergences, video_confidence in per_video:
+            store.put_predictions(run.id, video.id, video_labels, video_divergences, codes=codes, confidence=video_confidence)
+        anchor_frames = [start + a.frame for start, snap in zip(training.starts, snapshots) for a in snap.anchors]
         metrics = {
             "losses": [float(x) for x in result.losses],
             "train_seconds": result.seconds,
@@ -377,10 +471,14 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
             "s_tilde": _nan_to_none(category_similarity_matrix(z, ref, len(codes))),
             "motion_gate": None if gate is None else asdict(gate),
             "calibration": None if calibration is None else asdict(calibration),
-            "training_video": evaluate(labels, ref, len(codes), codes=codes, anchor_frames=[a.frame for a in snapshot.anchors]),
+            "training_video": evaluate(labels, ref, len(codes), codes=codes, anchor_frames=anchor_frames),
         }
+        if len(videos) > 1:
+            metrics["training_videos"] = {
+                str(v.id): evaluate(lab, r, len(codes), codes=codes, anchor_frames=[a.frame for a in snap.anchors])
+                for v, lab, r, snap in zip(videos, training.split(labels), training.split(ref), snapshots)}
         run = store.update_run(
-            run.id, status="done", checkpoint_path=str(result.checkpoint_path), embeddings_path=str(z_path), metrics=metrics
+            run.id, status="done", checkpoint_path=str(result.checkpoint_path), embeddings_path=str(z_paths[0]), metrics=metrics
         )
         return RunOutcome(run, labels, result.notes + profiles.notes)
     except BaseException as exc:
@@ -410,21 +508,25 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
     return raw
 
 
-def _fit_transfer_run(data: DataDir, video: Video, cache: FrameCache, anchors: list, config: TransferConfig,
-                      out_dir: Path, hooks: RunHooks, device: str | None
-                      ) -> tuple[TrainResult, np.ndarray, MotionGate | None, np.ndarray | None]:
-    """A transfer run's "training": the video's features (cached after the first run), the fitted
-    feature space as checkpoint.pt, the training video's embeddings, its motion gate and motion."""
+def _fit_transfer_run(data: DataDir, training: TrainingSet, config: TransferConfig, out_dir: Path, hooks: RunHooks,
+                      device: str | None) -> tuple[TrainResult, list[np.ndarray], MotionGate | None, list[np.ndarray]]:
+    """A transfer run's "training": each training video's features (cached after the first run),
+    the fitted feature space as checkpoint.pt, and per video its embeddings and motion; and the gate."""
     started = time.perf_counter()
     hooks.say("features")
-    raw = video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision)
-    if hooks.should_stop is not None and hooks.should_stop():
-        return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), np.zeros((0, 0)), None, None
+    raws = []
+    for video, cache in zip(training.videos, training.caches):
+        raws.append(video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision))
+        if hooks.should_stop is not None and hooks.should_stop():
+            return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), [], None, []
     hooks.say("fitting")
-    model = fit_transfer(raw, anchors, config, cache.fps)
+    model = fit_transfer_on([(raw, list(s.anchors), v.fps) for raw, s, v in zip(raws, training.snapshots, training.videos)],
+                            config)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = save_transfer_checkpoint(out_dir / "checkpoint.pt", model, anchors, raw.n_frames)
-    return TrainResult(path, [], 0, time.perf_counter() - started, False), model.embed(raw), model.gate, raw.motion
+    pooled = [Anchor(start + a.frame, a.label) for start, s in zip(training.starts, training.snapshots) for a in s.anchors]
+    path = save_transfer_checkpoint(out_dir / "checkpoint.pt", model, pooled, training.n_frames)
+    return (TrainResult(path, [], 0, time.perf_counter() - started, False), [model.embed(raw) for raw in raws], model.gate,
+            [raw.motion for raw in raws])
 
 
 def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig) -> None:
@@ -493,7 +595,7 @@ def predict_video(
     run = finished_run(store, run_id)
     video = store.get_video(video_id)
     stored = load_profiles(profiles_path(data, run.id))
-    z_train = np.load(embeddings_path(data, run.id, run.video_id), mmap_mode="r")
+    z_train = training_embeddings(data, run, mmap=True)
     z = video_embeddings(store, data, run, video, progress=progress, device=device)
     scores = stored.scores(z, np.asarray(z_train))
     gate, motion = None, None
@@ -555,7 +657,7 @@ def report(store: Store, data: DataDir, run_id: int, video_id: int | None = None
     result["confidence"] = confidence_report(pred.confidence, np.asarray(pred.label_index), ref, run_calibration(run))
     result["run"] = run.id
     result["video"] = {"id": video.id, "name": video.name, "frames": video.frame_count}
-    result["training_video"] = video.id == run.video_id
+    result["training_video"] = run.trains_on(video.id)
     return result
 
 
@@ -600,7 +702,7 @@ def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None 
         labeler = TransferLabeler(load_transfer_checkpoint(run.checkpoint_path), stored.centroids, tuple(stored.codes),
                                   device=device)
         return labeler, stored.codes, stored.smooth_seconds
-    z_train = np.load(embeddings_path(data, run.id, run.video_id))
+    z_train = training_embeddings(data, run)
     model = load_model(run.checkpoint_path, device=device)
     labeler = OnlineLabeler(
         model, z_train, stored.profiles, stored.bins, device=device, rule=stored.rule, centroids=stored.centroids,

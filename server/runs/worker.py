@@ -166,9 +166,10 @@ def run_training(store: Store, data: DataDir, job: Job, writer: ProgressWriter) 
             store.update_run(run.id, status="failed", error=f"{type(exc).__name__}: {exc}")
         raise
     run = outcome.run
-    if run.status == "done" and run.video_id not in store.predicted_videos(run.id):
-        writer.stage("labelling")
-        pipeline.predict_video(store, data, run.id, run.video_id, progress=writer.embed_progress)
+    for video_id in run.training_videos if run.status == "done" else ():
+        if video_id not in store.predicted_videos(run.id):
+            writer.stage("labelling")
+            pipeline.predict_video(store, data, run.id, video_id, progress=writer.embed_progress)
     return run.status
 
 

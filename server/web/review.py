@@ -61,12 +61,15 @@ log = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------- one browser's panels
 
+TRAIN_ON = ("this video", "all videos with anchors")  # the Train panel's "Train on" choices
+
 
 @dataclass(frozen=True)
 class ReviewHandles:
     """The Train, Review, Current-frame and Videos widgets (buttons are in ``session.buttons``)."""
 
     preset: viser.GuiDropdownHandle
+    train_on: viser.GuiDropdownHandle
     progress_text: viser.GuiMarkdownHandle
     progress_bar: GuiProgressBarHandle
     loss: viser.GuiUplotHandle
@@ -114,8 +117,11 @@ class ReviewPanel:
             choice = choose_preset()  # the machine's default, as `scenemark train` takes it
             h["preset"] = gui.add_dropdown("Preset", PRESETS, initial_value=choice.preset,
                                            hint=f"{choice.preset} is this machine's default: {choice.reason}")
-            s.add_button("Train", lambda: self.train(h["preset"].value), icon=viser.Icon.PLAYER_PLAY,
-                      hint="train a new model on this video's anchors, in the background")
+            h["train_on"] = gui.add_dropdown("Train on", TRAIN_ON, initial_value=TRAIN_ON[0],
+                                             hint="this video's anchors, or one model from the anchors of every "
+                                                  "video that has some")
+            s.add_button("Train", lambda: self.train(h["preset"].value, h["train_on"].value == TRAIN_ON[1]),
+                         icon=viser.Icon.PLAYER_PLAY, hint="train a new model on the anchors, in the background")
             s.add_button("Cancel training", self.cancel, icon=viser.Icon.PLAYER_STOP)
             h["progress_text"] = gui.add_markdown("No training job yet.")
             h["progress_bar"] = gui.add_progress_bar(0.0, animated=False)
@@ -196,10 +202,12 @@ class ReviewPanel:
 
     # ------------------------------------------------------------------ training
 
-    def train(self, preset: str) -> None:
-        """Train button: a background run with ``preset`` on this video."""
-        run = self.hub.start_training(preset)
-        self.session.set_status(f"run {run.id} started ({preset}); the page switches to it when it is done")
+    def train(self, preset: str, all_anchored: bool = False) -> None:
+        """Train button: a background run with ``preset`` on this video, or with ``all_anchored`` on
+        every video with anchors."""
+        run = self.hub.start_training(preset, all_anchored=all_anchored)
+        on = "" if len(run.training_videos) == 1 else f" on {len(run.training_videos)} videos"
+        self.session.set_status(f"run {run.id} started ({preset}{on}); the page switches to it when it is done")
 
     def cancel(self) -> None:
         """Cancel training: ask the worker to stop after its current step."""
@@ -288,7 +296,7 @@ class ReviewPanel:
         scores, table = self.hub.scores_and_table(data, verdicts)
         colors = self.session.snapshot.colors
         strip = self.hub.strip(data, verdicts, colors, self.session.timeline.width, self.session.timeline.height)
-        stale = stale_text(self.hub.staleness(run, data.revision), run.id) if run.video_id == app.video.id else (
+        stale = stale_text(self.hub.staleness(run, data.revision), run.id) if run.trains_on(app.video.id) else (
             f"Run {run.id} was trained on another video; this video's anchors are only its reference."
         )
         count = len(data.spans)

@@ -25,7 +25,13 @@ from annotator.method.labelling import category_similarity_matrix
 from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
-from ..runs.pipeline import StoredProfiles, embeddings_path, load_profiles, profiles_path
+from ..runs.pipeline import (
+    StoredProfiles,
+    embeddings_path,
+    load_profiles,
+    profiles_path,
+    training_embeddings,
+)
 from .review_text import NO_RUN_OPTION, progress_text, run_option, video_option
 
 if TYPE_CHECKING:
@@ -121,7 +127,7 @@ def load_review_inputs(store: Store, data, run: Run, video_id: int) -> ReviewInp
     try:
         # Read whole (a few MB): torch wants writable arrays, and a DS query per frame reads all of z_train.
         z = np.load(embeddings_path(data, run.id, video_id))
-        z_train = z if run.video_id == video_id else np.load(embeddings_path(data, run.id, run.video_id))
+        z_train = z if run.training_videos == (video_id,) else training_embeddings(data, run)
         profiles = load_profiles(profiles_path(data, run.id))
     except (OSError, ValueError, KeyError) as exc:  # a run folder removed by hand: labels still reviewable
         log.warning("run %d: embeddings or profiles unreadable (%s); no DS plot", run.id, exc)
@@ -329,13 +335,17 @@ class ReviewHub:
 
     # ------------------------------------------------------------------ jobs
 
-    def start_training(self, preset: str) -> Run:
-        """Start a background training run on the app's video; ReviewError while a job runs there."""
+    def start_training(self, preset: str, all_anchored: bool = False) -> Run:
+        """Start a background training run on the app's video (with ``all_anchored``, on every video
+        with anchors, the app's video first); ReviewError while a job runs there."""
         video = self.app.video
         active = self.jobs.active_job(video.id)
         if active is not None:
             raise ReviewError(f"a job is already running on this video ({progress_text(active)}): wait for it or press Cancel")
-        run = self.jobs.start(video.id, preset, **self.train_overrides)
+        more = []
+        if all_anchored:
+            more = [v.id for v in self.store.list_videos() if v.id != video.id and self.store.anchors(v.id)]
+        run = self.jobs.start(video.id, preset, more_videos=more, **self.train_overrides)
         self._watch(self.jobs.progress(run.id))
         return run
 
