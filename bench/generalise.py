@@ -7,7 +7,8 @@ Three groups of drives, each scored per preset and per new drive against its tru
   see ../shared/tools/metadrive/README.md). They are read from ``bench/out/metadrive/`` and
   rendered there first when missing and the simulator venv ``.mdvenv`` exists; without either
   the group is skipped with a message. The first drive of ``METADRIVE_DRIVES`` trains unless
-  ``--train NAME`` names another; the rest (and md_dev) are new.
+  ``--train NAME`` names another, or ``--train A,B,C`` several (one transfer run on all their
+  anchors, issue 17); the rest (and md_dev) are new.
 - ``synth``: the project's synthetic demo drives (part I trains, part II is new; both are the
   same generated world, so this group says less than the others).
 - ``real``: real dashcam clips from ../shared/data with anchors marked by eye
@@ -24,13 +25,15 @@ from its file one frame at a time, and scores those labels (and their agreement 
 ones) beside them. ``--json`` prints one JSON object; the table goes to stderr then.
 
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
-                               [--train md_s107] [--set FIELD=VALUE ...] [--keep DIR] [--online] [--json]
+                               [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
+                               [--keep DIR] [--online] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import os
 import subprocess
@@ -221,14 +224,18 @@ def metadrive_drives(log) -> list[Drive] | None:
     return drives
 
 
-def split_training_drive(drives: list[Drive], name: str | None) -> tuple[Drive, list[Drive]]:
-    """(the drive called ``name``, or the first one; the others in their order)."""
+def split_training_drive(drives: list[Drive], name: str | None) -> tuple[Drive | list[Drive], list[Drive]]:
+    """(the drive called ``name``, or the first one; the others in their order). ``name`` may list
+    several drives, comma-separated: then a list of them trains (one transfer run on all)."""
     if name is None:
         return drives[0], drives[1:]
     names = [d.name for d in drives]
-    if name not in names:
-        raise SystemExit(f"--train {name!r}: expected one of {', '.join(names)}")
-    return drives[names.index(name)], [d for d in drives if d.name != name]
+    wanted = [n for n in name.split(",") if n]
+    for n in wanted:
+        if n not in names:
+            raise SystemExit(f"--train {n!r}: expected one of {', '.join(names)}")
+    train = [drives[names.index(n)] for n in wanted]
+    return (train[0] if len(train) == 1 else train), [d for d in drives if d.name not in wanted]
 
 
 def synth_drives(store: Store, data: DataDir, minutes: float) -> tuple[Drive, list[Drive]]:
@@ -307,41 +314,52 @@ def online_labels(store: Store, data: DataDir, run_id: int, drive: Drive) -> tup
                                                "latency_seconds": round(latency / fps, 2)}
 
 
-def run_group(store: Store, data: DataDir, name: str, train: Drive, new: list[Drive], presets: list[str], steps: int | None,
-              overrides: dict, log, online: bool = False) -> dict:
+def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive], new: list[Drive], presets: list[str],
+              steps: int | None, overrides: dict, log, online: bool = False) -> dict:
     """Train each preset on ``train``'s anchors, label every new drive, score them all; with
-    ``online`` also label each new drive as a stream from its file and score that too."""
+    ``online`` also label each new drive as a stream from its file and score that too. A list of
+    training drives trains one run on all of them (the transfer preset; the others are skipped)."""
+    trains = train if isinstance(train, list) else [train]
     videos = {}
-    for drive in [train, *new]:
+    for drive in [*trains, *new]:
         video = ingest(store, data, drive.path, fps=drive.fps).video
         if len(drive.truth) != video.frame_count:
             raise SystemExit(f"{drive.name}: truth has {len(drive.truth)} frames, the video {video.frame_count}")
         videos[drive.name] = video
-    video = videos[train.name]
-    if train.anchors and not store.anchors(video.id):
-        store.replace_anchors(video.id, train.anchors, None, "bench")
-    anchors = store.anchors(video.id)
-    segments = segment_truth(anchors, video.frame_count)
+    train_videos = [videos[d.name] for d in trains]
+    video = train_videos[0]
+    segments = []
+    for drive, v in zip(trains, train_videos):
+        if drive.anchors and not store.anchors(v.id):
+            store.replace_anchors(v.id, drive.anchors, None, "bench")
+        segments += segment_truth(store.anchors(v.id), v.frame_count)
+    anchors = [a for v in train_videos for a in store.anchors(v.id)]
     majority = max(CODES, key=lambda c: segments.count(c))
-    out = {"train_drive": train.name, "train_anchors": len(anchors), "new_drives": [d.name for d in new],
+    train_name = "+".join(d.name for d in trains)
+    out = {"train_drive": train_name, "train_anchors": len(anchors), "new_drives": [d.name for d in new],
            "majority_label": majority, "presets": {}}
-    causes = {d.name: c for d in [train, *new] if (c := alerting_causes(d.truth, d.at_ahead))}
+    causes = {d.name: c for d in [*trains, *new] if (c := alerting_causes(d.truth, d.at_ahead))}
     if causes:
         out["alerting_causes"] = causes
         log(f"{name}: AT frames caused by a vehicle ahead / only one beside: " + ", ".join(
             f"{n} {c['at_frames']} AT, {100 * c['ahead']:.0f} / {100 * c['beside']:.0f} %" for n, c in causes.items()))
     for preset in presets:
+        if len(trains) > 1 and preset != pipeline.TRANSFER_PRESET:
+            log(f"{name} · {preset}: skipped: only the {pipeline.TRANSFER_PRESET} preset trains on several drives")
+            continue
         t0 = time.perf_counter()
         cls = pipeline.config_class_for(preset)
         config = pipeline.train_config_for(preset, video.fps, steps=steps if cls is TrainConfig else None,
                                            **overrides.get(preset, {}))
-        run = pipeline.create_training_run(store, video, preset, config, pipeline.profile_config_for(preset))
+        run = pipeline.create_training_run(store, train_videos if len(trains) > 1 else video, preset, config,
+                                           pipeline.profile_config_for(preset))
         outcome = pipeline.execute_run(store, data, run.id)
         seconds = outcome.run.metrics["train_seconds"]
         n_steps = getattr(config, "steps", 0)  # a transfer run trains no network
+        own = [c for v in train_videos for c in store.predictions(run.id, v.id).labels]
         result = {"run": run.id, "steps": n_steps, "train_seconds": round(seconds, 1),
                   "step_seconds": round(seconds / n_steps, 3) if n_steps else None,
-                  "train_drive": drive_scores(list(store.predictions(run.id, video.id).labels), train.truth, majority),
+                  "train_drive": drive_scores(own, [c for d in trains for c in d.truth], majority),
                   "new": {}}
         pooled, ahead_masks, confidences, pooled_online = [], [], [], []
         for drive in new:
@@ -402,20 +420,31 @@ def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
 
 
 def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str], steps: int | None, overrides: dict,
-             log, online: bool = False) -> dict:
+             log, online: bool = False, k: int = 1) -> dict:
     """Each drive trains in turn and labels all the others (``metadrive:NAME`` groups), then
     ``metadrive:mean``: per preset, the mean over training drives of the pooled new-drive scores.
-    Says more than one training drive does: which drive trains moves the figures by 10 points."""
-    groups = {f"metadrive:{d.name}": run_group(store, data, f"metadrive:{d.name}", *split_training_drive(drives, d.name),
-                                               presets, steps, overrides, log, online) for d in drives}
-    mean = rotation_mean(list(groups.values()), presets)
+    Says more than one training drive does: which drive trains moves the figures by 10 points.
+    ``k`` > 1: every combination of ``k`` drives trains one run in turn (the transfer preset),
+    labelling the drives outside it (``metadrive:A+B+C`` groups)."""
+    if not 1 <= k < len(drives):
+        raise SystemExit(f"--train all:{k}: expected 1 to {len(drives) - 1} training drives of {len(drives)}")
+    groups = {}
+    for combo in itertools.combinations(drives, k):
+        names = ",".join(d.name for d in combo)
+        label = f"metadrive:{'+'.join(d.name for d in combo)}"
+        groups[label] = run_group(store, data, label, *split_training_drive(drives, names), presets, steps, overrides, log,
+                                  online)
+    ran = [p for p in presets if all(p in g["presets"] for g in groups.values())]
+    mean = rotation_mean(list(groups.values()), ran)
     for preset, m in mean.items():
-        log(f"metadrive, each of {len(drives)} drives training in turn · {preset}: mean of the pooled new drives: strict "
+        log(f"metadrive, every {k} of {len(drives)} drives training in turn ({len(groups)} runs) · {preset}: mean of the "
+            f"pooled new drives: strict "
             f"{100 * m['strict']:5.1f}  balanced {100 * m['balanced']:5.1f}  majority {100 * m['majority_baseline']:5.1f}  "
             "recall " + " ".join(f"{c} {100 * v:5.1f}" for c, v in m["recall"].items())
             + ("" if "doubt" not in m else f" · doubt AUROC {m['doubt']['auroc']:.2f}, least sure 20 % hold "
                f"{100 * m['doubt']['found_at_0.2']:.0f} % of errors (frame order {100 * m['doubt']['frame_order_at_0.2']:.0f} %)"))
-    groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "presets": mean}
+    groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "drives_per_run": k, "runs": len(groups),
+                                "presets": mean}
     return groups
 
 
@@ -461,8 +490,9 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=3.0, help="length of the synthetic drives")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a TrainConfig or TransferConfig field (each preset takes the fields it has)")
-    ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES), "
-                                    "or 'all': each drive in turn, with the mean over them")
+    ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES), several "
+                                    "comma-separated (one transfer run on all of them), 'all': each drive in turn, "
+                                    "with the mean over them, or 'all:K': every K drives in turn (transfer)")
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
     ap.add_argument("--online", action="store_true",
                     help="also label each new drive as a stream from its file (scenemark predict --online) and score that")
@@ -487,8 +517,9 @@ def main() -> int:
                 if drives is None:
                     report["groups"][group] = {"skipped": True}
                     continue
-                if args.train == "all":
-                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online))
+                if args.train is not None and (args.train == "all" or args.train.startswith("all:")):
+                    k = int(args.train.partition(":")[2] or 1)
+                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online, k))
                     continue
                 train, new = split_training_drive(drives, args.train)
             elif group == "synth":

@@ -125,6 +125,10 @@ def test_split_training_drive_takes_the_named_drive_and_keeps_the_order() -> Non
     assert train.name == "b" and [d.name for d in new] == ["a", "c"]
     with pytest.raises(SystemExit, match="--train 'x': expected one of a, b, c"):
         generalise.split_training_drive(drives, "x")
+    several, rest = generalise.split_training_drive(drives, "c,a")  # one run on several drives
+    assert [d.name for d in several] == ["c", "a"] and [d.name for d in rest] == ["b"]
+    with pytest.raises(SystemExit, match="--train 'x': expected one of a, b, c"):
+        generalise.split_training_drive(drives, "a,x")
 
 
 def test_the_rotation_mean_averages_each_training_drives_pooled_scores() -> None:
