@@ -580,32 +580,31 @@ def drive_paths(paths: list[str]) -> list[Path]:
 
 
 def cmd_label(args: argparse.Namespace) -> int:
-    from .runs import pipeline
+    from .runs import fleet
 
     drives = drive_paths(args.paths)
     if not drives:
         raise CliError(f"label: no video files or image folders in {', '.join(args.paths)}")
+    if args.ray is not False:
+        fleet.ray_module()  # says how to install it before anything else happens
     store, data = open_data(args)
-    failed: list[str] = []
     with store:
-        pipeline.finished_run(store, args.run)  # an unknown or unfinished run is refused before any decoding
-        codes = pipeline.load_profiles(pipeline.profiles_path(data, args.run)).codes
         overall = tqdm(total=len(drives), desc=f"run {args.run} labelling", unit="video", dynamic_ncols=True, file=sys.stderr)
+
+        def said(outcome: fleet.DriveOutcome) -> None:
+            if outcome.error is not None:
+                overall.write(f"{outcome.path}: skipped: {outcome.error}", file=sys.stderr)
+            else:
+                counts = ", ".join(f"{c} {n}" for c, n in outcome.counts.items())
+                overall.write(f"video {outcome.video_id} ({outcome.name}): {outcome.frames} frames labelled: {counts}",
+                              file=sys.stdout)
+            overall.update(1)
+
         try:
-            for path in drives:
-                try:
-                    with progress_bar(f"{path.name}") as update:
-                        video = ingest(store, data, path, fps=args.fps, progress=update).video
-                        labels = pipeline.predict_video(store, data, args.run, video.id, progress=update)
-                except UserError as exc:  # this drive only: the others still land
-                    failed.append(f"{path}: {exc}")
-                    overall.write(f"{path}: skipped: {exc}", file=sys.stderr)
-                else:
-                    counts = ", ".join(f"{c} {int((labels == i).sum())}" for i, c in enumerate(codes))
-                    overall.write(f"video {video.id} ({video.name}): {len(labels)} frames labelled: {counts}", file=sys.stdout)
-                overall.update(1)
+            outcomes = fleet.label_drives(store, data, args.run, drives, fps=args.fps, ray_address=args.ray, on_outcome=said)
         finally:
             overall.close()
+    failed = [f"{o.path}: {o.error}" for o in outcomes if o.error is not None]
     if failed:
         print(f"scenemark: {len(failed)} of {len(drives)} drives not labelled:\n  " + "\n  ".join(failed), file=sys.stderr)
         return 1
@@ -858,6 +857,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+", metavar="PATH",
                    help="video files, image folders, or folders of drives (their videos and image folders)")
     p.add_argument("--fps", type=float, help="frame rate of image folders (default: 10)")
+    p.add_argument("--ray", nargs="?", const=None, default=False, metavar="ADDRESS",
+                   help="one Ray task per drive: on a local Ray cluster, or the cluster at ADDRESS (ray://host:10001 "
+                        "or host:6379); needs the cluster extra: pip install -e \".[cluster]\"")
     p.set_defaults(func=cmd_label)
 
     p = sub.add_parser("predict", parents=[db], help="label every frame of a video with a finished run")

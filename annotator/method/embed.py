@@ -43,9 +43,20 @@ COMPILE_MIN_INPUT = 160  # at 112 px compiled inference was only 1.2x faster
 def load_model(checkpoint_path: str | os.PathLike, device: str | torch.device | None = None) -> FrameEncoder:
     """The encoder stored in a training checkpoint, in eval mode, on ``device`` (default: auto)."""
     ckpt = read_checkpoint(checkpoint_path)
-    config = config_from_dict(ckpt["config"])
-    model = build_encoder(config.encoder_config())
-    model.load_state_dict(ckpt["model"])
+    return encoder_from_weights({"config": ckpt["config"], "model": ckpt["model"]}, device)
+
+
+def encoder_weights(checkpoint_path: str | os.PathLike) -> dict:
+    """What ``encoder_from_weights`` needs of a training checkpoint: its config and the model's
+    state, without the optimiser's (a third of the file): what travels to another machine."""
+    ckpt = read_checkpoint(checkpoint_path)
+    return {"config": ckpt["config"], "model": ckpt["model"]}
+
+
+def encoder_from_weights(weights: dict, device: str | torch.device | None = None) -> FrameEncoder:
+    """The encoder of ``encoder_weights``' dict, in eval mode, on ``device`` (default: auto)."""
+    model = build_encoder(config_from_dict(weights["config"]).encoder_config())
+    model.load_state_dict(weights["model"])
     return model.to(resolve_device(device)).eval()
 
 

@@ -37,7 +37,7 @@ from annotator.method.confidence import (
     held_out_calibration,
 )
 from annotator.method.ds import DEFAULT_BINS, ds_histograms
-from annotator.method.embed import embed_frames, load_model, save_embeddings
+from annotator.method.embed import embed_frames, encoder_from_weights, load_model, save_embeddings
 from annotator.method.evaluation import VERDICT_FROM_CODE, evaluate
 from annotator.method.features import feature_stride
 from annotator.method.labelling import (
@@ -65,6 +65,7 @@ from annotator.method.transfer import (
     MotionGate,
     RawFeatures,
     TransferConfig,
+    TransferModel,
     anchors_moved_earlier,
     fit_transfer_on,
     gated_labels,
@@ -594,19 +595,64 @@ def predict_video(
     """Label every frame of a stored video with a finished run (DS against the run's training frames)."""
     run = finished_run(store, run_id)
     video = store.get_video(video_id)
-    stored = load_profiles(profiles_path(data, run.id))
-    z_train = training_embeddings(data, run, mmap=True)
+    model = run_model(store, data, run.id)
     z = video_embeddings(store, data, run, video, progress=progress, device=device)
-    scores = stored.scores(z, np.asarray(z_train))
-    gate, motion = None, None
-    if run.preset == TRANSFER_PRESET:
-        gate = load_transfer_checkpoint(run.checkpoint_path).gate
-        motion = None if gate is None else video_features(data, video, device=device).motion  # cached by video_embeddings
-    labels, divergences = gated_labels(scores, smoothing_window(stored.smooth_seconds, video.fps), stored.codes, motion, gate)
-    calibration = run_calibration(run)
-    confidence = None if calibration is None else calibration.confidence(doubt_features(scores, labels, video.fps))
-    store.put_predictions(run.id, video.id, labels, divergences, codes=stored.codes, confidence=confidence)
+    motion = None
+    if model.transfer is not None and model.transfer.gate is not None:
+        motion = video_features(data, video, device=device).motion  # cached by video_embeddings
+    labels, divergences, confidence = model.label(z, motion, video.fps)
+    store.put_predictions(run.id, video.id, labels, divergences, codes=model.stored.codes, confidence=confidence)
     return labels
+
+
+@dataclass(frozen=True)
+class RunModel:
+    """Everything a finished run labels a video with, as plain data that pickles: what
+    ``scenemark label --ray`` sends to each worker through Ray's object store (no shared
+    filesystem). ``predict_video`` labels with it too, so both give the same labels."""
+
+    run_id: int
+    preset: str
+    stored: StoredProfiles
+    z_train: np.ndarray | None  # the training frames' embeddings, for the DS/SCP rule (None for the centroid rule)
+    calibration: Calibration | None
+    transfer: "TransferModel | None" = None  # a transfer run's fitted space and gate
+    encoder: dict | None = None  # an encoder run's config and weights (annotator.method.embed.encoder_weights)
+
+    def embed(self, cache: FrameCache, *, features: RawFeatures | None = None, progress: FrameProgress | None = None,
+              device: str | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """(z, motion) of every frame of a frame cache: a transfer run embeds ``features`` (computed
+        from the cache when None), an encoder run embeds the model frames; motion is None unless
+        the run's gate needs it."""
+        if self.transfer is not None:
+            raw = features if features is not None else raw_features(
+                cache.model_frames, cache, cache.fps, feature_stride(cache.fps), progress=progress,
+                device=resolve_device(device), precision=self.transfer.config.precision)
+            return self.transfer.embed(raw), (raw.motion if self.transfer.gate is not None else None)
+        model = encoder_from_weights(self.encoder, device=device)
+        return embed_frames(model, cache.model_frames, progress=progress, device=device,
+                            mirror_average=self.stored.mirror_average), None
+
+    def label(self, z: np.ndarray, motion: np.ndarray | None, fps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(labels, the smoothed scores stored as divergences, confidence or None) of a video's ``z``."""
+        scores = self.stored.scores(z, None if self.z_train is None else np.asarray(self.z_train))
+        gate = None if self.transfer is None else self.transfer.gate
+        labels, divergences = gated_labels(scores, smoothing_window(self.stored.smooth_seconds, fps), self.stored.codes,
+                                           motion, gate)
+        confidence = None if self.calibration is None else self.calibration.confidence(doubt_features(scores, labels, fps))
+        return labels, divergences, confidence
+
+
+def run_model(store: Store, data: DataDir, run_id: int) -> RunModel:
+    """The ``RunModel`` of a finished run, read from its run folder."""
+    from annotator.method.embed import encoder_weights
+
+    run = finished_run(store, run_id)
+    stored = load_profiles(profiles_path(data, run.id))
+    z_train = training_embeddings(data, run) if stored.rule == "ds_scp" else None
+    transfer = load_transfer_checkpoint(run.checkpoint_path) if run.preset == TRANSFER_PRESET else None
+    encoder = None if transfer is not None else encoder_weights(run.checkpoint_path)
+    return RunModel(run.id, run.preset, stored, z_train, run_calibration(run), transfer, encoder)
 
 
 def run_calibration(run: Run) -> Calibration | None:
