@@ -270,6 +270,68 @@ def cmd_anchors_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def anchors_named(store: Store, video: Video, ref: str) -> list:
+    """A video's anchor set for ``scenemark agreement``: ``stored`` (its anchors in the store) or
+    an anchor file of any supported format (validated as an import is)."""
+    if ref == "stored":
+        return list(store.anchors(video.id))
+    return list(read_anchor_file(Path(ref), store, video.frame_count, video.fingerprint, video.fps).imported.anchors)
+
+
+def parse_span(text: str, n_frames: int) -> tuple[int, int]:
+    """``START:END`` (frames, inclusive) or ``all``."""
+    if text == "all":
+        return 0, n_frames - 1
+    start, sep, end = text.partition(":")
+    try:
+        span = (int(start), int(end))
+    except ValueError:
+        raise CliError(f"--take-b {text!r}: expected START:END frames (inclusive) or all") from None
+    if not sep or not 0 <= span[0] <= span[1] < n_frames:
+        raise CliError(f"--take-b {text!r}: expected START:END with 0 <= START <= END < {n_frames}")
+    return span
+
+
+def cmd_agreement(args: argparse.Namespace) -> int:
+    from annotator.method.agreement import anchor_agreement, merge_anchor_sets
+
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        a, b = anchors_named(store, video, args.a), anchors_named(store, video, args.b)
+        codes = [c.code for c in store.categories()]
+        tolerance = int(round(args.tolerance * video.fps))
+        agreement = anchor_agreement(a, b, video.frame_count, codes, tolerance)
+        merged = None
+        if args.take_b:
+            merged = merge_anchor_sets(a, b, video.frame_count, codes, [parse_span(t, video.frame_count) for t in args.take_b])
+            if args.write:
+                store.replace_anchors(video.id, merged, None, args.author)
+    if args.write and merged is None:
+        raise CliError("agreement --write stores a merge: say which spans to take from B with --take-b")
+    if args.json:
+        doc = {"video": video.id, "a": args.a, "b": args.b, "tolerance_seconds": args.tolerance, **agreement.as_dict()}
+        if merged is not None:
+            doc["merged"] = [[m.frame, m.label] for m in merged]
+        print(json.dumps(doc, indent=1))
+        return 0
+    fmt = lambda x: "n/a" if x is None else f"{x:.3f}"  # noqa: E731
+    print(f"video {video.id} ({video.name}): {args.a} against {args.b}")
+    print(f"  per frame: {agreement.frames_compared} frames both label, {fmt(agreement.observed)} the same, "
+          f"Cohen's kappa {fmt(agreement.kappa)}")
+    print(f"  boundaries within ±{args.tolerance:g} s ({tolerance} frames): A {agreement.boundaries_a}, "
+          f"B {agreement.boundaries_b}, matched {agreement.boundaries_matched}; precision "
+          f"{fmt(agreement.boundary_precision)}, recall {fmt(agreement.boundary_recall)}, F1 {fmt(agreement.boundary_f1)}")
+    print(f"  {len(agreement.spans)} spans disagree" + (":" if agreement.spans else ""))
+    for span in agreement.spans:
+        print(f"    {span.start}..{span.end} ({format_duration(span.start, video.fps)}, {span.frames} frames): "
+              f"A {span.label_a or '-'}  B {span.label_b or '-'}")
+    if merged is not None:
+        what = "stored as the video's anchors (one undo step)" if args.write else "not stored (add --write)"
+        print(f"  merged: {len(merged)} anchors, {what}: " + ", ".join(f"{m.frame} {m.label}" for m in merged))
+    return 0
+
+
 def cmd_predictions_export(args: argparse.Namespace) -> int:
     from annotator.formats.predictions import export_predictions
 
@@ -810,6 +872,19 @@ def build_parser() -> argparse.ArgumentParser:
                    default="auto", help="the file's format (default: detect it)")
     i.add_argument("--author", default="cli")
     i.set_defaults(func=cmd_anchors_import)
+
+    p = sub.add_parser("agreement", parents=[db], help="how far two anchor sets of a video agree, and a merge of them")
+    p.add_argument("video", help="video id, path or name")
+    p.add_argument("a", help="set A (the reference): 'stored' (the video's anchors) or an anchor file")
+    p.add_argument("b", help="set B: 'stored' or an anchor file")
+    p.add_argument("--tolerance", type=float, default=0.5, metavar="SECONDS",
+                   help="a boundary of one set matches one of the other this close (default 0.5 s)")
+    p.add_argument("--take-b", action="append", default=[], metavar="START:END",
+                   help="merge: B's labels over these frames (inclusive; or 'all'), A's elsewhere")
+    p.add_argument("--write", action="store_true", help="store the merge as the video's anchors (one undo step)")
+    p.add_argument("--author", default="cli", help="author recorded with a stored merge")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_agreement)
 
     p = sub.add_parser("predictions", parents=[db], help="export a run's per-frame labels")
     psub = p.add_subparsers(dest="predictions_command", required=True, metavar="ACTION")

@@ -420,3 +420,27 @@ def test_label_labels_every_drive_of_a_folder_and_skips_one_that_cannot_be_decod
     assert run("label", "99", str(video), "--db", str(db)) == 1
     assert "unknown run id 99" in capsys.readouterr().err
     assert run("label", str(run_id), str(tmp / "fleet" / "day2" / "nothing"), "--db", str(db)) == 1
+
+
+def test_agreement_compares_two_anchor_sets_and_stores_a_merge_as_one_undo_step(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)  # stored: 0 SR, 12 TR, 25 AT (40 frames at 10 fps)
+    (tmp / "bo.csv").write_text("frame,label\n0,SR\n14,TR\n30,SR\n")
+    capsys.readouterr()
+    assert run("agreement", "1", "stored", str(tmp / "bo.csv"), "--json", "--db", str(db)) == 0
+    doc = json.loads(capsys.readouterr().out)
+    # Frames 12-13: TR / SR; 25-29: AT / TR; 30-39: AT / SR. Boundaries 12~14 and 25~30 match within 5 frames.
+    assert doc["disagreement_spans"] == [[12, 13, "TR", "SR"], [25, 29, "AT", "TR"], [30, 39, "AT", "SR"]]
+    assert doc["frames_compared"] == 40 and doc["observed"] == pytest.approx(23 / 40)
+    assert doc["boundaries"]["matched"] == 2 and doc["boundaries"]["tolerance_frames"] == 5
+    assert run("agreement", "1", "stored", str(tmp / "bo.csv"), "--take-b", "25:39", "--write", "--author", "ana",
+               "--db", str(db)) == 0
+    out = capsys.readouterr().out
+    assert "Cohen's kappa" in out and "merged: 3 anchors, stored as the video's anchors" in out
+    with open_store(db) as store:
+        assert [(a.frame, a.label) for a in store.anchors(1)] == [(0, "SR"), (12, "TR"), (30, "SR")]
+        store.undo(1, "ana")
+        assert [(a.frame, a.label) for a in store.anchors(1)] == [(0, "SR"), (12, "TR"), (25, "AT")]
+    assert run("agreement", "1", "stored", str(tmp / "bo.csv"), "--take-b", "5:99", "--db", str(db)) == 1
+    assert "expected START:END with 0 <= START <= END < 40" in capsys.readouterr().err
+    assert run("agreement", "1", "stored", str(tmp / "missing.csv"), "--db", str(db)) == 1
