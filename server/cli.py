@@ -271,11 +271,49 @@ def cmd_anchors_import(args: argparse.Namespace) -> int:
 
 
 def anchors_named(store: Store, video: Video, ref: str) -> list:
-    """A video's anchor set for ``scenemark agreement``: ``stored`` (its anchors in the store) or
-    an anchor file of any supported format (validated as an import is)."""
+    """A video's anchor set for ``scenemark agreement``: ``stored`` (its anchors in the store),
+    ``set:NAME`` (NAME's saved set) or an anchor file of any supported format (validated as an
+    import is)."""
     if ref == "stored":
         return list(store.anchors(video.id))
+    if ref.startswith("set:"):
+        return list(store.anchor_set(video.id, ref[4:]).anchors)
     return list(read_anchor_file(Path(ref), store, video.frame_count, video.fingerprint, video.fps).imported.anchors)
+
+
+def cmd_anchors_save_set(args: argparse.Namespace) -> int:
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        anchors = None
+        if args.file:
+            anchors = read_anchor_file(Path(args.file), store, video.frame_count, video.fingerprint, video.fps).imported.anchors
+        saved = store.save_anchor_set(video.id, args.author, anchors)
+    source = args.file or "the stored anchors"
+    print(f"video {video.id}: {args.author}'s anchor set: {len(saved.anchors)} anchors from {source}")
+    return 0
+
+
+def cmd_anchors_sets(args: argparse.Namespace) -> int:
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        sets = store.anchor_sets(video.id)
+    if not sets:
+        print(f"video {video.id} ({video.name}): no anchor sets (scenemark anchors save-set {video.id} --author NAME)")
+    for saved in sets:
+        print(f"{saved.author}\t{len(saved.anchors)} anchors\tsaved {saved.saved_at}")
+    return 0
+
+
+def cmd_anchors_use_set(args: argparse.Namespace) -> int:
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        chosen = store.anchor_set(video.id, args.name)
+        store.replace_anchors(video.id, chosen.anchors, None, args.author)
+    print(f"video {video.id}: the stored anchors are now {args.name}'s set ({len(chosen.anchors)} anchors; one undo step)")
+    return 0
 
 
 def parse_span(text: str, n_frames: int) -> tuple[int, int]:
@@ -872,11 +910,25 @@ def build_parser() -> argparse.ArgumentParser:
                    default="auto", help="the file's format (default: detect it)")
     i.add_argument("--author", default="cli")
     i.set_defaults(func=cmd_anchors_import)
+    k = asub.add_parser("save-set", parents=[db], help="keep an annotator's own anchor set of a video")
+    k.add_argument("video", help="video id, path or name")
+    k.add_argument("--author", required=True, help="whose set (on a project with annotators: one of them)")
+    k.add_argument("--file", help="the set from this anchor file (default: the video's stored anchors now)")
+    k.set_defaults(func=cmd_anchors_save_set)
+    k = asub.add_parser("sets", parents=[db], help="list the annotators' anchor sets of a video")
+    k.add_argument("video", help="video id, path or name")
+    k.set_defaults(func=cmd_anchors_sets)
+    k = asub.add_parser("use-set", parents=[db], help="make an annotator's set the video's stored anchors (one undo step)")
+    k.add_argument("video", help="video id, path or name")
+    k.add_argument("name", help="the annotator whose set it is")
+    k.add_argument("--author", default="cli", help="author recorded with the change")
+    k.set_defaults(func=cmd_anchors_use_set)
 
     p = sub.add_parser("agreement", parents=[db], help="how far two anchor sets of a video agree, and a merge of them")
     p.add_argument("video", help="video id, path or name")
-    p.add_argument("a", help="set A (the reference): 'stored' (the video's anchors) or an anchor file")
-    p.add_argument("b", help="set B: 'stored' or an anchor file")
+    p.add_argument("a", help="set A (the reference): 'stored' (the video's anchors), 'set:NAME' (NAME's anchor set) "
+                             "or an anchor file")
+    p.add_argument("b", help="set B: 'stored', 'set:NAME' or an anchor file")
     p.add_argument("--tolerance", type=float, default=0.5, metavar="SECONDS",
                    help="a boundary of one set matches one of the other this close (default 0.5 s)")
     p.add_argument("--take-b", action="append", default=[], metavar="START:END",

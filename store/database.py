@@ -18,6 +18,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from sqlite_utils import Database
 
+from .anchor_sets import AnchorSetTable
 from .anchors import AnchorTable
 from .errors import StoreError
 from .jobs import JobTable
@@ -67,7 +68,7 @@ def open_store(
     return Store(db, file_path, clock)
 
 
-class Store(VideoTable, AnchorTable, RunTable, JobTable, UserTable):
+class Store(VideoTable, AnchorTable, AnchorSetTable, RunTable, JobTable, UserTable):
     """Videos, categories, anchors with undo/redo, trajectories, runs, predictions, verdicts, jobs and users.
 
     This class holds the connection, its lock and the transactions; the methods live in one mixin

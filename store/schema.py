@@ -316,6 +316,18 @@ CREATE INDEX run_videos_video ON run_videos (video_id);
 INSERT INTO run_videos (run_id, position, video_id, anchor_revision) SELECT id, 0, video_id, anchor_revision FROM runs;
 """
 
+# Anchor sets per annotator (issue 17): each annotator's own copy of a video's anchors, kept beside
+# the stored anchors (the reference), compared and merged (store.anchor_sets).
+_V9_ANCHOR_SETS = """
+CREATE TABLE anchor_sets (
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    author TEXT NOT NULL,
+    anchors_json TEXT NOT NULL,
+    saved_at TEXT NOT NULL,
+    PRIMARY KEY (video_id, author)
+);
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
@@ -325,6 +337,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     sql_migration(6, "edit counts that do not read the whole history", _V6_HISTORY_COUNTS),
     sql_migration(7, "a confidence per predicted frame", _V7_CONFIDENCE),
     sql_migration(8, "runs trained on several videos", _V8_RUN_VIDEOS),
+    sql_migration(9, "anchor sets per annotator", _V9_ANCHOR_SETS),
 )
 
 

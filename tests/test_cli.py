@@ -444,3 +444,17 @@ def test_agreement_compares_two_anchor_sets_and_stores_a_merge_as_one_undo_step(
     assert run("agreement", "1", "stored", str(tmp / "bo.csv"), "--take-b", "5:99", "--db", str(db)) == 1
     assert "expected START:END with 0 <= START <= END < 40" in capsys.readouterr().err
     assert run("agreement", "1", "stored", str(tmp / "missing.csv"), "--db", str(db)) == 1
+    capsys.readouterr()
+    # Each annotator's own set, kept beside the stored anchors, compared by name and made the reference.
+    assert run("anchors", "save-set", "1", "--author", "ana", "--db", str(db)) == 0
+    assert run("anchors", "save-set", "1", "--author", "bo", "--file", str(tmp / "bo.csv"), "--db", str(db)) == 0
+    assert run("anchors", "sets", "1", "--db", str(db)) == 0
+    assert [line.split("\t")[:2] for line in capsys.readouterr().out.splitlines()[-2:]] == [["ana", "3 anchors"],
+                                                                                           ["bo", "3 anchors"]]
+    assert run("agreement", "1", "set:ana", "set:bo", "--json", "--db", str(db)) == 0
+    assert json.loads(capsys.readouterr().out)["disagreement_spans"] == doc["disagreement_spans"]
+    assert run("agreement", "1", "set:ana", "set:cy", "--db", str(db)) == 1
+    assert "video 1 has no anchor set by 'cy'; its sets: ana, bo" in capsys.readouterr().err
+    assert run("anchors", "use-set", "1", "bo", "--db", str(db)) == 0
+    with open_store(db) as store:
+        assert [(a.frame, a.label) for a in store.anchors(1)] == [(0, "SR"), (14, "TR"), (30, "SR")]

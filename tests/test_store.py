@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 8
+        assert user_version(conn) == len(MIGRATIONS) == 9
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -1002,3 +1002,28 @@ def test_a_run_on_several_videos_records_each_one_and_its_revision(store: Store)
     with pytest.raises(StoreError, match="unknown video id 99"):
         store.create_run([a, 99], "transfer", {})
     assert [r.id for r in store.list_runs()] == [run.id]  # the refused runs left nothing behind
+
+
+def test_each_annotator_keeps_an_anchor_set_of_a_video(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    store.set_anchor(video, 0, "SR", "ana")
+    store.set_anchor(video, 4, "TR", "ana")
+    ana = store.save_anchor_set(video, "ana")  # the stored anchors as they are now
+    assert ana.anchors == (Anchor(0, "SR"), Anchor(4, "TR")) and ana.author == "ana"
+    store.save_anchor_set(video, "bo", [Anchor(6, "AT"), Anchor(0, "SR")])
+    assert [s.author for s in store.anchor_sets(video)] == ["ana", "bo"]
+    assert store.anchor_set(video, "bo").anchors == (Anchor(0, "SR"), Anchor(6, "AT"))
+    store.save_anchor_set(video, "bo", [Anchor(1, "TR")])  # saved again: replaced
+    assert store.anchor_set(video, "bo").anchors == (Anchor(1, "TR"),)
+    assert store.anchors(video) == [Anchor(0, "SR"), Anchor(4, "TR")]  # the reference is untouched
+    with pytest.raises(StoreError, match=r"video 1 has no anchor set by 'cy'; its sets: ana, bo"):
+        store.anchor_set(video, "cy")
+    with pytest.raises(StoreError, match=r"frame 10 is outside video 1 \(0..9\)"):
+        store.save_anchor_set(video, "cy", [Anchor(10, "SR")])
+    with pytest.raises(StoreError, match="unknown label 'XX'"):
+        store.save_anchor_set(video, "cy", [Anchor(1, "XX")])
+    store.delete_anchor_set(video, "bo")
+    assert [s.author for s in store.anchor_sets(video)] == ["ana"]
+    store.add_user("dee")
+    with pytest.raises(StoreError, match=r"author 'ana' is not an annotator of this project: expected one of \['dee'\]"):
+        store.save_anchor_set(video, "ana")

@@ -37,6 +37,7 @@ from ..runs.paths import DataDir
 from ..runs.pipeline import PipelineError, video_cache
 from . import gui as adapter
 from .anchors_panel import AnchorPanel
+from .sets_panel import AnchorSetsPanel
 from .identity import Identities
 from .live_view import LiveView
 from .review import ReviewHub
@@ -151,7 +152,7 @@ class AnnotatorApp:
         app = cls(store, data, video, cache, server, author=author, identities=identities, poll_interval_s=poll_interval_s)
         app.snapshot = read_snapshot(store, video.id)
         app.fan_out = Throttle(app._fan_out, FAN_OUT_INTERVAL_S, name="scenemark-fan-out")
-        app.panel_builders += [AnchorPanel.attach, TransferPanel.attach, add_keyboard_help]
+        app.panel_builders += [AnchorPanel.attach, AnchorSetsPanel.attach, TransferPanel.attach, add_keyboard_help]
         if background_jobs:
             app.jobs = jobs if jobs is not None else JobManager(data, store=store, reconcile_every_s=10.0)
             app.review = install_review(app, app.jobs, train_overrides)
