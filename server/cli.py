@@ -766,6 +766,36 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_verdicts(args: argparse.Namespace) -> int:
+    from itertools import combinations
+
+    from annotator.method.agreement import verdict_agreement
+
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        rows = store.reviewer_verdicts(args.run, video.id)
+    by_reviewer: dict[str, dict] = {}
+    for v in rows:
+        by_reviewer.setdefault(v.author, {})[(v.start_frame, v.end_frame)] = v.verdict
+    pairs = {f"{a} / {b}": verdict_agreement(by_reviewer[a], by_reviewer[b]) for a, b in combinations(sorted(by_reviewer), 2)}
+    if args.json:
+        print(json.dumps({"run": args.run, "video": video.id,
+                          "reviewers": {r: [[s, e, v] for (s, e), v in sorted(d.items())] for r, d in by_reviewer.items()},
+                          "agreement": {k: a.as_dict() for k, a in pairs.items()}}, indent=1))
+        return 0
+    if not by_reviewer:
+        print(f"run {args.run} on video {video.id} ({video.name}): no verdicts yet")
+    for reviewer, spans in sorted(by_reviewer.items()):
+        fn = sum(v == "FN" for v in spans.values())
+        print(f"{reviewer}: {len(spans)} spans judged, FN {fn}, AG {len(spans) - fn}")
+    for name, a in pairs.items():
+        kappa = "n/a" if a.kappa is None else f"{a.kappa:.2f}"
+        print(f"{name}: {a.both} spans judged by both, {a.same} alike, Cohen's kappa {kappa}; judged by one only: "
+              f"{a.only_a} / {a.only_b}" + "".join(f"\n  {s}..{e}: {x} / {y}" for s, e, x, y in a.differing))
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from .runs import pipeline
 
@@ -997,6 +1027,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="with --online: frame rate of an image folder")
     p.add_argument("--max-frames", type=int, help="with --online: stop after this many frames")
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("verdicts", parents=[db], help="each reviewer's FN/AG verdicts of a run on a video and their agreement")
+    p.add_argument("run", type=int)
+    p.add_argument("video", help="video id, path or name")
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.set_defaults(func=cmd_verdicts)
 
     p = sub.add_parser("report", parents=[db], help="TP/AG/FN, accuracy, confusion and S~ of a run on a video")
     p.add_argument("run", type=int)

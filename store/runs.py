@@ -325,7 +325,10 @@ class RunTable:
         note: str,
         author: str,
     ) -> Verdict:
-        """Judge the mismatch span [start_frame, end_frame] of a run: 'FN' (wrong) or 'AG' (arguable)."""
+        """Judge the mismatch span [start_frame, end_frame] of a run: 'FN' (wrong) or 'AG' (arguable).
+
+        It becomes ``author``'s verdict on the span (``reviewer_verdicts``: each reviewer keeps
+        their own) and the span's verdict, the one Table I counts (the latest reviewer's)."""
         verdict_text = check.one_of(verdict, VERDICTS, "verdict")
         note_text = check.text(note, "verdict note", max_len=2000, allow_empty=True)
         who = check.author(author)
@@ -342,6 +345,13 @@ class RunTable:
                 "updated_at = excluded.updated_at",
                 (run.id, video.id, start, end, verdict_text, note_text, who, now, now),
             )
+            conn.execute(
+                "INSERT INTO reviewer_verdicts (run_id, video_id, start_frame, end_frame, author, verdict, note, "
+                "created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT (run_id, video_id, start_frame, end_frame, author) DO UPDATE SET "
+                "verdict = excluded.verdict, note = excluded.note, updated_at = excluded.updated_at",
+                (run.id, video.id, start, end, who, verdict_text, note_text, now, now),
+            )
             row = self._row(
                 conn,
                 "SELECT * FROM verdicts WHERE run_id = ? AND video_id = ? AND start_frame = ? AND end_frame = ?",
@@ -350,17 +360,39 @@ class RunTable:
             assert row is not None
             return Verdict(**dict(row))
 
-    def clear_verdict(self, run_id: int, video_id: int, start_frame: int, end_frame: int) -> bool:
-        """Remove the verdict on that span; False when there was none."""
+    def clear_verdict(self, run_id: int, video_id: int, start_frame: int, end_frame: int, author: str | None = None) -> bool:
+        """Remove the verdict on that span, every reviewer's; with ``author``, only theirs (the span's
+        verdict then becomes the latest remaining reviewer's, or none). False when there was none."""
+        who = None if author is None else check.author(author)
         with self._write() as conn:
             run = self._run(conn, run_id)
             video = self._video_by_id(conn, video_id)
             start, end = self._span(video, start_frame, end_frame)
-            cursor = conn.execute(
-                "DELETE FROM verdicts WHERE run_id = ? AND video_id = ? AND start_frame = ? AND end_frame = ?",
-                (run.id, video.id, start, end),
-            )
-            return cursor.rowcount == 1
+            span = (run.id, video.id, start, end)
+            where = "run_id = ? AND video_id = ? AND start_frame = ? AND end_frame = ?"
+            if who is None:
+                conn.execute(f"DELETE FROM reviewer_verdicts WHERE {where}", span)
+                return conn.execute(f"DELETE FROM verdicts WHERE {where}", span).rowcount == 1
+            if conn.execute(f"DELETE FROM reviewer_verdicts WHERE {where} AND author = ?", (*span, who)).rowcount == 0:
+                return False
+            conn.execute(f"DELETE FROM verdicts WHERE {where}", span)
+            latest = conn.execute(f"SELECT verdict, note, author, created_at, updated_at FROM reviewer_verdicts WHERE {where} "
+                                  "ORDER BY updated_at DESC, author LIMIT 1", span).fetchone()
+            if latest is not None:
+                conn.execute("INSERT INTO verdicts (run_id, video_id, start_frame, end_frame, verdict, note, author, "
+                             "created_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)", (*span, *latest))
+            return True
+
+    def reviewer_verdicts(self, run_id: int, video_id: int | None = None) -> list[Verdict]:
+        """Every reviewer's own verdicts of a run (optionally on one video), by video, span and author."""
+        with self._read() as conn:
+            run = self._run(conn, run_id)
+            sql, params = "SELECT * FROM reviewer_verdicts WHERE run_id = ?", [run.id]
+            if video_id is not None:
+                sql += " AND video_id = ?"
+                params.append(self._video_by_id(conn, video_id).id)
+            rows = self._rows(conn, sql + " ORDER BY video_id, start_frame, end_frame, author COLLATE NOCASE", params)
+            return [Verdict(**{k: row[k] for k in Verdict.__dataclass_fields__}) for row in rows]
 
     def verdicts(self, run_id: int, video_id: int | None = None) -> list[Verdict]:
         """A run's verdicts (optionally on one video), by video and start frame."""

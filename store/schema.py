@@ -328,6 +328,26 @@ CREATE TABLE anchor_sets (
 );
 """
 
+# Verdicts per reviewer (issue 17): each reviewer's own FN/AG on a span, so two reviewers' judgements
+# of the same run can be compared; ``verdicts`` keeps the span's verdict that Table I counts (the
+# latest reviewer's). Every verdict made before is its author's.
+_V10_REVIEWER_VERDICTS = """
+CREATE TABLE reviewer_verdicts (
+    run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    start_frame INTEGER NOT NULL CHECK (start_frame >= 0),
+    end_frame INTEGER NOT NULL CHECK (end_frame >= start_frame),
+    author TEXT NOT NULL,
+    verdict TEXT NOT NULL CHECK (verdict IN ('FN', 'AG')),
+    note TEXT NOT NULL DEFAULT '',
+    created_at TEXT NOT NULL,
+    updated_at TEXT NOT NULL,
+    PRIMARY KEY (run_id, video_id, start_frame, end_frame, author)
+);
+INSERT INTO reviewer_verdicts (run_id, video_id, start_frame, end_frame, author, verdict, note, created_at, updated_at)
+    SELECT run_id, video_id, start_frame, end_frame, author, verdict, note, created_at, updated_at FROM verdicts;
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
@@ -338,6 +358,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     sql_migration(7, "a confidence per predicted frame", _V7_CONFIDENCE),
     sql_migration(8, "runs trained on several videos", _V8_RUN_VIDEOS),
     sql_migration(9, "anchor sets per annotator", _V9_ANCHOR_SETS),
+    sql_migration(10, "verdicts per reviewer", _V10_REVIEWER_VERDICTS),
 )
 
 

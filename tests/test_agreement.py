@@ -68,3 +68,16 @@ def test_a_merge_takes_b_over_the_chosen_spans_and_a_elsewhere() -> None:
     assert merge_anchor_sets(a, b, 30, CODES, [(0, 11)]) == [Anchor(0, "SR"), Anchor(12, "TR"), Anchor(20, "SR")]
     with pytest.raises(ValueError, match="span 5..30"):
         merge_anchor_sets(a, b, 30, CODES, [(5, 30)])
+
+
+def test_two_reviewers_verdicts_agree_on_the_spans_both_judged() -> None:
+    from annotator.method.agreement import verdict_agreement
+
+    ana = {(0, 4): "FN", (10, 12): "AG", (20, 25): "FN", (30, 31): "AG"}
+    bo = {(0, 4): "FN", (10, 12): "FN", (20, 25): "FN", (40, 41): "AG"}
+    v = verdict_agreement(ana, bo)
+    assert (v.both, v.same, v.only_a, v.only_b) == (3, 2, 1, 1)
+    assert v.differing == [(10, 12, "AG", "FN")]
+    # A: FN, AG, FN; B: FN, FN, FN: chance = 2/3 * 1 + 1/3 * 0 = 2/3, observed 2/3: kappa 0.
+    assert v.kappa == pytest.approx(0.0)
+    assert verdict_agreement(ana, ana).kappa == 1.0 and verdict_agreement({}, bo).kappa is None

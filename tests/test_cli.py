@@ -458,3 +458,21 @@ def test_agreement_compares_two_anchor_sets_and_stores_a_merge_as_one_undo_step(
     assert run("anchors", "use-set", "1", "bo", "--db", str(db)) == 0
     with open_store(db) as store:
         assert [(a.frame, a.label) for a in store.anchors(1)] == [(0, "SR"), (14, "TR"), (30, "SR")]
+
+
+def test_verdicts_lists_each_reviewers_verdicts_and_their_agreement(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
+    with open_store(db) as store:
+        run_id = store.create_run(1, "fast", {}).id
+        store.set_verdict(run_id, 1, 2, 4, "FN", "", "ana")
+        store.set_verdict(run_id, 1, 2, 4, "AG", "", "bo")
+        store.set_verdict(run_id, 1, 8, 9, "FN", "", "bo")
+    capsys.readouterr()
+    assert run("verdicts", str(run_id), "1", "--db", str(db)) == 0
+    out = capsys.readouterr().out
+    assert "ana: 1 spans judged, FN 1, AG 0" in out and "bo: 2 spans judged, FN 1, AG 1" in out
+    assert "ana / bo: 1 spans judged by both, 0 alike" in out and "2..4: FN / AG" in out
+    assert run("verdicts", str(run_id), "1", "--json", "--db", str(db)) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["reviewers"]["bo"] == [[2, 4, "AG"], [8, 9, "FN"]] and doc["agreement"]["ana / bo"]["only_b"] == 1

@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 9
+        assert user_version(conn) == len(MIGRATIONS) == 10
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -711,8 +711,10 @@ def test_version_1_file_upgrades_to_jobs_schema_keeping_every_row(db_path: Path)
             l.removesuffix(");") + ",NULL);" for l in old_rows] and len(old_rows) == 10
         added = [line for line in after if line not in before and line.startswith("INSERT")]
         assert all(line.startswith(('INSERT INTO "anchor_history"', 'INSERT INTO "anchor_undo"', 'INSERT INTO "predictions"',
-                                    'INSERT INTO "run_videos"'))
+                                    'INSERT INTO "run_videos"', 'INSERT INTO "reviewer_verdicts"'))
                    for line in added), added
+        # schema 10: the old verdict is its author's own
+        assert [(v.start_frame, v.author, v.verdict) for v in s.reviewer_verdicts(done_id)] == [(2, "ann", "AG")]
         done = s.get_run(done_id)  # schema 8: each old run trains on its one video
         assert done.training_videos == (video,) and s.run_videos(done_id) == {video: 0}
         assert [(h.frame_after, h.label_after, h.group_id) for h in s.history(video)] == [(0, "SR", 1), (5, "TR", 2)]
@@ -1027,3 +1029,19 @@ def test_each_annotator_keeps_an_anchor_set_of_a_video(store: Store) -> None:
     store.add_user("dee")
     with pytest.raises(StoreError, match=r"author 'ana' is not an annotator of this project: expected one of \['dee'\]"):
         store.save_anchor_set(video, "ana")
+
+
+def test_each_reviewer_keeps_a_verdict_and_the_span_shows_the_latest(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    run = store.create_run(video, "fast", {})
+    store.set_verdict(run.id, video, 2, 4, "FN", "wrong", "ana")
+    store.set_verdict(run.id, video, 2, 4, "AG", "could be", "bo")
+    store.set_verdict(run.id, video, 6, 7, "AG", "", "ana")
+    mine = [(v.start_frame, v.author, v.verdict) for v in store.reviewer_verdicts(run.id, video)]
+    assert mine == [(2, "ana", "FN"), (2, "bo", "AG"), (6, "ana", "AG")]
+    assert [(v.start_frame, v.verdict, v.author) for v in store.verdicts(run.id, video)] == [(2, "AG", "bo"), (6, "AG", "ana")]
+    assert store.clear_verdict(run.id, video, 2, 4, author="bo")  # bo withdraws: ana's stands again
+    assert [(v.verdict, v.author) for v in store.verdicts(run.id, video)][0] == ("FN", "ana")
+    assert not store.clear_verdict(run.id, video, 2, 4, author="bo")
+    assert store.clear_verdict(run.id, video, 6, 7)  # no author: the span's verdicts, every reviewer's
+    assert [(v.start_frame, v.author) for v in store.reviewer_verdicts(run.id)] == [(2, "ana")]

@@ -182,3 +182,32 @@ def merge_anchor_sets(a: Sequence[Anchor], b: Sequence[Anchor], n_frames: int, c
             out.append(Anchor(frame, codes[label]))
         previous = label
     return out
+
+
+@dataclass(frozen=True)
+class VerdictAgreement:
+    """How two reviewers' FN/AG verdicts on one run's spans agree."""
+
+    both: int  # spans both judged
+    same: int  # of those, judged alike
+    kappa: float | None  # Cohen's kappa over FN/AG on the spans both judged
+    only_a: int
+    only_b: int
+    differing: list[tuple[int, int, str, str]]  # (start, end, A's verdict, B's), in frame order
+
+    def as_dict(self) -> dict:
+        return {"both": self.both, "same": self.same, "kappa": self.kappa, "only_a": self.only_a, "only_b": self.only_b,
+                "differing": [list(d) for d in self.differing]}
+
+
+def verdict_agreement(a: dict[tuple[int, int], str], b: dict[tuple[int, int], str]) -> VerdictAgreement:
+    """Compare two reviewers' verdicts, each ``{(start, end): "FN" | "AG"}``; a span counts when
+    both judged exactly that span."""
+    shared = sorted(set(a) & set(b))
+    code = {"FN": 0, "AG": 1}
+    va = [code[a[s]] for s in shared]
+    vb = [code[b[s]] for s in shared]
+    return VerdictAgreement(
+        both=len(shared), same=sum(x == y for x, y in zip(va, vb)), kappa=cohens_kappa(np.array(va), np.array(vb)),
+        only_a=len(set(a) - set(b)), only_b=len(set(b) - set(a)),
+        differing=[(s[0], s[1], a[s], b[s]) for s in shared if a[s] != b[s]])
