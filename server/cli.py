@@ -306,6 +306,19 @@ def cmd_anchors_sets(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_anchors_from_run(args: argparse.Namespace) -> int:
+    from .runs import pipeline
+
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        anchors = pipeline.anchors_from_run(store, args.run, video.id, author=args.author, min_seconds=args.min_seconds,
+                                            replace=args.replace)
+    print(f"video {video.id}: {len(anchors)} anchors from run {args.run}'s labels (segments under {args.min_seconds:g} s "
+          "merged; one undo step)")
+    return 0
+
+
 def cmd_anchors_use_set(args: argparse.Namespace) -> int:
     store, _ = open_data(args)
     with store:
@@ -948,6 +961,13 @@ def build_parser() -> argparse.ArgumentParser:
     k = asub.add_parser("sets", parents=[db], help="list the annotators' anchor sets of a video")
     k.add_argument("video", help="video id, path or name")
     k.set_defaults(func=cmd_anchors_sets)
+    k = asub.add_parser("from-run", parents=[db], help="pre-annotate a video: an anchor at each segment a run predicted")
+    k.add_argument("video", help="video id, path or name")
+    k.add_argument("run", type=int, help="a finished run that has labelled the video")
+    k.add_argument("--min-seconds", type=float, default=1.0, help="shorter predicted segments join a neighbour (default 1)")
+    k.add_argument("--replace", action="store_true", help="replace the video's anchors (default: only a video without any)")
+    k.add_argument("--author", default="cli", help="author recorded with the anchors")
+    k.set_defaults(func=cmd_anchors_from_run)
     k = asub.add_parser("use-set", parents=[db], help="make an annotator's set the video's stored anchors (one undo step)")
     k.add_argument("video", help="video id, path or name")
     k.add_argument("name", help="the annotator whose set it is")

@@ -81,3 +81,16 @@ def test_two_reviewers_verdicts_agree_on_the_spans_both_judged() -> None:
     # A: FN, AG, FN; B: FN, FN, FN: chance = 2/3 * 1 + 1/3 * 0 = 2/3, observed 2/3: kappa 0.
     assert v.kappa == pytest.approx(0.0)
     assert verdict_agreement(ana, ana).kappa == 1.0 and verdict_agreement({}, bo).kappa is None
+
+
+def test_anchors_from_labels_merges_segments_shorter_than_the_minimum() -> None:
+    from annotator.core.anchors import anchors_from_labels
+
+    labels = [0, 0, 0, 0, 1, 0, 0, 0, 2, 2, 2, 2, 1, 1, 1, 1]
+    assert anchors_from_labels(labels, CODES) == [Anchor(0, "SR"), Anchor(4, "TR"), Anchor(5, "SR"), Anchor(8, "AT"),
+                                                  Anchor(12, "TR")]
+    # The one-frame TR joins the SR before it; SR goes on to frame 7.
+    assert anchors_from_labels(labels, CODES, min_frames=2) == [Anchor(0, "SR"), Anchor(8, "AT"), Anchor(12, "TR")]
+    # A short first segment joins the next one.
+    assert anchors_from_labels([1, 0, 0, 0, 2, 2, 2], CODES, min_frames=2) == [Anchor(0, "SR"), Anchor(4, "AT")]
+    assert anchors_from_labels([-1, -1, 0, 0, 0], CODES, min_frames=2) == [Anchor(2, "SR")]

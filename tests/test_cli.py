@@ -476,3 +476,29 @@ def test_verdicts_lists_each_reviewers_verdicts_and_their_agreement(env, capsys)
     assert run("verdicts", str(run_id), "1", "--json", "--db", str(db)) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["reviewers"]["bo"] == [[2, 4, "AG"], [8, 9, "FN"]] and doc["agreement"]["ana / bo"]["only_b"] == 1
+
+
+def test_a_new_drive_is_pre_annotated_from_a_runs_labels_in_one_undo_step(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)
+    second = make_video(tmp / "second.mp4", n=30)
+    assert run("ingest", str(second), "--db", str(db)) == 0
+    with open_store(db) as store:
+        run_id = store.create_run(1, "fast", {}).id
+        # A run's labels of video 2: SR 0-9, one stray TR frame, SR to 19, AT 20-29 (10 fps: 1 s is 10 frames).
+        labels = [0] * 10 + [1] + [0] * 9 + [2] * 10
+        store.put_predictions(run_id, 2, labels, [[0.0, 0.0, 0.0]] * 30, codes=["SR", "TR", "AT"])
+    capsys.readouterr()
+    assert run("anchors", "from-run", "2", str(run_id), "--db", str(db)) == 0
+    assert "video 2: 2 anchors from run" in capsys.readouterr().out
+    with open_store(db) as store:
+        assert [(a.frame, a.label) for a in store.anchors(2)] == [(0, "SR"), (20, "AT")]
+    assert run("anchors", "from-run", "2", str(run_id), "--db", str(db)) == 1
+    assert "already has 2 anchors; pre-annotating would replace them (ask for it: --replace)" in capsys.readouterr().err
+    assert run("anchors", "from-run", "2", str(run_id), "--min-seconds", "0", "--replace", "--db", str(db)) == 0
+    with open_store(db) as store:
+        assert [(a.frame, a.label) for a in store.anchors(2)] == [(0, "SR"), (10, "TR"), (11, "SR"), (20, "AT")]
+        store.undo(2)
+        assert len(store.anchors(2)) == 2  # each pre-annotation is one undo step
+    assert run("anchors", "from-run", "1", str(run_id), "--replace", "--db", str(db)) == 1
+    assert f"run {run_id} has no labels for video 1" in capsys.readouterr().err

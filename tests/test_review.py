@@ -424,6 +424,28 @@ def test_the_page_trains_one_run_on_every_video_with_anchors(env, tmp_path) -> N
         app.close()
 
 
+def test_a_drive_without_anchors_is_pre_annotated_from_the_runs_labels(env) -> None:
+    from annotator.core.anchors import anchors_from_labels
+
+    store, data, video = env
+    run, _ = fake_run(store, data, video)
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        page.buttons["Use the run's labels as anchors"].value = True
+        assert page.status.startswith(f"video {video.id} ({video.name}) already has {len(ANCHORS)} anchors")
+        store.replace_anchors(video.id, [], None, "driver")
+        page.buttons["Use the run's labels as anchors"].value = True
+        expected = anchors_from_labels([CODES.index(c) for c in PRED], CODES, min_frames=round(video.fps))
+        assert store.anchors(video.id) == expected and expected
+        assert page.status == f"{len(expected)} anchors from run {run.id}'s labels: correct them, then review against them"
+        assert store.history(video.id)[-1].author == page.author
+        store.undo(video.id)
+        assert store.anchors(video.id) == []  # one undo step
+    finally:
+        app.close()
+
+
 def test_predictions_download_in_every_format(env) -> None:
     store, data, video = env
     run, _ = fake_run(store, data, video)

@@ -76,13 +76,29 @@ def reference_labels(
     return out
 
 
-def anchors_from_labels(labels: Sequence[int] | np.ndarray, codes: Sequence[str]) -> list[Anchor]:
-    """The anchors that reproduce a per-frame label sequence exactly (one at each change)."""
+def anchors_from_labels(labels: Sequence[int] | np.ndarray, codes: Sequence[str], min_frames: int = 1) -> list[Anchor]:
+    """The anchors that reproduce a per-frame label sequence (one at each change).
+
+    ``min_frames`` > 1 (pre-annotating a drive from a run's labels) leaves out segments shorter
+    than that: a short segment joins the one before it (the first one, the one after it), and
+    neighbours left with one label become one segment; 1 reproduces the labels exactly."""
     labels = np.asarray(labels)
     if labels.size == 0:
         return []
+    if int(min_frames) < 1:
+        raise AnchorError(f"min_frames {min_frames}: expected an integer >= 1")
     starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
-    return [Anchor(int(s), codes[int(labels[s])]) for s in starts if labels[s] != NO_LABEL]
+    segments = [(int(s), int(e), int(labels[s])) for s, e in zip(starts, [*starts[1:], labels.size])]
+    kept: list[list[int]] = []  # [start, end, label]
+    for start, end, label in segments:
+        if kept and (end - start < min_frames or kept[-1][2] == label):
+            kept[-1][1] = end  # too short, or the label goes on: the previous segment takes it
+        else:
+            kept.append([start, end, label])
+    if len(kept) > 1 and kept[0][1] - kept[0][0] < min_frames:
+        kept[1][0] = kept[0][0]  # a short first segment joins the next one
+        kept.pop(0)
+    return [Anchor(start, codes[label]) for start, _, label in kept if label != NO_LABEL]
 
 
 def repeated_labels(anchors: Iterable[Anchor]) -> list[int]:

@@ -22,7 +22,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..core.anchors import Anchor, reference_labels
+from ..core.anchors import Anchor, anchors_from_labels, reference_labels
 
 
 @dataclass(frozen=True)
@@ -175,13 +175,7 @@ def merge_anchor_sets(a: Sequence[Anchor], b: Sequence[Anchor], n_frames: int, c
             raise ValueError(f"span {start}..{end}: expected 0 <= start <= end < {n_frames}")
         span = slice(int(start), int(end) + 1)
         ref[span] = np.where(ref_b[span] >= 0, ref_b[span], ref[span])  # where B has no label yet, A's stays
-    out: list[Anchor] = []
-    previous = -1
-    for frame, label in enumerate(ref.tolist()):
-        if label != previous and label >= 0:
-            out.append(Anchor(frame, codes[label]))
-        previous = label
-    return out
+    return anchors_from_labels(ref, codes)
 
 
 @dataclass(frozen=True)

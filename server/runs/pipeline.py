@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from annotator.core.anchors import Anchor, reference_labels
+from annotator.core.anchors import Anchor, anchors_from_labels, reference_labels
 from annotator.core.atomic import write_atomically
 from annotator.core.errors import UserError
 from annotator.media.framecache import FrameCache, open_cache
@@ -653,6 +653,33 @@ def run_model(store: Store, data: DataDir, run_id: int) -> RunModel:
     transfer = load_transfer_checkpoint(run.checkpoint_path) if run.preset == TRANSFER_PRESET else None
     encoder = None if transfer is not None else encoder_weights(run.checkpoint_path)
     return RunModel(run.id, run.preset, stored, z_train, run_calibration(run), transfer, encoder)
+
+
+PRE_ANNOTATE_MIN_SECONDS = 1.0  # a predicted segment shorter than this joins its neighbour
+
+
+def anchors_from_run(store: Store, run_id: int, video_id: int, *, author: str,
+                     min_seconds: float = PRE_ANNOTATE_MIN_SECONDS, replace: bool = False) -> list[Anchor]:
+    """Pre-annotate a video from a run's labels of it: one anchor at the start of each predicted
+    segment (segments shorter than ``min_seconds`` joining their neighbour), stored as the video's
+    anchors in one undo step, for the driver to correct. Refused on a video that has anchors
+    unless ``replace``, and without the run's predictions for the video."""
+    video = store.get_video(video_id)
+    pred = store.predictions(run_id, video.id)
+    if pred is None:
+        raise PipelineError(f"run {run_id} has no labels for video {video.id} ({video.name}); label it first: "
+                            f"scenemark predict {run_id} {video.id}")
+    if store.anchors(video.id) and not replace:
+        raise PipelineError(f"video {video.id} ({video.name}) already has {len(store.anchors(video.id))} anchors; "
+                            "pre-annotating would replace them (ask for it: --replace)")
+    if not 0 <= min_seconds <= 60:
+        raise PipelineError(f"min_seconds {min_seconds!r}: expected 0 to 60 seconds")
+    min_frames = max(1, int(round(min_seconds * video.fps)))
+    index = np.full(video.frame_count, -1, np.int64)
+    index[np.asarray(pred.frames)] = np.asarray(pred.label_index)
+    anchors = anchors_from_labels(index, list(pred.codes), min_frames=min_frames)
+    store.replace_anchors(video.id, anchors, None, author)
+    return anchors
 
 
 def run_calibration(run: Run) -> Calibration | None:

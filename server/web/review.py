@@ -145,6 +145,9 @@ class ReviewPanel:
             h["video"] = videos
             s.add_button("Label this video with the run", self.label_video,
                       hint="run the selected model on this video (its anchors are only the reference, never training data)")
+            s.add_button("Use the run's labels as anchors", self.pre_annotate, icon=viser.Icon.WAND,
+                         hint="a video without anchors: an anchor at each segment the run predicted (shorter than 1 s "
+                              "merged), one undo step; then correct them")
         self.handles = ReviewHandles(**h)
         self._build_hotkeys()
         s.run_listeners.append(lambda run: self._run_changed())
@@ -219,6 +222,16 @@ class ReviewPanel:
         run = self.run or next(iter(self.hub.store.list_runs(status="done")), None)
         progress = self.hub.label_video(run)
         self.session.set_status(f"labelling video {progress.video_id} with run {progress.run_id}")
+
+    def pre_annotate(self) -> None:
+        """Pre-annotate the shown video with the reviewed run's labels of it (one undo step)."""
+        from ..runs.pipeline import anchors_from_run
+
+        run = self.run
+        if run is None:
+            raise ReviewError("no run chosen: train one or pick one under Train")
+        anchors = anchors_from_run(self.hub.store, run.id, self.video_id, author=self.session.author)
+        self.session.commit(f"{len(anchors)} anchors from run {run.id}'s labels: correct them, then review against them")
 
     def show_progress(self, p: JobProgress) -> None:
         """Progress text, bar and loss curve of a job."""
