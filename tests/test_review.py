@@ -446,6 +446,32 @@ def test_a_drive_without_anchors_is_pre_annotated_from_the_runs_labels(env) -> N
         app.close()
 
 
+def test_the_doubt_queue_lists_mismatches_then_unsure_spans_and_q_walks_it(env) -> None:
+    store, data, video = env
+    run, _ = fake_run(store, data, video)
+    confidence = np.full(N, 0.9)
+    confidence[5:8] = 0.2  # the first mismatch (TR on SR, frames 5-7): the run doubts its label
+    confidence[22:28] = 0.3  # an agreeing stretch (TR, 20-29) the run is unsure of
+    labels = [CODES.index(c) for c in PRED]
+    store.put_predictions(run.id, video.id, labels, np.tile([0.1, 0.2, 0.3], (N, 1)), codes=list(CODES),
+                          confidence=confidence)
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        panel = page.panels["review"]
+        queue = panel.data.queue
+        assert [(q.kind, q.start) for q in queue][:1] == [("mismatch", 5)]  # the least sure mismatch first
+        assert [q.kind for q in queue][-1] == "unsure" and (queue[-1].start, queue[-1].end) == (22, 27)
+        assert panel.handles.queue.options[0] == f"1 · 5-7 · mismatch · SR → TR · doubt {1 - 0.2:.2f}"
+        press(page, "Next in the doubt queue")
+        assert page.frame == 5 and panel.selected_span() == (5, 7)  # a mismatch: selected for its verdict
+        for _ in range(len(queue) - 1):
+            press(page, "Next in the doubt queue")
+        assert page.frame == 22 and page.status.startswith(f"doubt queue {len(queue)} of {len(queue)}: frames 22-27, unsure")
+    finally:
+        app.close()
+
+
 def test_predictions_download_in_every_format(env) -> None:
     store, data, video = env
     run, _ = fake_run(store, data, video)

@@ -62,6 +62,22 @@ log = logging.getLogger(__name__)
 # ----------------------------------------------------------------------------- one browser's panels
 
 TRAIN_ON = ("this video", "all videos with anchors")  # the Train panel's "Train on" choices
+NO_QUEUE_OPTION = "(no spans to review)"
+QUEUE_SHOWN = 50  # the doubt queue's dropdown lists this many spans; N walks them
+
+
+def queue_option_index(option: str) -> int | None:
+    """The 0-based queue position a doubt-queue option names (None for the placeholder)."""
+    head = option.split(" · ", 1)[0]
+    return int(head) - 1 if head.isdigit() else None
+
+
+def queue_options(data: ReviewData) -> list[str]:
+    """The doubt queue's dropdown texts: 'n · start-end · kind · reference → predicted · doubt'."""
+    def name(i: int) -> str:
+        return data.codes[i] if i >= 0 else "-"
+    return [f"{i + 1} · {q.start}-{q.end} · {q.kind} · {name(int(data.ref[q.start]))} → {name(int(data.pred[q.start]))} · "
+            f"doubt {q.doubt:.2f}" for i, q in enumerate(data.queue[:QUEUE_SHOWN])]
 
 
 @dataclass(frozen=True)
@@ -77,6 +93,7 @@ class ReviewHandles:
     run: viser.GuiDropdownHandle
     review_text: viser.GuiMarkdownHandle
     span: viser.GuiDropdownHandle
+    queue: viser.GuiDropdownHandle
     span_nav: viser.GuiButtonGroupHandle
     note: viser.GuiTextHandle
     verdict: viser.GuiButtonGroupHandle
@@ -97,6 +114,7 @@ class ReviewPanel:
     handles: ReviewHandles | None = None
     data: ReviewData | None = None
     selected: int | None = None  # index into data.spans
+    queued: int | None = None  # position in data.queue last gone to (Q goes on from there)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _frame_shown: tuple | None = field(default=None, repr=False)  # (data, frame, names) show_frame last drew
 
@@ -167,6 +185,10 @@ class ReviewPanel:
             spans = gui.add_dropdown("Mismatch", [NO_SPAN_OPTION])
             spans.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_span(spans.value)))
             h["span"] = spans
+            queue = gui.add_dropdown("Doubt queue", [NO_QUEUE_OPTION],
+                                     hint="mismatch spans, then spans the run is unsure of, the likeliest wrong first (Q walks it)")
+            queue.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_queued(queue.value)))
+            h["queue"] = queue
             nav = gui.add_button_group("Mismatches", ("Previous mismatch", "Next mismatch"))
             nav.on_click(lambda _: s.attempt(self.previous_mismatch if nav.value == "Previous mismatch" else self.next_mismatch))
             h["span_nav"] = nav
@@ -190,6 +212,7 @@ class ReviewPanel:
         keys = [
             ("Next mismatch", "M", self.next_mismatch),
             ("Previous mismatch", "B", self.previous_mismatch),
+            ("Next in the doubt queue", "Q", self.next_queued),
             ("Tag mismatch FN", "F", lambda: self.tag("FN")),
             ("Tag mismatch AG", "G", lambda: self.tag("AG")),
             ("Clear verdict", "C", self.clear),
@@ -302,6 +325,7 @@ class ReviewPanel:
                 self.handles.scores.content = ""
                 self.handles.frame_text.content = message
                 self.handles.span.options = [NO_SPAN_OPTION]
+                self.handles.queue.options = [NO_QUEUE_OPTION]
                 self.handles.stale.content = ""
             self.session.set_lower_strip(None)
             return
@@ -314,6 +338,7 @@ class ReviewPanel:
         )
         count = len(data.spans)
         options = [span_option(i, count, span, verdicts.get(span)) for i, span in enumerate(data.spans)] or [NO_SPAN_OPTION]
+        queued = queue_options(data) or [NO_QUEUE_OPTION]
         with self._lock:
             if self.selected is not None and self.selected >= count:
                 self.selected = None
@@ -321,6 +346,8 @@ class ReviewPanel:
             # Only what changed is sent: a fan-out after every edit would re-send it all to every page.
             if tuple(self.handles.span.options) != tuple(options):
                 self.handles.span.options = options
+            if tuple(self.handles.queue.options) != tuple(queued):
+                self.handles.queue.options = queued
             value = options[self.selected] if self.selected is not None else options[0]
             if self.handles.span.value != value:
                 self.handles.span.value = value
@@ -386,6 +413,34 @@ class ReviewPanel:
         if index is None:
             raise ReviewError(f"no mismatch before frame {self.session.frame}")
         self._select(index)
+
+    def choose_queued(self, option: str) -> None:
+        """Doubt-queue dropdown: go to that span (a mismatch span is selected for its verdict)."""
+        index = queue_option_index(option)
+        if index is not None:
+            self._go_to_queued(index)
+
+    def next_queued(self) -> None:
+        """Q: the next span of the doubt queue after the one gone to last (the first one at first)."""
+        data = self._require_data()
+        if not data.queue:
+            raise ReviewError("the doubt queue is empty: no mismatch and no span the run is unsure of")
+        at = self.queued
+        self._go_to_queued(0 if at is None or at >= len(data.queue) else (at + 1) % min(len(data.queue), QUEUE_SHOWN))
+
+    def _go_to_queued(self, index: int) -> None:
+        data = self._require_data()
+        span = data.queue[index]
+        with self._lock:
+            self.queued = index
+        with self.session.writing():
+            self.handles.queue.value = queue_options(data)[index]
+        if span.kind == "mismatch" and (span.start, span.end) in data.spans:
+            self._select(data.spans.index((span.start, span.end)))
+        else:
+            self.session.seek(span.start)
+        self.session.set_status(f"doubt queue {index + 1} of {len(data.queue)}: frames {span.start}-{span.end}, "
+                                f"{span.kind}, doubt {span.doubt:.2f}")
 
     def choose_span(self, option: str) -> None:
         """Mismatch dropdown: go to that span."""

@@ -22,6 +22,7 @@ from annotator.core.errors import UserError
 from annotator.method.ds import ds_histograms
 from annotator.method.evaluation import VERDICT_FROM_CODE, TableOne, evaluate, mismatch_spans, table_one
 from annotator.method.labelling import category_similarity_matrix
+from annotator.method.review_queue import QueuedSpan, review_queue
 from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
@@ -78,6 +79,16 @@ class ReviewData:
     def table(self, verdicts: Mapping[tuple[int, int], str]) -> TableOne:
         """Table I with these verdicts."""
         return table_one(self.pred, self.ref, verdict_spans(verdicts))
+
+    @property
+    def queue(self) -> list[QueuedSpan]:
+        """The review queue (``annotator.method.review_queue``): mismatch spans, then unsure ones,
+        the likeliest wrong first; computed once per labelling and anchor revision."""
+        found = self.__dict__.get("_queue")
+        if found is None:
+            found = review_queue(self.pred, self.ref, self.confidence)
+            object.__setattr__(self, "_queue", found)  # a cache on a frozen record: the same inputs, the same queue
+        return found
 
 
 def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:

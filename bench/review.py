@@ -1,0 +1,130 @@
+"""Does the doubt-ranked review queue find the model's mistakes first?
+
+A transfer run is trained on one drive's anchors (MetaDrive md_s105; the synthetic demo's part I)
+and labels drives it never saw (the other MetaDrive drives; part II). On each new drive the
+reference is that drive's own anchors (the simulated driver's, as a driver who marked it would
+have them) and the truth is the simulator's per-frame label. A simulated reviewer walks the
+queue (``annotator.method.review_queue``: mismatch spans, then unsure spans, likeliest wrong
+first); beside it, a reviewer who watches the drive from its first frame (frame order), and one who
+walks today's mismatch spans in frame order (the M key). Reported is the share of the truly wrong
+frames (prediction ≠ truth) seen after looking at 10, 20 and 50 % of the frames, pooled over the
+new drives. Target (issue 16): the queue finds at least twice what frame order finds at 20 %.
+
+    python bench/review.py [--groups metadrive,synth] [--keep DIR] [--json]
+
+``--keep`` reuses a data folder (as bench/generalise.py's: each video decoded once).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("bench_generalise", ROOT / "bench" / "generalise.py")
+generalise = importlib.util.module_from_spec(_spec)
+sys.modules["bench_generalise"] = generalise  # its dataclasses look their module up
+_spec.loader.exec_module(generalise)
+
+from annotator.core.anchors import reference_labels
+from annotator.core.machine import cpu_description, machine_line
+from annotator.method.review_queue import QueuedSpan, frame_order, review_queue, wrong_frames_found
+from server.runs import pipeline
+from server.runs.ingest import ingest
+from server.runs.paths import DataDir
+from store import open_store
+
+SHARES = (0.1, 0.2, 0.5)
+TARGET_RATIO_AT_20 = 2.0
+
+
+def walk(store, data, train, new: list, log) -> dict:
+    """Train on ``train``, label each new drive, walk its queue both ways; pooled and per drive."""
+    codes = list(generalise.CODES)
+    video = ingest(store, data, train.path, fps=train.fps).video
+    if not store.anchors(video.id):
+        store.replace_anchors(video.id, train.anchors, None, "bench")
+    config = pipeline.train_config_for("transfer", video.fps)
+    run = pipeline.create_training_run(store, video, "transfer", config, pipeline.profile_config_for("transfer"))
+    pipeline.execute_run(store, data, run.id)
+    ways = ("doubt", "frame_order", "mismatches_in_frame_order")
+    per_drive, totals = {}, {**{w: np.zeros(len(SHARES)) for w in ways}, "wrong": 0}
+    for drive in new:
+        v = ingest(store, data, drive.path, fps=drive.fps).video
+        pipeline.predict_video(store, data, run.id, v.id)
+        pred = store.predictions(run.id, v.id)
+        truth = np.array([codes.index(t) if t else -1 for t in drive.truth])
+        ref = reference_labels(drive.anchors, v.frame_count, codes)
+        wrong = (truth >= 0) & (pred.label_index != truth)
+        queue = review_queue(pred.label_index, ref, pred.confidence)
+        walks = {"doubt": queue, "frame_order": [QueuedSpan(0, v.frame_count - 1, "drive", 0.0)],
+                 "mismatches_in_frame_order": frame_order([q for q in queue if q.kind == "mismatch"])}
+        found = {w: wrong_frames_found(walks[w], wrong, SHARES) for w in ways}
+        n_wrong = int(wrong.sum())
+        per_drive[drive.name] = {"frames": int(v.frame_count), "wrong_frames": n_wrong, "queued_spans": len(queue),
+                                 "queued_frames": int(sum(q.frames for q in queue)), **found}
+        totals["wrong"] += n_wrong
+        for w in ways:
+            for i, s in enumerate(SHARES):
+                totals[w][i] += (found[w][str(s)] or 0) * n_wrong
+        log(f"  {drive.name:<14} {n_wrong:5d} wrong of {v.frame_count} frames, {len(queue)} spans queued "
+            f"({per_drive[drive.name]['queued_frames']} frames): at 20 %: queue {100 * (found['doubt']['0.2'] or 0):5.1f}, "
+            f"frame order {100 * (found['frame_order']['0.2'] or 0):5.1f}, "
+            f"mismatches in frame order {100 * (found['mismatches_in_frame_order']['0.2'] or 0):5.1f}")
+    pooled = {way: {str(s): round(float(totals[way][i] / max(totals["wrong"], 1)), 4) for i, s in enumerate(SHARES)}
+              for way in ways}
+    ratio = pooled["doubt"]["0.2"] / pooled["frame_order"]["0.2"] if pooled["frame_order"]["0.2"] else None
+    return {"train_drive": train.name, "run": run.id, "new": per_drive, "pooled": pooled,
+            "ratio_at_0.2": None if ratio is None else round(ratio, 2)}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--groups", default="metadrive,synth")
+    ap.add_argument("--keep", help="data folder to use and keep")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else print
+    tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-review-")
+    work = Path(args.keep or tmp.name)
+    work.mkdir(parents=True, exist_ok=True)
+    data = DataDir(work / "scenemark.db")
+    report = {"cpu": cpu_description(), "groups": {}}
+    log(machine_line(report["cpu"]))
+    with open_store(data.db) as store:
+        for group in args.groups.split(","):
+            if group == "metadrive":
+                drives = generalise.metadrive_drives(log)
+                if drives is None:
+                    report["groups"][group] = {"skipped": True}
+                    continue
+                train, new = drives[0], drives[1:]
+            elif group == "synth":
+                train, (part2,) = generalise.synth_drives(store, data, 3.0)
+                anchors = generalise.read_drive_anchors(data.demo / "part2.anchors.json")
+                new = [generalise.Drive(part2.name, part2.path, part2.truth, anchors)]
+            else:
+                raise SystemExit(f"--groups: {group!r}: expected some of metadrive, synth")
+            log(f"{group}: trained on {train.name}")
+            result = walk(store, data, train, new, log)
+            report["groups"][group] = result
+            p = result["pooled"]
+            ok = result["ratio_at_0.2"] is not None and result["ratio_at_0.2"] >= TARGET_RATIO_AT_20
+            log(f"{group}, new drives pooled: wrong frames found at 10/20/50 % of the frames: queue "
+                + " / ".join(f"{100 * p['doubt'][str(s)]:.1f}" for s in SHARES) + ", frame order "
+                + " / ".join(f"{100 * p['frame_order'][str(s)]:.1f}" for s in SHARES) + ", mismatches in frame order "
+                + " / ".join(f"{100 * p['mismatches_in_frame_order'][str(s)]:.1f}" for s in SHARES)
+                + f"; at 20 %: {result['ratio_at_0.2']}x (target >= {TARGET_RATIO_AT_20:g}x {'✔' if ok else 'missed'})")
+    if args.json:
+        print(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
