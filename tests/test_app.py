@@ -157,6 +157,25 @@ def test_hotkeys_step_and_jump(page) -> None:
     assert not camera_keys & {hotkey for hotkey, _ in keys.values()}
 
 
+def test_r_and_t_nudge_the_anchor_at_or_before_the_frame_one_undo_step_each(page, app) -> None:
+    drop_at(page, 10, "SR")
+    drop_at(page, 20, "TR")
+    page.player.slider.value = 22
+    settle(page)
+    press(page, "Nudge anchor 1 frame earlier")
+    assert anchors(app) == [(10, "SR"), (19, "TR")] and page.frame == 19  # the cursor follows the anchor
+    press(page, "Nudge anchor 10 frames earlier")
+    assert anchors(app) == [(10, "SR"), (11, "TR")]  # stopped short of its neighbour at 10
+    press(page, "Nudge anchor 1 frame earlier")
+    assert page.status == "the anchor at frame 11 cannot move earlier: the anchor at frame 10 is next to it"
+    press(page, "Nudge anchor 10 frames later")
+    assert anchors(app) == [(10, "SR"), (21, "TR")]
+    app.store.undo(app.video.id)
+    assert anchors(app) == [(10, "SR"), (11, "TR")]  # each nudge one undo step
+    keys = {label: (c.hotkey, c.modifier) for label, c in page.commands.items()}
+    assert keys["Nudge anchor 1 frame later"] == ("T", None) and keys["Nudge anchor 10 frames earlier"] == ("R", "shift")
+
+
 def test_play_pause_follows_the_clock_and_stops_at_the_end(page) -> None:
     page.player.slider.value = 45
     settle(page)

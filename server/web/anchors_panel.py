@@ -138,10 +138,16 @@ class AnchorPanel:
             ("Redo", "Y", self.redo),
             ("Previous anchor", "P", self.previous_anchor),
             ("Next anchor", "N", self.next_anchor),
+            ("Nudge anchor 1 frame earlier", "R", lambda: self.nudge(-1)),
+            ("Nudge anchor 1 frame later", "T", lambda: self.nudge(1)),
         ]
         keys += [(f"Drop anchor with category {i}", str(i), (lambda i=i: self.drop_anchor_by_index(i))) for i in range(1, 10)]
         for label, key, action in keys:
             s.add_hotkey(label, key, action)
+        # viser binds letters, digits and a few named keys only (no "[" or "]"), and W A S D Q E move
+        # its 3D camera: R / T, side by side, nudge earlier / later.
+        s.add_hotkey("Nudge anchor 10 frames earlier", "R", lambda: self.nudge(-10), modifier="shift")
+        s.add_hotkey("Nudge anchor 10 frames later", "T", lambda: self.nudge(10), modifier="shift")
         return AnchorHandles(drop, category, anchor, nav, history, undo_counts, anchor_table, typical_folder,
                              categories_table, code, name, colour)
 
@@ -254,6 +260,29 @@ class AnchorPanel:
         store, video_id, author = self._edit
         removed = store.delete_anchor(video_id, self.selected_frame(), author)
         self._commit(f"deleted the anchor at frame {removed.frame} ({removed.label})")
+
+    def nudge(self, by: int) -> None:
+        """Move the anchor at or before the current frame ``by`` frames (one undo step), stopping
+        short of its neighbours and the video's ends; the cursor follows it, so the next press moves
+        the same anchor."""
+        store, video_id, author = self._edit
+        frame = self.session.frame
+        anchors = self.session.snapshot.anchors
+        earlier = [i for i, a in enumerate(anchors) if a.frame <= frame]
+        if not earlier:
+            raise AppError(f"no anchor at or before frame {frame}: expected one to nudge")
+        i = earlier[-1]
+        low = anchors[i - 1].frame + 1 if i > 0 else 0
+        high = anchors[i + 1].frame - 1 if i + 1 < len(anchors) else self.session.n_frames - 1
+        source = anchors[i].frame
+        target = min(max(source + int(by), low), high)
+        if target == source:
+            limit = "the start of the video" if target == 0 else "the end of the video" \
+                if target == self.session.n_frames - 1 else f"the anchor at frame {low - 1 if by < 0 else high + 1}"
+            raise AppError(f"the anchor at frame {source} cannot move {'earlier' if by < 0 else 'later'}: {limit} is next to it")
+        store.move_anchor(video_id, source, target, author)
+        self._commit(f"nudged the anchor at frame {source} to frame {target}", select=target)
+        self.session.seek(target)
 
     def delete_at_or_before(self) -> None:
         """Delete the anchor at the current frame, or else the nearest one before it."""

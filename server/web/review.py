@@ -114,7 +114,7 @@ class ReviewPanel:
     handles: ReviewHandles | None = None
     data: ReviewData | None = None
     selected: int | None = None  # index into data.spans
-    queued: int | None = None  # position in data.queue last gone to (Q goes on from there)
+    queued: int | None = None  # position in data.queue last gone to (V goes on from there)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _frame_shown: tuple | None = field(default=None, repr=False)  # (data, frame, names) show_frame last drew
 
@@ -186,7 +186,7 @@ class ReviewPanel:
             spans.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_span(spans.value)))
             h["span"] = spans
             queue = gui.add_dropdown("Doubt queue", [NO_QUEUE_OPTION],
-                                     hint="mismatch spans, then spans the run is unsure of, the likeliest wrong first (Q walks it)")
+                                     hint="mismatch spans, then spans the run is unsure of, the likeliest wrong first (V walks it)")
             queue.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_queued(queue.value)))
             h["queue"] = queue
             nav = gui.add_button_group("Mismatches", ("Previous mismatch", "Next mismatch"))
@@ -212,7 +212,7 @@ class ReviewPanel:
         keys = [
             ("Next mismatch", "M", self.next_mismatch),
             ("Previous mismatch", "B", self.previous_mismatch),
-            ("Next in the doubt queue", "Q", self.next_queued),
+            ("Next in the doubt queue", "V", self.next_queued),
             ("Tag mismatch FN", "F", lambda: self.tag("FN")),
             ("Tag mismatch AG", "G", lambda: self.tag("AG")),
             ("Clear verdict", "C", self.clear),
@@ -421,7 +421,7 @@ class ReviewPanel:
             self._go_to_queued(index)
 
     def next_queued(self) -> None:
-        """Q: the next span of the doubt queue after the one gone to last (the first one at first)."""
+        """V: the next span of the doubt queue after the one gone to last (the first one at first)."""
         data = self._require_data()
         if not data.queue:
             raise ReviewError("the doubt queue is empty: no mismatch and no span the run is unsure of")
