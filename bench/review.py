@@ -10,6 +10,13 @@ walks today's mismatch spans in frame order (the M key). Reported is the share o
 frames (prediction ≠ truth) seen after looking at 10, 20 and 50 % of the frames, pooled over the
 new drives. Target (issue 16): the queue finds at least twice what frame order finds at 20 %.
 
+Suggested anchors (``annotator.method.suggestions``): on each training drive, every anchor but the
+first is removed in turn, a transfer run is fitted on the rest (features cached: seconds), and its
+"add" suggestions (a predicted change with no anchor within ±0.5 s, segments under 0.5 s merged)
+are scored against the truth: recall, whether one lies within ±0.5 s of the true change the
+removed anchor marked; precision, the share of suggestions within ±0.5 s of any true change.
+Target (issue 16): recall ≥ 70 % at precision ≥ 50 % on the synthetic drives.
+
     python bench/review.py [--groups metadrive,synth] [--keep DIR] [--json]
 
 ``--keep`` reuses a data folder (as bench/generalise.py's: each video decoded once).
@@ -84,10 +91,50 @@ def walk(store, data, train, new: list, log) -> dict:
             "ratio_at_0.2": None if ratio is None else round(ratio, 2)}
 
 
+SUGGEST_WINDOW_S = 0.5
+
+
+def suggestion_scores(store, data, drive, log) -> dict:
+    """Leave each anchor of ``drive`` out in turn (but the first), refit, score the suggestions."""
+    from annotator.method.suggestions import matches_within, suggest_anchors
+
+    codes = list(generalise.CODES)
+    video = ingest(store, data, drive.path, fps=drive.fps).video
+    truth = np.array([codes.index(t) for t in drive.truth])
+    true_changes = (np.flatnonzero(np.diff(truth)) + 1).tolist()
+    window = int(round(SUGGEST_WINDOW_S * video.fps))
+    anchors = sorted(drive.anchors, key=lambda a: a.frame)
+    found, suggested, right = 0, 0, 0
+    for k in range(1, len(anchors)):
+        kept = anchors[:k] + anchors[k + 1:]
+        store.replace_anchors(video.id, kept, None, "bench")
+        config = pipeline.train_config_for("transfer", video.fps)
+        run = pipeline.create_training_run(store, video, "transfer", config, pipeline.profile_config_for("transfer"))
+        pipeline.execute_run(store, data, run.id)
+        pred = store.predictions(run.id, video.id).label_index
+        adds = [s.frame for s in suggest_anchors(pred, kept, codes, window=window, min_frames=window) if s.kind == "add"]
+        # The true change the removed (late) anchor marked: the last one at or before it, else the next.
+        before = [c for c in true_changes if c <= anchors[k].frame]
+        target = before[-1] if before else min(true_changes, key=lambda c: abs(c - anchors[k].frame))
+        found += matches_within([target], adds, window)[0]
+        suggested += len(adds)
+        right += sum(matches_within(adds, true_changes, window))
+    store.replace_anchors(video.id, anchors, None, "bench")
+    result = {"drive": drive.name, "removed": len(anchors) - 1, "recall": round(found / max(len(anchors) - 1, 1), 4),
+              "precision": round(right / suggested, 4) if suggested else None,
+              "suggestions_per_run": round(suggested / max(len(anchors) - 1, 1), 2)}
+    precision = "n/a" if result["precision"] is None else f"{100 * result['precision']:.1f} %"
+    log(f"suggested anchors on {drive.name}, each of its {result['removed']} anchors left out in turn: recall "
+        f"{100 * result['recall']:.1f} %, precision {precision}, {result['suggestions_per_run']} suggestions a run "
+        "(target recall >= 70 % at precision >= 50 %)")
+    return result
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--groups", default="metadrive,synth")
     ap.add_argument("--keep", help="data folder to use and keep")
+    ap.add_argument("--no-suggestions", action="store_true", help="skip the suggested-anchor measurement")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else print
@@ -113,6 +160,8 @@ def main() -> int:
                 raise SystemExit(f"--groups: {group!r}: expected some of metadrive, synth")
             log(f"{group}: trained on {train.name}")
             result = walk(store, data, train, new, log)
+            if not args.no_suggestions:
+                result["suggestions"] = suggestion_scores(store, data, train, log)
             report["groups"][group] = result
             p = result["pooled"]
             ok = result["ratio_at_0.2"] is not None and result["ratio_at_0.2"] >= TARGET_RATIO_AT_20

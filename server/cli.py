@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 
 from tqdm import tqdm
 
+from annotator.core.anchors import Anchor
 from annotator.core.errors import UserError
 from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
 from store import Store, StoreError, Video, open_store
@@ -779,6 +780,36 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_suggest(args: argparse.Namespace) -> int:
+    from annotator.method.suggestions import suggest_anchors
+
+    store, _ = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        pred = store.predictions(args.run, video.id)
+        if pred is None:
+            raise CliError(f"run {args.run} has no labels for video {video.id}; run: scenemark predict {args.run} {video.id}")
+        window = int(round(args.window * video.fps))
+        anchors = store.anchors(video.id)
+        suggestions = suggest_anchors(pred.label_index, anchors, list(pred.codes), window=window,
+                                      min_frames=max(1, int(round(args.min_seconds * video.fps))))
+        if args.accept:
+            adds = [Anchor(s.frame, s.label) for s in suggestions if s.kind == "add"]
+            if adds:
+                store.replace_anchors(video.id, sorted([*anchors, *adds]), None, args.author)
+    if args.json:
+        print(json.dumps([{"frame": s.frame, "label": s.label, "kind": s.kind} for s in suggestions]))
+        return 0
+    for s in suggestions:
+        what = "add an anchor" if s.kind == "add" else "check the anchor"
+        print(f"{s.frame}\t{format_duration(s.frame, video.fps)}\t{what}\t{s.label}")
+    adds = sum(s.kind == "add" for s in suggestions)
+    note = f"; the {adds} added as anchors (one undo step)" if args.accept and adds else ""
+    print(f"run {args.run} on video {video.id}: {adds} changes without an anchor within ±{args.window:g} s, "
+          f"{len(suggestions) - adds} anchors on no predicted change{note}", file=sys.stderr)
+    return 0
+
+
 def cmd_verdicts(args: argparse.Namespace) -> int:
     from itertools import combinations
 
@@ -1047,6 +1078,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="with --online: frame rate of an image folder")
     p.add_argument("--max-frames", type=int, help="with --online: stop after this many frames")
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser("suggest", parents=[db], help="anchors a run's labels suggest: changes without one, anchors on no change")
+    p.add_argument("run", type=int)
+    p.add_argument("video", help="video id, path or name")
+    p.add_argument("--window", type=float, default=0.5, metavar="SECONDS", help="an anchor this close covers a change (0.5)")
+    p.add_argument("--min-seconds", type=float, default=0.5, help="shorter predicted segments are no change (0.5)")
+    p.add_argument("--accept", action="store_true", help="add every suggested anchor (one undo step)")
+    p.add_argument("--author", default="cli", help="author recorded with accepted anchors")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_suggest)
 
     p = sub.add_parser("verdicts", parents=[db], help="each reviewer's FN/AG verdicts of a run on a video and their agreement")
     p.add_argument("run", type=int)

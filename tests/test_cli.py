@@ -502,3 +502,21 @@ def test_a_new_drive_is_pre_annotated_from_a_runs_labels_in_one_undo_step(env, c
         assert len(store.anchors(2)) == 2  # each pre-annotation is one undo step
     assert run("anchors", "from-run", "1", str(run_id), "--replace", "--db", str(db)) == 1
     assert f"run {run_id} has no labels for video 1" in capsys.readouterr().err
+
+
+def test_suggest_lists_changes_without_an_anchor_and_accepts_them_in_one_undo_step(env, capsys) -> None:
+    video, db, tmp = env
+    ingest_with_three_anchors(env)  # 0 SR, 12 TR, 25 AT at 10 fps
+    with open_store(db) as store:
+        run_id = store.create_run(1, "fast", {}).id
+        labels = [0] * 12 + [1] * 21 + [2] * 7  # no change at 25: TR goes on to 33, then AT
+        store.put_predictions(run_id, 1, labels, [[0.0, 0.0, 0.0]] * 40, codes=["SR", "TR", "AT"])
+    capsys.readouterr()
+    assert run("suggest", str(run_id), "1", "--json", "--db", str(db)) == 0
+    assert json.loads(capsys.readouterr().out) == [{"frame": 25, "label": "AT", "kind": "check"},
+                                                   {"frame": 33, "label": "AT", "kind": "add"}]
+    assert run("suggest", str(run_id), "1", "--accept", "--db", str(db)) == 0
+    with open_store(db) as store:
+        assert [(a.frame, a.label) for a in store.anchors(1)] == [(0, "SR"), (12, "TR"), (25, "AT"), (33, "AT")]
+        store.undo(1)
+        assert len(store.anchors(1)) == 3
