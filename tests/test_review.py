@@ -472,6 +472,41 @@ def test_the_doubt_queue_lists_mismatches_then_unsure_spans_and_q_walks_it(env) 
         app.close()
 
 
+def test_a_retrain_keeps_the_verdicts_of_spans_it_labels_alike_and_lists_what_flipped(env) -> None:
+    from annotator.method.evaluation import mismatch_spans
+    from server.runs.pipeline import carry_verdicts, flipped_spans
+
+    store, data, video = env
+    first, _ = fake_run(store, data, video)
+    labels = np.array([CODES.index(c) for c in PRED])
+    ref = np.array([CODES.index(a.label) for a in ANCHORS])[np.searchsorted([a.frame for a in ANCHORS], np.arange(N), "right") - 1]
+    spans = mismatch_spans(labels, ref)  # (5, 7), (30, 31), (50, 59)
+    store.set_verdict(first.id, video.id, *spans[0], "FN", "a turn it saw", "ana")
+    store.set_verdict(first.id, video.id, *spans[0], "AG", "", "bo")
+    store.set_verdict(first.id, video.id, *spans[-1], "FN", "", "ana")
+    changed = list(PRED)
+    changed[55] = "AT"  # the retrain labels the last span differently: its verdict does not carry
+    second, _ = fake_run(store, data, video, labels=changed, seed=1)
+    assert carry_verdicts(store, second.id, video.id) == (first.id, 1)
+    kept = store.verdicts(second.id, video.id)
+    assert [(v.start_frame, v.end_frame, v.verdict, v.author) for v in kept] == [(*spans[0], "AG", "bo")]
+    assert [(v.author, v.verdict, v.note) for v in store.reviewer_verdicts(second.id, video.id)] == [
+        ("ana", "FN", "a turn it saw"), ("bo", "AG", "")]
+    assert flipped_spans(store, second.id, first.id, video.id) == [(55, 55)]
+    assert carry_verdicts(store, second.id, video.id) == (first.id, 0)  # carried once
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        page.panels["review"].choose_run(review_text.run_option(second, True, video.name))
+        assert page.wait_listeners() and page.review_run.id == second.id
+        handle = page.panels["review"].handles.flipped
+        assert handle.options == (f"1 · 55-55 · since run {first.id}",)
+        page.panels["review"].choose_flipped(handle.options[0])  # what choosing it in the dropdown runs
+        assert page.wait_listeners() and page.frame == 55
+    finally:
+        app.close()
+
+
 def test_predictions_download_in_every_format(env) -> None:
     store, data, video = env
     run, _ = fake_run(store, data, video)

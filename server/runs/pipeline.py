@@ -38,7 +38,7 @@ from annotator.method.confidence import (
 )
 from annotator.method.ds import DEFAULT_BINS, ds_histograms
 from annotator.method.embed import embed_frames, encoder_from_weights, load_model, save_embeddings
-from annotator.method.evaluation import VERDICT_FROM_CODE, evaluate
+from annotator.method.evaluation import VERDICT_FROM_CODE, evaluate, mismatch_spans
 from annotator.method.features import feature_stride
 from annotator.method.labelling import (
     DEFAULT_MIN_MEMBERS,
@@ -460,6 +460,7 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
                              [None] * len(videos) if confidence is None else training.split(confidence)))
         for video, video_labels, video_divergences, video_confidence in per_video:
             store.put_predictions(run.id, video.id, video_labels, video_divergences, codes=codes, confidence=video_confidence)
+            carry_verdicts(store, run.id, video.id)
         anchor_frames = [start + a.frame for start, snap in zip(training.starts, snapshots) for a in snap.anchors]
         metrics = {
             "losses": [float(x) for x in result.losses],
@@ -602,6 +603,7 @@ def predict_video(
         motion = video_features(data, video, device=device).motion  # cached by video_embeddings
     labels, divergences, confidence = model.label(z, motion, video.fps)
     store.put_predictions(run.id, video.id, labels, divergences, codes=model.stored.codes, confidence=confidence)
+    carry_verdicts(store, run.id, video.id)
     return labels
 
 
@@ -653,6 +655,54 @@ def run_model(store: Store, data: DataDir, run_id: int) -> RunModel:
     transfer = load_transfer_checkpoint(run.checkpoint_path) if run.preset == TRANSFER_PRESET else None
     encoder = None if transfer is not None else encoder_weights(run.checkpoint_path)
     return RunModel(run.id, run.preset, stored, z_train, run_calibration(run), transfer, encoder)
+
+
+def carry_verdicts(store: Store, run_id: int, video_id: int) -> tuple[int | None, int]:
+    """Keep the review of an earlier run where the new one labels alike (issue 16): a verdict is
+    about (video, span, reference label, predicted label), so every verdict of the newest earlier
+    run with verdicts on this video whose span is a mismatch span of this run too, with the same
+    predicted labels on it (the reference is today's anchors for both), is copied to this run,
+    each reviewer's with its author and note. Returns (the run carried from or None, spans carried)."""
+    new = store.predictions(run_id, video_id)
+    if new is None:
+        return None, 0
+    earlier = [r for r in store.list_runs(status="done") if r.id < run_id and store.verdicts(r.id, video_id)]
+    if not earlier:
+        return None, 0
+    source = max(earlier, key=lambda r: r.id)
+    old = store.predictions(source.id, video_id)
+    if old is None or list(old.codes) != list(new.codes):
+        return source.id, 0
+    video = store.get_video(video_id)
+    ref = reference_labels(store.anchors(video_id), video.frame_count, list(new.codes))
+    new_pred = np.full(video.frame_count, -1, np.int64)
+    new_pred[np.asarray(new.frames)] = np.asarray(new.label_index)
+    old_pred = np.full(video.frame_count, -1, np.int64)
+    old_pred[np.asarray(old.frames)] = np.asarray(old.label_index)
+    spans = set(mismatch_spans(new_pred, ref))
+    already = {(v.start_frame, v.end_frame) for v in store.verdicts(run_id, video_id)}
+    carried: set[tuple[int, int]] = set()
+    # Oldest first, so the span's verdict ends up the latest reviewer's, as it was.
+    for v in sorted(store.reviewer_verdicts(source.id, video_id), key=lambda v: v.updated_at):
+        span = (v.start_frame, v.end_frame)
+        if span in spans and span not in already and np.array_equal(new_pred[span[0]:span[1] + 1], old_pred[span[0]:span[1] + 1]):
+            store.set_verdict(run_id, video_id, span[0], span[1], v.verdict, v.note, v.author)
+            carried.add(span)
+    return source.id, len(carried)
+
+
+def flipped_spans(store: Store, run_id: int, other_run_id: int, video_id: int) -> list[tuple[int, int]]:
+    """Runs of frames whose predicted label differs between two runs on one video (both must have
+    labelled it): what a retrain changed, for review."""
+    a, b = store.predictions(run_id, video_id), store.predictions(other_run_id, video_id)
+    if a is None or b is None:
+        raise PipelineError(f"runs {run_id} and {other_run_id} must both have labelled video {video_id}")
+    codes = list(a.codes)
+    left = np.asarray(a.label_index)
+    right = np.asarray([codes.index(c) if c in codes else -2 for c in b.labels])
+    differ = (left != right).astype(np.int8)
+    edges = np.diff(np.concatenate([[0], differ, [0]]))
+    return [(int(s), int(e) - 1) for s, e in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))]
 
 
 PRE_ANNOTATE_MIN_SECONDS = 1.0  # a predicted segment shorter than this joins its neighbour

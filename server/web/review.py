@@ -63,6 +63,7 @@ log = logging.getLogger(__name__)
 
 TRAIN_ON = ("this video", "all videos with anchors")  # the Train panel's "Train on" choices
 NO_QUEUE_OPTION = "(no spans to review)"
+NO_FLIP_OPTION = "(no earlier run on this video)"
 QUEUE_SHOWN = 50  # the doubt queue's dropdown lists this many spans; N walks them
 
 
@@ -94,6 +95,7 @@ class ReviewHandles:
     review_text: viser.GuiMarkdownHandle
     span: viser.GuiDropdownHandle
     queue: viser.GuiDropdownHandle
+    flipped: viser.GuiDropdownHandle
     span_nav: viser.GuiButtonGroupHandle
     note: viser.GuiTextHandle
     verdict: viser.GuiButtonGroupHandle
@@ -189,6 +191,10 @@ class ReviewPanel:
                                      hint="mismatch spans, then spans the run is unsure of, the likeliest wrong first (V walks it)")
             queue.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_queued(queue.value)))
             h["queue"] = queue
+            flipped = gui.add_dropdown("Flipped since", [NO_FLIP_OPTION],
+                                       hint="frames whose label changed since the previous run on this video")
+            flipped.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_flipped(flipped.value)))
+            h["flipped"] = flipped
             nav = gui.add_button_group("Mismatches", ("Previous mismatch", "Next mismatch"))
             nav.on_click(lambda _: s.attempt(self.previous_mismatch if nav.value == "Previous mismatch" else self.next_mismatch))
             h["span_nav"] = nav
@@ -273,6 +279,31 @@ class ReviewPanel:
     def _run_changed(self) -> None:
         self.show_review()
         self.refresh_runs()  # the dropdown shows the reviewed run
+        self.show_flipped()
+
+    def show_flipped(self) -> None:
+        """The spans whose label changed since the previous finished run that labelled this video
+        (a retrain's changes, to review first): computed when the reviewed run changes."""
+        from ..runs.pipeline import flipped_spans
+
+        run, store = self.run, self.hub.store
+        options = [NO_FLIP_OPTION]
+        if run is not None and store.predictions(run.id, self.video_id) is not None:
+            earlier = [r for r in store.list_runs(status="done")
+                       if r.id < run.id and self.video_id in store.predicted_videos(r.id)]
+            if earlier:
+                previous = max(earlier, key=lambda r: r.id)
+                spans = flipped_spans(store, run.id, previous.id, self.video_id)
+                options = [f"{i + 1} · {s}-{e} · since run {previous.id}" for i, (s, e) in enumerate(spans)] or [
+                    f"(nothing flipped since run {previous.id})"]
+        with self.session.writing():
+            self.handles.flipped.options = options
+
+    def choose_flipped(self, option: str) -> None:
+        """Flipped-since dropdown: go to the span's first frame."""
+        head, _, rest = option.partition(" · ")
+        if head.isdigit():
+            self.session.seek(int(rest.split("-", 1)[0]))
 
     def refresh_runs(self) -> None:
         """Show the finished runs in the Run dropdown (keeping the reviewed one selected) and the
