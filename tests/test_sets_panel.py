@@ -62,3 +62,18 @@ def test_a_name_out_of_range_and_a_merge_before_a_comparison_are_refused(app) ->
     assert page.status == "annotator name '': expected 1 to 80 characters" and page.author == before
     page.buttons["Take B over this span"].value = True
     assert page.status == "compare two sets and choose a span they disagree on first"
+
+
+def test_two_reviewers_verdicts_are_compared_for_the_run_under_review(app) -> None:
+    store, video = app.store, app.video
+    page = open_page(app)
+    panel = page.panels["sets"]
+    page.buttons["Compare reviewers' verdicts"].value = True
+    assert page.status == "no run under review: pick one under Train"
+    run = store.create_run(video.id, "fast", {})
+    page.set_review_run(store.get_run(run.id))
+    store.set_verdict(run.id, video.id, 20, 23, "FN", "", "ana")
+    store.set_verdict(run.id, video.id, 20, 23, "FN", "", "bo")
+    store.set_verdict(run.id, video.id, 40, 44, "AG", "", "bo")
+    text = panel.compare_verdicts()
+    assert text == f"Run {run.id}, reviewers' verdicts:\n- **ana** / **bo**: 1 spans both judged, 1 alike, kappa 1.00"

@@ -5,7 +5,9 @@ once per page and kept for it). "Save my anchor set" keeps the video's stored an
 as this annotator's set (``store.save_anchor_set``). Two sets, or a set and the stored anchors, are
 compared (``annotator.method.agreement``): Cohen's kappa, boundary F1 within ±0.5 s, and the spans
 they disagree on as a list to walk (choosing one seeks to it). "Take B over this span" makes the
-stored anchors A's segments with B's over that span: one transaction, one undo step.
+stored anchors A's segments with B's over that span: one transaction, one undo step. "Compare
+reviewers' verdicts" shows, for the run under review, how each two reviewers' FN/AG verdicts on the
+same spans agree.
 """
 
 from __future__ import annotations
@@ -15,7 +17,13 @@ from dataclasses import dataclass, field
 import viser
 
 from annotator.core.errors import UserError
-from annotator.method.agreement import Agreement, DisagreementSpan, anchor_agreement, merge_anchor_sets
+from annotator.method.agreement import (
+    Agreement,
+    DisagreementSpan,
+    anchor_agreement,
+    merge_anchor_sets,
+    verdict_agreement,
+)
 
 from .session import ClientSession
 
@@ -52,6 +60,7 @@ class SetsHandles:
     set_b: viser.GuiDropdownHandle
     result: viser.GuiMarkdownHandle
     spans: viser.GuiDropdownHandle
+    verdicts: viser.GuiMarkdownHandle
 
 
 @dataclass
@@ -91,7 +100,10 @@ class AnchorSetsPanel:
             spans.on_update(lambda _: s.attempt(lambda: self.go_to_span(spans.value)))
             s.add_button("Take B over this span", lambda: self.take_b(spans.value),
                          hint="the stored anchors become A's segments with B's over the chosen span (one undo step)")
-        return SetsHandles(who, name, set_a, set_b, result, spans)
+            s.add_button("Compare reviewers' verdicts", self.compare_verdicts,
+                         hint="for the run under review: how each two reviewers' FN/AG verdicts agree")
+            verdicts = gui.add_markdown("")
+        return SetsHandles(who, name, set_a, set_b, result, spans, verdicts)
 
     def _who_text(self) -> str:
         return f"This page's edits are recorded as **{self.session.author}**."
@@ -169,3 +181,28 @@ class AnchorSetsPanel:
         app.store.replace_anchors(app.video.id, merged, None, self.session.author)
         self.session.commit(f"stored anchors: {self.compared[0]} with {self.compared[1]} over frames {span.start}-{span.end}")
         self.compare(*self.compared)
+
+    def compare_verdicts(self) -> str:
+        """Each two reviewers' verdicts of the reviewed run on this video: spans both judged, alike,
+        Cohen's kappa."""
+        run = self.session.review_run
+        if run is None:
+            raise SetsError("no run under review: pick one under Train")
+        app = self.session.app
+        by: dict[str, dict] = {}
+        for v in app.store.reviewer_verdicts(run.id, app.video.id):
+            by.setdefault(v.author, {})[(v.start_frame, v.end_frame)] = v.verdict
+        names = sorted(by)
+        if len(names) < 2:
+            text = f"Run {run.id}: {len(names)} reviewer{'' if len(names) == 1 else 's'} so far; two are needed to compare."
+        else:
+            lines = [f"Run {run.id}, reviewers' verdicts:"]
+            for i, a in enumerate(names):
+                for b in names[i + 1:]:
+                    agreement = verdict_agreement(by[a], by[b])
+                    kappa = "n/a" if agreement.kappa is None else f"{agreement.kappa:.2f}"
+                    lines.append(f"- **{a}** / **{b}**: {agreement.both} spans both judged, {agreement.same} alike, "
+                                 f"kappa {kappa}")
+            text = "\n".join(lines)
+        self.handles.verdicts.content = text
+        return text
