@@ -48,6 +48,19 @@ def test_similarity_colours_run_blue_to_red() -> None:
     assert rgb[4].tolist() == rgb[0].tolist() and rgb[5].tolist() == rgb[2].tolist()  # NaN -> -1, clipped
 
 
+def test_relative_colours_rank_the_similarities_of_this_frame() -> None:
+    from server.web.trajectory_view import relative_similarity_colors, similarity_scale_text
+
+    sims = np.array([0.97, 0.99, 0.98, 0.98, np.nan])  # a new drive: every cosine near 1
+    rgb = relative_similarity_colors(sims)
+    assert rgb[1].tolist() == similarity_colors(np.array([1.0]))[0].tolist()  # the most similar: red
+    assert rgb[4].tolist() == similarity_colors(np.array([-1.0]))[0].tolist()  # NaN: the least similar
+    assert rgb[2].tolist() == rgb[3].tolist()  # ties share a rank
+    assert relative_similarity_colors(np.array([0.5])).shape == (1, 3)
+    assert similarity_scale_text(sims) == ("Colours rank each point's similarity to this frame: blue 0.97 (least similar), "
+                                           "green 0.98 (median), red 0.99 (most similar).")
+
+
 def test_label_colours_use_category_colours_and_grey_for_no_label() -> None:
     rgb = label_colors(np.array([0, 2, -1, 9]), ["SR", "TR", "AT"], COLORS)
     assert rgb.tolist() == [[59, 130, 246], [239, 68, 68], list(NO_LABEL_RGB), list(NO_LABEL_RGB)]
@@ -148,6 +161,11 @@ def test_points_colours_marker_and_click(world) -> None:
     view = TrajectoryView.attach(session)
     assert view.handles.status.content == "Trajectory: gps · metres · 39/40 frames placed"
     assert len(view.frame_ids) == 39  # frame 39 lies after the last sample
+    assert view.handles.colour_by.value == COLOUR_MODES[0]  # relative by default: ranks, with the scale shown
+    relative = np.asarray(view._points.colors)
+    assert (relative[:20] == relative[0]).all() and relative[0].tolist() != relative[25].tolist()
+    assert view.handles.scale.content.startswith("Colours rank each point's similarity to this frame: blue -1.00")
+    view.handles.colour_by.value = COLOUR_MODES[3]  # the absolute scale
     colours = np.asarray(view._points.colors)
     assert colours[:10].tolist() == [[128, 0, 0]] * 10  # similar to frame 0: red
     assert colours[20:].tolist() == [[0, 0, 128]] * 19  # opposite: blue

@@ -30,7 +30,10 @@ from .session import ClientSession
 
 log = logging.getLogger(__name__)
 
-COLOUR_MODES = ("Similarity to this frame", "Predicted label", "Reference label")
+# The relative similarity scale is the default: on a drive the run never saw almost every frame is
+# similar to every other (cosines near 1), so an absolute scale paints the whole track red.
+COLOUR_MODES = ("Similarity to this frame (relative)", "Predicted label", "Reference label", "Similarity to this frame (-1 to 1)")
+SIMILARITY_MODES = (COLOUR_MODES[0], COLOUR_MODES[3])
 PICK_RADIUS_FRACTION = 0.05  # a click counts when within 5 % of the track's extent of a point
 COLOUR_UPDATE_MIN_S = 0.1  # similarity colours follow playback at most 10 times a second
 SOURCES_WITHOUT_SCALE = ("odometry", "visual odometry", "vo")
@@ -51,6 +54,29 @@ def similarity_colors(sims: np.ndarray) -> np.ndarray:
     levels = np.round((s + 1.0) * 127.5).astype(np.uint8)
     bgr = cv2.applyColorMap(levels.reshape(-1, 1), cv2.COLORMAP_JET).reshape(-1, 3)
     return np.ascontiguousarray(bgr[:, ::-1])
+
+
+def relative_similarity_colors(sims: np.ndarray) -> np.ndarray:
+    """(N,) similarities -> (N, 3) uint8 RGB by their rank among themselves: the least similar
+    point blue, the most similar red, the median green (ties share their mean rank; NaN counts
+    as the least similar), as the paper's Fig. 5d contrasts a drive whatever its range."""
+    s = np.nan_to_num(np.asarray(sims, np.float64), nan=-np.inf)
+    if s.size < 2:
+        return similarity_colors(np.ones(s.size))
+    ordered = np.sort(s)
+    rank = (np.searchsorted(ordered, s, "left") + np.searchsorted(ordered, s, "right") - 1) / 2.0
+    return similarity_colors(2.0 * rank / (s.size - 1) - 1.0)
+
+
+def similarity_scale_text(sims: np.ndarray) -> str:
+    """What the relative colours stand for on this frame: the similarities at blue, green and red."""
+    s = np.asarray(sims, np.float64)
+    s = s[np.isfinite(s)]
+    if s.size == 0:
+        return ""
+    low, mid, high = np.percentile(s, [0, 50, 100])
+    return (f"Colours rank each point's similarity to this frame: blue {low:.2f} (least similar), green "
+            f"{mid:.2f} (median), red {high:.2f} (most similar).")
 
 
 def label_colors(labels: np.ndarray, codes: Sequence[str], colors: dict[str, str]) -> np.ndarray:
@@ -132,6 +158,7 @@ class TrajectoryHandles:
     colour_by: viser.GuiDropdownHandle
     status: viser.GuiMarkdownHandle
     estimate: viser.GuiButtonHandle
+    scale: viser.GuiMarkdownHandle
 
 
 @dataclass
@@ -187,7 +214,8 @@ class TrajectoryView:
             status = gui.add_markdown("")
             estimate = gui.add_button("Estimate trajectory from the video", hint="monocular visual odometry; scale unknown")
             estimate.on_click(lambda _: self.start_estimate())
-        self.handles = TrajectoryHandles(mode, status, estimate)
+            scale = gui.add_markdown("")
+        self.handles = TrajectoryHandles(mode, status, estimate, scale)
 
     def load_track(self) -> None:
         """Read the video's trajectory from the store and put it in the scene (or the no-track state)."""
@@ -291,7 +319,7 @@ class TrajectoryView:
             if self.session.app.store.trajectory(self.session.app.video.id) is not None:
                 self.load_track()
             return
-        if self.handles.colour_by.value != COLOUR_MODES[0]:
+        if self.handles.colour_by.value not in SIMILARITY_MODES:
             self.recolour()
 
     # -------------------------------------------------------------- colours and marker
@@ -313,7 +341,12 @@ class TrajectoryView:
         if self.embeddings is None:
             return np.full((len(self.frame_ids), 3), NO_LABEL_RGB, np.uint8)
         z = np.asarray(self.embeddings[self.frame_ids], np.float32)
-        return similarity_colors(z @ np.asarray(self.embeddings[self._frame], np.float32))
+        sims = z @ np.asarray(self.embeddings[self._frame], np.float32)
+        if mode == COLOUR_MODES[0]:
+            self.handles.scale.content = similarity_scale_text(sims)
+            return relative_similarity_colors(sims)
+        self.handles.scale.content = "Colours: similarity -1 blue, 0 green, 1 red."
+        return similarity_colors(sims)
 
     def recolour(self) -> None:
         """Recompute every point's colour now."""
@@ -334,7 +367,7 @@ class TrajectoryView:
         self._marker.visible = xy is not None
         if xy is not None:
             self._marker.position = (float(xy[0]), float(xy[1]), 0.0)
-        if self.handles.colour_by.value == COLOUR_MODES[0] and self.embeddings is not None:
+        if self.handles.colour_by.value in SIMILARITY_MODES and self.embeddings is not None:
             self._pending.set()
 
     def _colour_worker(self) -> None:
