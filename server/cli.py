@@ -781,7 +781,7 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
 
 
 def cmd_suggest(args: argparse.Namespace) -> int:
-    from annotator.method.suggestions import suggest_anchors
+    from annotator.method.suggestions import driver_lag, suggest_anchors
 
     store, _ = open_data(args)
     with store:
@@ -793,6 +793,7 @@ def cmd_suggest(args: argparse.Namespace) -> int:
         anchors = store.anchors(video.id)
         suggestions = suggest_anchors(pred.label_index, anchors, list(pred.codes), window=window,
                                       min_frames=max(1, int(round(args.min_seconds * video.fps))))
+        lag, matched = driver_lag(pred.label_index, anchors, int(round(video.fps)))
         if args.accept:
             adds = [Anchor(s.frame, s.label) for s in suggestions if s.kind == "add"]
             if adds:
@@ -807,6 +808,9 @@ def cmd_suggest(args: argparse.Namespace) -> int:
     note = f"; the {adds} added as anchors (one undo step)" if args.accept and adds else ""
     print(f"run {args.run} on video {video.id}: {adds} changes without an anchor within ±{args.window:g} s, "
           f"{len(suggestions) - adds} anchors on no predicted change{note}", file=sys.stderr)
+    if lag is not None:
+        print(f"the driver's lag: anchors lie a median {lag / video.fps:+.2f} s from the run's nearest change "
+              f"({matched} anchors with one within 1 s)", file=sys.stderr)
     return 0
 
 

@@ -174,6 +174,16 @@ def test_r_and_t_nudge_the_anchor_at_or_before_the_frame_one_undo_step_each(page
     assert anchors(app) == [(10, "SR"), (11, "TR")]  # each nudge one undo step
     keys = {label: (c.hotkey, c.modifier) for label, c in page.commands.items()}
     assert keys["Nudge anchor 1 frame later"] == ("T", None) and keys["Nudge anchor 10 frames earlier"] == ("R", "shift")
+    press(page, "Snap anchor to the run's change")
+    assert page.status == "snapping needs a run's labels of this video: train one, or label this video with one"
+    run = app.store.create_run(app.video.id, "fast", {})
+    labels = [0] * 14 + [1] * (page.n_frames - 14)  # the run's change at 14, the anchor at 11
+    app.store.put_predictions(run.id, app.video.id, labels, [[0.0, 0.0]] * page.n_frames, codes=["SR", "TR"])
+    page.set_review_run(app.store.get_run(run.id))
+    page.player.slider.value = 12
+    settle(page)
+    press(page, "Snap anchor to the run's change")
+    assert anchors(app) == [(10, "SR"), (14, "TR")] and page.frame == 14
 
 
 def test_play_pause_follows_the_clock_and_stops_at_the_end(page) -> None:

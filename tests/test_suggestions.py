@@ -30,3 +30,14 @@ def test_changes_without_an_anchor_are_suggested_and_anchors_on_no_change_are_fl
 def test_matches_within_a_window() -> None:
     assert matches_within([10, 20, 31], [12, 30], window=2) == [True, False, True]
     assert matches_within([5], [], window=2) == [False]
+
+
+def test_the_nearest_change_and_the_drivers_lag() -> None:
+    from annotator.method.suggestions import driver_lag, nearest_change
+
+    pred = np.array([0] * 10 + [1] * 10 + [2] * 10)  # changes at 10 and 20
+    assert nearest_change(pred, 13, window=5) == 10 and nearest_change(pred, 15, window=5) == 10  # ties: earlier
+    assert nearest_change(pred, 13, window=2) is None and nearest_change(pred, 13, window=5, low=11) is None
+    anchors = [Anchor(0, "SR"), Anchor(13, "TR"), Anchor(22, "AT")]  # 3 and 2 frames late
+    assert driver_lag(pred, anchors, window=5) == (2.5, 2)
+    assert driver_lag(pred, anchors[:1], window=5) == (None, 0)

@@ -60,3 +60,23 @@ def matches_within(frames: Sequence[int], targets: Sequence[int], window: int) -
     """For each of ``frames``, whether one of ``targets`` lies within ``window`` frames of it."""
     t = np.asarray(list(targets), dtype=np.int64)
     return [bool(t.size) and bool(np.min(np.abs(t - int(f))) <= window) for f in frames]
+
+
+def nearest_change(pred: np.ndarray, frame: int, window: int, low: int = 0, high: int | None = None) -> int | None:
+    """The predicted change (a frame whose label differs from the one before) nearest ``frame``
+    within ``window`` frames and inside ``low``..``high``; None when there is none."""
+    p = np.asarray(pred)
+    high = p.size - 1 if high is None else high
+    changes = np.flatnonzero(p[1:] != p[:-1]) + 1
+    changes = changes[(np.abs(changes - frame) <= window) & (changes >= low) & (changes <= high)]
+    if changes.size == 0:
+        return None
+    return int(changes[np.argmin(np.abs(changes - frame) * 2 + (changes > frame))])  # ties: the earlier
+
+
+def driver_lag(pred: np.ndarray, anchors: Sequence[Anchor], window: int) -> tuple[float | None, int]:
+    """How late the driver marks changes, in frames: the median of (anchor - nearest predicted
+    change within ``window``) over the anchors after the first that have one; and how many had one."""
+    offsets = [a.frame - c for a in sorted(anchors, key=lambda a: a.frame)[1:]
+               if (c := nearest_change(pred, a.frame, window)) is not None]
+    return (float(np.median(offsets)) if offsets else None), len(offsets)

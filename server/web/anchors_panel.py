@@ -140,6 +140,7 @@ class AnchorPanel:
             ("Next anchor", "N", self.next_anchor),
             ("Nudge anchor 1 frame earlier", "R", lambda: self.nudge(-1)),
             ("Nudge anchor 1 frame later", "T", lambda: self.nudge(1)),
+            ("Snap anchor to the run's change", "H", self.snap_to_change),
         ]
         keys += [(f"Drop anchor with category {i}", str(i), (lambda i=i: self.drop_anchor_by_index(i))) for i in range(1, 10)]
         for label, key, action in keys:
@@ -282,6 +283,35 @@ class AnchorPanel:
             raise AppError(f"the anchor at frame {source} cannot move {'earlier' if by < 0 else 'later'}: {limit} is next to it")
         store.move_anchor(video_id, source, target, author)
         self._commit(f"nudged the anchor at frame {source} to frame {target}", select=target)
+        self.session.seek(target)
+
+    def snap_to_change(self) -> None:
+        """Move the anchor at or before the current frame to the nearest change of the reviewed
+        run's labels within ±1 s (not past its neighbours), one undo step."""
+        from annotator.method.suggestions import nearest_change
+
+        store, video_id, author = self._edit
+        run = self.session.review_run
+        pred = None if run is None else store.predictions(run.id, video_id)
+        if pred is None:
+            raise AppError("snapping needs a run's labels of this video: train one, or label this video with one")
+        frame = self.session.frame
+        anchors = self.session.snapshot.anchors
+        earlier = [i for i, a in enumerate(anchors) if a.frame <= frame]
+        if not earlier:
+            raise AppError(f"no anchor at or before frame {frame}: expected one to snap")
+        i = earlier[-1]
+        low = anchors[i - 1].frame + 1 if i > 0 else 0
+        high = anchors[i + 1].frame - 1 if i + 1 < len(anchors) else self.session.n_frames - 1
+        source = anchors[i].frame
+        window = int(round(self.session.app.video.fps))
+        target = nearest_change(pred.label_index, source, window, low, high)
+        if target is None:
+            raise AppError(f"run {run.id} changes label nowhere within 1 s of the anchor at frame {source}")
+        if target == source:
+            raise AppError(f"the anchor at frame {source} is already on run {run.id}'s change")
+        store.move_anchor(video_id, source, target, author)
+        self._commit(f"snapped the anchor at frame {source} to run {run.id}'s change at frame {target}", select=target)
         self.session.seek(target)
 
     def delete_at_or_before(self) -> None:
