@@ -18,6 +18,7 @@ from server.runs.paths import DataDir
 from server.runs.pipeline import embeddings_path
 from server.web.trajectory_view import (
     COLOUR_MODES,
+    VIEWS,
     TrackGeometry,
     TrajectoryView,
     frame_positions,
@@ -185,6 +186,21 @@ def test_points_colours_marker_and_click(world) -> None:
     view._on_click(SimpleNamespace(client_id=0, ray_origin=(0.0, 30.0, 50.0), ray_direction=(0.0, 0.0, -1.0)))
     assert session.seeks == [12]
 
+    # The embedding map: the run's embeddings on two axes; the two directions of z land apart.
+    view.handles.show.value = VIEWS[1]
+    assert view.source == "embedding map" and len(view.frame_ids) == N
+    assert view.handles.status.content.startswith(f"Embedding map: the run's {N} frame embeddings")
+    xy = view.geometry.positions
+    assert np.allclose(xy[:20], xy[0]) and np.allclose(xy[20:], xy[20]) and abs(xy[0, 0] - xy[20, 0]) == pytest.approx(100.0)
+    centre = view.geometry.centre
+    view._on_click(SimpleNamespace(client_id=0, ray_origin=(xy[25, 0] - centre[0], xy[25, 1] - centre[1], 50.0),
+                                   ray_direction=(0.0, 0.0, -1.0)))
+    assert session.seeks[-1] >= 20  # a frame of that cluster
+    view.handles.colour_by.value = COLOUR_MODES[4]  # doubt: this run stored no confidence, so grey
+    assert np.asarray(view._points.colors)[0].tolist() == list(NO_LABEL_RGB)
+    view.handles.show.value = VIEWS[0]
+    assert view.source == "gps" and len(view.frame_ids) == 39
+
     session.run_listeners[0](None)  # no model: similarity mode greys out, status says why
     view.handles.colour_by.value = COLOUR_MODES[0]
     assert np.asarray(view._points.colors)[0].tolist() == list(NO_LABEL_RGB)
@@ -218,3 +234,20 @@ def test_estimate_button_fills_a_missing_track_by_visual_odometry(tmp_path: Path
     finally:
         store.close()
         server.stop()
+
+
+def test_the_embedding_map_lays_frames_on_their_two_principal_axes() -> None:
+    from server.web.trajectory_view import MAP_EXTENT, doubt_colors, embedding_map_positions
+
+    rng = np.random.default_rng(0)
+    z = np.zeros((6, 4))
+    z[:3, 0], z[3:, 0] = 1.0, -1.0  # the first axis: two groups
+    z[:, 1] = [0.1, 0.0, -0.1, 0.1, 0.0, -0.1]  # the second: a small spread within each
+    z += rng.normal(0, 1e-9, z.shape)
+    xy = embedding_map_positions(z)
+    assert xy.shape == (6, 2) and np.ptp(xy[:, 0]) == pytest.approx(MAP_EXTENT)
+    assert (np.sign(xy[:3, 0]) != np.sign(xy[3:, 0])).all()  # the two groups on either side
+    assert np.ptp(xy[:, 1]) == pytest.approx(MAP_EXTENT * 0.2 / 2.0, rel=1e-3)
+    assert embedding_map_positions(np.zeros((1, 4))).shape == (1, 2)
+    assert doubt_colors(np.array([1.0, 0.0]), 2).tolist() == [[0, 0, 128], [128, 0, 0]]
+    assert doubt_colors(None, 2).tolist() == [list(NO_LABEL_RGB)] * 2

@@ -32,7 +32,10 @@ log = logging.getLogger(__name__)
 
 # The relative similarity scale is the default: on a drive the run never saw almost every frame is
 # similar to every other (cosines near 1), so an absolute scale paints the whole track red.
-COLOUR_MODES = ("Similarity to this frame (relative)", "Predicted label", "Reference label", "Similarity to this frame (-1 to 1)")
+COLOUR_MODES = ("Similarity to this frame (relative)", "Predicted label", "Reference label", "Similarity to this frame (-1 to 1)",
+                "Doubt (1 - confidence)")
+VIEWS = ("Trajectory", "Embedding map (PCA)")  # what the points' positions are: the drive, or the run's embeddings
+MAP_EXTENT = 100.0  # the embedding map's larger side, in scene units
 SIMILARITY_MODES = (COLOUR_MODES[0], COLOUR_MODES[3])
 PICK_RADIUS_FRACTION = 0.05  # a click counts when within 5 % of the track's extent of a point
 COLOUR_UPDATE_MIN_S = 0.1  # similarity colours follow playback at most 10 times a second
@@ -77,6 +80,33 @@ def similarity_scale_text(sims: np.ndarray) -> str:
     low, mid, high = np.percentile(s, [0, 50, 100])
     return (f"Colours rank each point's similarity to this frame: blue {low:.2f} (least similar), green "
             f"{mid:.2f} (median), red {high:.2f} (most similar).")
+
+
+def embedding_map_positions(z: np.ndarray) -> np.ndarray:
+    """(N, 2) positions of a run's frame embeddings (N, D) on their first two principal axes (the
+    paper's Fig. 4), scaled so the map's larger side is MAP_EXTENT; each axis' sign is fixed (its
+    largest loading positive) so a map does not flip between two runs that see alike."""
+    from annotator.method.features import principal_axes
+
+    x = np.asarray(z, np.float64)
+    if x.shape[0] < 2:
+        return np.zeros((x.shape[0], 2))
+    x = x - x.mean(axis=0)
+    k = min(2, x.shape[1], x.shape[0])
+    _, axes = principal_axes(x, k)
+    axes = axes * np.sign(axes[np.argmax(np.abs(axes), axis=0), np.arange(k)])
+    xy = x @ axes
+    if k == 1:
+        xy = np.column_stack([xy, np.zeros(len(xy))])
+    span = float(np.max(xy.max(axis=0) - xy.min(axis=0)))
+    return xy * (MAP_EXTENT / span if span > 1e-12 else 1.0)
+
+
+def doubt_colors(confidence: np.ndarray | None, n: int) -> np.ndarray:
+    """(N, 3) uint8: 1 - confidence on the jet scale (sure blue, unsure red); grey without one."""
+    if confidence is None:
+        return np.full((n, 3), NO_LABEL_RGB, np.uint8)
+    return similarity_colors(2.0 * (1.0 - np.asarray(confidence, np.float64)) - 1.0)
 
 
 def label_colors(labels: np.ndarray, codes: Sequence[str], colors: dict[str, str]) -> np.ndarray:
@@ -159,6 +189,7 @@ class TrajectoryHandles:
     status: viser.GuiMarkdownHandle
     estimate: viser.GuiButtonHandle
     scale: viser.GuiMarkdownHandle
+    show: viser.GuiDropdownHandle
 
 
 @dataclass
@@ -172,6 +203,7 @@ class TrajectoryView:
     embeddings: np.ndarray | None = None
     predicted: np.ndarray | None = None
     predicted_codes: tuple[str, ...] = ()
+    confidence: np.ndarray | None = None
     handles: TrajectoryHandles | None = None
     _points: Any = None
     _marker: Any = None
@@ -209,28 +241,44 @@ class TrajectoryView:
     def _build_gui(self) -> None:
         gui = self.session.gui
         with gui.add_folder("Trajectory", expand_by_default=True):
+            show = gui.add_dropdown("Show", VIEWS, initial_value=VIEWS[0],
+                                    hint="the drive, or the run's frame embeddings on their two principal axes")
+            show.on_update(lambda _: self.load_track())
             mode = gui.add_dropdown("Colour by", COLOUR_MODES, initial_value=COLOUR_MODES[0])
             mode.on_update(lambda _: self.recolour())
             status = gui.add_markdown("")
             estimate = gui.add_button("Estimate trajectory from the video", hint="monocular visual odometry; scale unknown")
             estimate.on_click(lambda _: self.start_estimate())
             scale = gui.add_markdown("")
-        self.handles = TrajectoryHandles(mode, status, estimate, scale)
+        self.handles = TrajectoryHandles(mode, status, estimate, scale, show)
 
     def load_track(self) -> None:
-        """Read the video's trajectory from the store and put it in the scene (or the no-track state)."""
+        """Put the points in the scene: the video's trajectory from the store (or the no-track
+        state), or with Show = embedding map, the run's embeddings on their principal axes."""
         app = self.session.app
-        track = app.store.trajectory(app.video.id)
-        if track is None or len(track.frames) == 0:
-            self.geometry, self.source = None, None
-            self._update_status()
-            return
-        positions = frame_positions(track.frames, track.x, track.y, app.cache.n_frames)
+        for node in (self._points, self._marker):
+            if node is not None:
+                node.remove()
+        self._points = self._marker = None
+        if self.handles is not None and self.handles.show.value == VIEWS[1]:
+            if self.embeddings is None:
+                self.geometry, self.source = None, None
+                self.handles.status.content = "The embedding map needs a trained model's embeddings of this video."
+                return
+            positions, source = embedding_map_positions(np.asarray(self.embeddings, np.float32)), "embedding map"
+        else:
+            track = app.store.trajectory(app.video.id)
+            if track is None or len(track.frames) == 0:
+                self.geometry, self.source = None, None
+                self._update_status()
+                return
+            positions = frame_positions(track.frames, track.x, track.y, app.cache.n_frames)
+            source = track.source
         if not np.isfinite(positions).any():
             self.geometry, self.source = None, None
             self._update_status()
             return
-        self.geometry, self.source = TrackGeometry.of(positions), track.source
+        self.geometry, self.source = TrackGeometry.of(positions), source
         points, self.frame_ids = self.geometry.scene_points()
         size = self.geometry.extent / 250
         self._points = self.scene.add_point_cloud(
@@ -289,6 +337,10 @@ class TrajectoryView:
         client.camera.up_direction = (0.0, 1.0, 0.0)
 
     def _update_status(self) -> None:
+        if self.source == "embedding map":
+            self.handles.status.content = (f"Embedding map: the run's {len(self.frame_ids)} frame embeddings on their two "
+                                           "principal axes (the paper's Fig. 4); a click goes to the nearest frame")
+            return
         n_known = 0 if self.frame_ids is None or self.geometry is None else len(self.frame_ids)
         self.handles.status.content = trajectory_status(
             self.source, n_known, self.session.app.cache.n_frames, self.embeddings is not None
@@ -299,7 +351,7 @@ class TrajectoryView:
     def set_run(self, run: Any) -> None:
         """Use ``run``'s embeddings and predictions for this video (None: no model yet)."""
         app = self.session.app
-        self.embeddings, self.predicted, self.predicted_codes = None, None, ()
+        self.embeddings, self.predicted, self.predicted_codes, self.confidence = None, None, (), None
         if run is not None and getattr(run, "status", None) == "done":
             from server.runs.pipeline import embeddings_path  # server wiring: the run folder layout
 
@@ -309,7 +361,11 @@ class TrajectoryView:
             pred = app.store.predictions(run.id, app.video.id)
             if pred is not None:
                 self.predicted, self.predicted_codes = np.asarray(pred.label_index), tuple(pred.codes)
-        self._update_status()
+                self.confidence = None if pred.confidence is None else np.asarray(pred.confidence)
+        if self.handles.show.value == VIEWS[1]:
+            self.load_track()  # the map is made of this run's embeddings (and says so when there are none)
+        else:
+            self._update_status()
         self.recolour()
 
     def on_snapshot(self, _snapshot: Any) -> None:
@@ -331,6 +387,9 @@ class TrajectoryView:
         app = self.session.app
         snapshot = app.snapshot
         colors = {c.code: c.color for c in snapshot.categories} if snapshot is not None else {}
+        if mode == COLOUR_MODES[4]:
+            self.handles.scale.content = "Colours: the run's doubt of each frame's label, sure blue, unsure red."
+            return doubt_colors(None if self.confidence is None else self.confidence[self.frame_ids], len(self.frame_ids))
         if mode == COLOUR_MODES[1] and self.predicted is not None:
             return label_colors(self.predicted[self.frame_ids], self.predicted_codes, colors)
         if mode == COLOUR_MODES[2] or (mode == COLOUR_MODES[1] and self.predicted is None):
