@@ -112,6 +112,14 @@ def training_videos(store: Store, refs: list[str], all_anchored: bool) -> list[V
     return videos
 
 
+def predictions_of(store: Store, run_id: int, video: Video):
+    """Run ``run_id``'s stored labels of ``video``, or CliError saying how to make them."""
+    pred = store.predictions(run_id, video.id)
+    if pred is None:
+        raise CliError(f"run {run_id} has no predictions for video {video.id}; run: scenemark predict {run_id} {video.id}")
+    return pred
+
+
 def format_duration(frames: int, fps: float) -> str:
     seconds = frames / fps if fps else 0.0
     return f"{int(seconds // 60)}:{seconds % 60:05.2f}"
@@ -390,9 +398,7 @@ def cmd_predictions_export(args: argparse.Namespace) -> int:
     store, _ = open_data(args)
     with store:
         video = video_ref(store, args.video)
-        pred = store.predictions(args.run, video.id)
-        if pred is None:
-            raise CliError(f"run {args.run} has no predictions for video {video.id}; run: scenemark predict {args.run} {video.id}")
+        pred = predictions_of(store, args.run, video)
         text = export_predictions(
             args.format,
             frames=pred.frames,
@@ -786,9 +792,7 @@ def cmd_suggest(args: argparse.Namespace) -> int:
     store, _ = open_data(args)
     with store:
         video = video_ref(store, args.video)
-        pred = store.predictions(args.run, video.id)
-        if pred is None:
-            raise CliError(f"run {args.run} has no labels for video {video.id}; run: scenemark predict {args.run} {video.id}")
+        pred = predictions_of(store, args.run, video)
         window = int(round(args.window * video.fps))
         anchors = store.anchors(video.id)
         suggestions = suggest_anchors(pred.label_index, anchors, list(pred.codes), window=window,

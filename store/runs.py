@@ -385,25 +385,21 @@ class RunTable:
 
     def reviewer_verdicts(self, run_id: int, video_id: int | None = None) -> list[Verdict]:
         """Every reviewer's own verdicts of a run (optionally on one video), by video, span and author."""
-        with self._read() as conn:
-            run = self._run(conn, run_id)
-            sql, params = "SELECT * FROM reviewer_verdicts WHERE run_id = ?", [run.id]
-            if video_id is not None:
-                sql += " AND video_id = ?"
-                params.append(self._video_by_id(conn, video_id).id)
-            rows = self._rows(conn, sql + " ORDER BY video_id, start_frame, end_frame, author COLLATE NOCASE", params)
-            return [Verdict(**{k: row[k] for k in Verdict.__dataclass_fields__}) for row in rows]
+        return self._verdict_rows("reviewer_verdicts", run_id, video_id, ", author COLLATE NOCASE")
 
     def verdicts(self, run_id: int, video_id: int | None = None) -> list[Verdict]:
         """A run's verdicts (optionally on one video), by video and start frame."""
+        return self._verdict_rows("verdicts", run_id, video_id, "")
+
+    def _verdict_rows(self, table: str, run_id: int, video_id: int | None, then_by: str) -> list[Verdict]:
         with self._read() as conn:
             run = self._run(conn, run_id)
-            sql, params = "SELECT * FROM verdicts WHERE run_id = ?", [run.id]
+            sql, params = f"SELECT * FROM {table} WHERE run_id = ?", [run.id]
             if video_id is not None:
                 sql += " AND video_id = ?"
                 params.append(self._video_by_id(conn, video_id).id)
-            rows = self._rows(conn, sql + " ORDER BY video_id, start_frame, end_frame", params)
-            return [Verdict(**dict(row)) for row in rows]
+            rows = self._rows(conn, sql + f" ORDER BY video_id, start_frame, end_frame{then_by}", params)
+            return [Verdict(**{k: row[k] for k in Verdict.__dataclass_fields__}) for row in rows]
 
     @staticmethod
     def _span(video: Video, start_frame: Any, end_frame: Any) -> tuple[int, int]:

@@ -262,20 +262,25 @@ class AnchorPanel:
         removed = store.delete_anchor(video_id, self.selected_frame(), author)
         self._commit(f"deleted the anchor at frame {removed.frame} ({removed.label})")
 
+    def _anchor_and_room(self, verb: str) -> tuple[int, int, int]:
+        """The anchor at or before the current frame, and the first and last frame it may move to
+        without reaching a neighbour: (its frame, low, high); AppError when there is none."""
+        frame = self.session.frame
+        anchors = self.session.snapshot.anchors
+        earlier = [i for i, a in enumerate(anchors) if a.frame <= frame]
+        if not earlier:
+            raise AppError(f"no anchor at or before frame {frame}: expected one to {verb}")
+        i = earlier[-1]
+        low = anchors[i - 1].frame + 1 if i > 0 else 0
+        high = anchors[i + 1].frame - 1 if i + 1 < len(anchors) else self.session.n_frames - 1
+        return anchors[i].frame, low, high
+
     def nudge(self, by: int) -> None:
         """Move the anchor at or before the current frame ``by`` frames (one undo step), stopping
         short of its neighbours and the video's ends; the cursor follows it, so the next press moves
         the same anchor."""
         store, video_id, author = self._edit
-        frame = self.session.frame
-        anchors = self.session.snapshot.anchors
-        earlier = [i for i, a in enumerate(anchors) if a.frame <= frame]
-        if not earlier:
-            raise AppError(f"no anchor at or before frame {frame}: expected one to nudge")
-        i = earlier[-1]
-        low = anchors[i - 1].frame + 1 if i > 0 else 0
-        high = anchors[i + 1].frame - 1 if i + 1 < len(anchors) else self.session.n_frames - 1
-        source = anchors[i].frame
+        source, low, high = self._anchor_and_room("nudge")
         target = min(max(source + int(by), low), high)
         if target == source:
             limit = "the start of the video" if target == 0 else "the end of the video" \
@@ -295,15 +300,7 @@ class AnchorPanel:
         pred = None if run is None else store.predictions(run.id, video_id)
         if pred is None:
             raise AppError("snapping needs a run's labels of this video: train one, or label this video with one")
-        frame = self.session.frame
-        anchors = self.session.snapshot.anchors
-        earlier = [i for i, a in enumerate(anchors) if a.frame <= frame]
-        if not earlier:
-            raise AppError(f"no anchor at or before frame {frame}: expected one to snap")
-        i = earlier[-1]
-        low = anchors[i - 1].frame + 1 if i > 0 else 0
-        high = anchors[i + 1].frame - 1 if i + 1 < len(anchors) else self.session.n_frames - 1
-        source = anchors[i].frame
+        source, low, high = self._anchor_and_room("snap")
         window = int(round(self.session.app.video.fps))
         target = nearest_change(pred.label_index, source, window, low, high)
         if target is None:
