@@ -170,7 +170,7 @@ def test_r_and_t_nudge_the_anchor_at_or_before_the_frame_one_undo_step_each(page
     assert page.status == "the anchor at frame 11 cannot move earlier: the anchor at frame 10 is next to it"
     press(page, "Nudge anchor 10 frames later")
     assert anchors(app) == [(10, "SR"), (21, "TR")]
-    app.store.undo(app.video.id)
+    press(page, "Undo")
     assert anchors(app) == [(10, "SR"), (11, "TR")]  # each nudge one undo step
     keys = {label: (c.hotkey, c.modifier) for label, c in page.commands.items()}
     assert keys["Nudge anchor 1 frame later"] == ("T", None) and keys["Nudge anchor 10 frames earlier"] == ("R", "shift")
