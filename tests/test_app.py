@@ -258,6 +258,41 @@ def test_timeline_strip_shows_segments_ticks_flag_and_cursor(page, app) -> None:
     assert tuple(strip[5, 0]) == timeline.CURSOR_CORE_RGB and tuple(strip[5, col(45) + 3]) == AT
 
 
+def test_zoom_narrows_the_strips_and_the_frame_slider_and_follows_the_cursor(page, app) -> None:
+    drop_at(page, 12, "SR")
+    drop_at(page, 30, "AT")  # the cursor is at 30
+    press(page, "Zoom in")  # 59 frames -> 30, the cursor keeps its place on the strip
+    assert page.view == (15, 45)
+    assert (page.player.slider.min, page.player.slider.max, page.player.zoom.value) == (15, 45, (15, 45))
+    assert slider_marks_of(page.player.slider) == [(15.0, "15"), (30.0, None), (45.0, "45")]
+    strip = page.player.timeline.image
+    col = lambda frame: timeline.frame_column(frame, N, view=(15, 45))  # noqa: E731
+    assert tuple(strip[5, 0]) == SR and tuple(strip[5, col(30)]) == timeline.CURSOR_CORE_RGB
+    assert tuple(strip[5, col(30) + 40]) == AT  # 33 columns a frame now: the frames past 30
+    press(page, "Zoom in")  # 15 frames is under the narrowest view: widened to 20
+    assert page.view[1] - page.view[0] == 19 and timeline.in_view(30, page.view)
+    # A seek outside the view pans it (same span), the frame a tenth of the way in.
+    page.seek(55)
+    settle(page)
+    assert page.view == (40, 59) and page.player.slider.value == 55
+    # The Zoom range, moved by the browser: the current frame moves into the new view.
+    page.player.zoom.value = (0, 29)
+    settle(page)
+    assert page.view == (0, 29) and page.frame == 29 and shown_barcode(page) == 29
+    press(page, "Whole video")
+    assert page.view == (0, N - 1) and page.player.slider.max == N - 1 and page.player.zoom.value == (0, N - 1)
+    press(page, "Zoom out")
+    assert page.view == (0, N - 1)  # never wider than the video
+
+
+def test_speed_keys_step_through_the_speeds(page) -> None:
+    press(page, "Faster playback")
+    assert page.speed == 2.0 and page.player.speed.value == "2x"
+    for _ in range(4):
+        press(page, "Slower playback")
+    assert page.speed == 0.25
+
+
 def test_select_go_move_relabel_delete(page, app) -> None:
     drop_at(page, 10, "SR")
     drop_at(page, 40, "TR")
@@ -503,6 +538,33 @@ def test_timeline_geometry_is_exact() -> None:
     assert [tuple(p) for p in strip[7]] == [grey] * 4 + [flag] * 5
     with pytest.raises(timeline.TimelineError, match="anchor at frame 7: expected 0..4"):
         timeline.render_static([Anchor(7, "A")], 5, {}, width=9, height=6)
+
+
+def test_timeline_geometry_of_a_zoomed_view_is_exact() -> None:
+    view = (5, 10)
+    assert timeline.column_frames(11, 6, view).tolist() == [5, 6, 7, 8, 9, 10]
+    assert timeline.column_frames(11, 11, view).tolist() == [5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10]
+    assert [timeline.frame_column(k, 11, 11, view) for k in range(5, 11)] == [0, 2, 4, 6, 8, 10]
+    with pytest.raises(timeline.TimelineError, match="frame 4: outside the view 5..10"):
+        timeline.frame_column(4, 11, 11, view)
+    with pytest.raises(timeline.TimelineError, match="view 5..11: expected frames 0 <= first <= last <= 10"):
+        timeline.column_frames(11, 6, (5, 11))
+    blue, red, grey = (0, 0, 255), (255, 0, 0), timeline.NO_LABEL_RGB
+    tick, ghost = timeline.TICK_RGB, timeline.GHOST_RGB
+    strip = timeline.render_static([Anchor(2, "A"), Anchor(7, "B")], 11, {"A": "#0000ff", "B": "#ff0000"}, width=6,
+                                   height=8, view=view, ghosts=[(10, "add"), (7, "check"), (1, "add")])
+    # Frames 5..10, one a column: A until 7, B from it; the anchor at 2 and the ghost at 1 are out of view.
+    assert [tuple(p) for p in strip[7]] == [blue, blue, tick, red, red, red]
+    # The suggested anchor at 10: a dotted tick (even rows); the anchor at 7 a run sees no change at:
+    # a cap over its top 6 rows, 5 columns wide.
+    assert [tuple(strip[r, 5]) for r in range(8)] == [ghost, red] * 4
+    assert [tuple(p) for p in strip[1]] == [ghost] * 5 + [red]
+    assert [tuple(p) for p in strip[6]] == [blue, blue, tick, red, red, ghost]
+    cursor = timeline.draw_cursor(strip, 8, 11, view)
+    assert tuple(cursor[7, 3]) == timeline.CURSOR_CORE_RGB
+    assert np.array_equal(timeline.draw_cursor(strip, 3, 11, view), strip)  # out of view: no cursor
+    with pytest.raises(timeline.TimelineError, match="suggested anchor kind 'move'"):
+        timeline.render_static([], 11, {}, width=6, height=8, ghosts=[(3, "move")])
 
 
 def test_frame_time_text() -> None:

@@ -57,10 +57,13 @@ def show_jpeg(image: viser.GuiImageHandle, jpeg: bytes) -> None:
     image._data = jpeg
 
 
-def set_slider_marks(slider: viser.GuiSliderHandle, anchors: Sequence[Anchor], n_frames: int) -> None:
-    """Slider marks: the first and last frame labelled, one unlabelled mark per anchor in between."""
-    ends = (_messages.GuiSliderMark(0.0, "0"), _messages.GuiSliderMark(float(n_frames - 1), str(n_frames - 1)))
-    inner = tuple(_messages.GuiSliderMark(float(a.frame), None) for a in anchors if 0 < a.frame < n_frames - 1)
+def set_slider_marks(slider: viser.GuiSliderHandle, anchors: Sequence[Anchor], n_frames: int,
+                     view: tuple[int, int] | None = None) -> None:
+    """Slider marks over ``view`` (None: the whole video): its first and last frame labelled, one
+    unlabelled mark per anchor in between."""
+    first, last = (0, n_frames - 1) if view is None else view
+    ends = (_messages.GuiSliderMark(float(first), str(first)), _messages.GuiSliderMark(float(last), str(last)))
+    inner = tuple(_messages.GuiSliderMark(float(a.frame), None) for a in anchors if first < a.frame < last)
     slider._marks = (ends[0], *inner, ends[1])
 
 

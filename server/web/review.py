@@ -363,7 +363,8 @@ class ReviewPanel:
         verdicts = {span: v.verdict for span, v in self.hub.verdicts(run.id, app.video.id).items()}
         scores, table = self.hub.scores_and_table(data, verdicts)
         colors = self.session.snapshot.colors
-        strip = self.hub.strip(data, verdicts, colors, self.session.timeline.width, self.session.timeline.height)
+        width, height = self.session.timeline.width, self.session.timeline.height
+        strip = lambda view: self.hub.strip(data, verdicts, colors, width, height, view)  # noqa: E731 (redrawn per zoom)
         stale = stale_text(self.hub.staleness(run, data.revision), run.id) if run.trains_on(app.video.id) else (
             f"Run {run.id} was trained on another video; this video's anchors are only its reference."
         )

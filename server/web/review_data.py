@@ -205,7 +205,7 @@ class ReviewHub:
     # What every page would otherwise compute again on each fan-out, kept for the newest few keys.
     _inputs: Recent = field(default_factory=lambda: Recent(4), repr=False)
     _ds_cache: Recent = field(default_factory=lambda: Recent(256), repr=False)
-    _strip_cache: Recent = field(default_factory=lambda: Recent(8), repr=False)
+    _strip_cache: Recent = field(default_factory=lambda: Recent(32), repr=False)  # a few views per page
     _scores_cache: Recent = field(default_factory=lambda: Recent(8), repr=False)
     _stale_cache: Recent = field(default_factory=lambda: Recent(1), repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
@@ -284,17 +284,18 @@ class ReviewHub:
         return self._ds_cache.get_or_make((data.run.id, data.video_id, frame), lambda: frame_ds(data, frame))
 
     def strip(self, data: ReviewData, verdicts: Mapping[tuple[int, int], str], colors: Mapping[str, str], width: int,
-              height: int) -> np.ndarray:
-        """The prediction strip, drawn once for every page with the same review and size (read-only)."""
+              height: int, view: tuple[int, int] | None = None) -> np.ndarray:
+        """The prediction strip of the frames in ``view`` (None: all), drawn once for every page
+        with the same review, size and view (read-only)."""
         from .review_text import prediction_strip
 
         def draw() -> np.ndarray:
-            drawn = prediction_strip(data.pred, data.codes, colors, data.spans, verdicts, width, height)
+            drawn = prediction_strip(data.pred, data.codes, colors, data.spans, verdicts, width, height, view)
             drawn.setflags(write=False)
             return drawn
 
         key = (data.run.id, data.video_id, data.revision, tuple(sorted(verdicts.items())), tuple(sorted(colors.items())),
-               width, height)
+               width, height, None if view is None else tuple(view))
         return self._strip_cache.get_or_make(key, draw)
 
     def staleness(self, run: Run, revision: int) -> int:

@@ -16,7 +16,7 @@ from annotator.method.sampling import MIN_ANCHORS
 from store import Run
 
 from ..runs.jobs import JobProgress
-from .timeline import DEFAULT_HEIGHT, column_frames, frame_column
+from .timeline import DEFAULT_HEIGHT, View, check_view, column_frames, frame_column
 
 if TYPE_CHECKING:
     pass
@@ -140,20 +140,26 @@ def prediction_strip(
     verdicts: Mapping[tuple[int, int], str],
     width: int,
     height: int = DEFAULT_HEIGHT,
+    view: View | None = None,
 ) -> np.ndarray:
-    """The predicted-label strip, uint8 RGB (height, width, 3), with the reference strip's geometry.
+    """The predicted-label strip, uint8 RGB (height, width, 3), with the reference strip's geometry
+    over the frames of ``view`` (None: the whole video).
 
-    Column ``c`` shows the prediction of frame ``column_frames(n, width)[c]``; the bottom
-    VERDICT_BAND_ROWS rows mark each mismatch span from ``frame_column(start)`` to
-    ``frame_column(end)``: grey unreviewed, white AG, black FN.
+    Column ``c`` shows the prediction of frame ``column_frames(n, width, view)[c]``; the bottom
+    VERDICT_BAND_ROWS rows mark each mismatch span (its part inside the view) from
+    ``frame_column(start)`` to ``frame_column(end)``: grey unreviewed, white AG, black FN.
     """
     n = len(pred)
+    first, last = check_view(view, n)
     palette = np.asarray([hex_to_rgb(colors[c]) if c in colors else NO_LABEL_RGB for c in codes], np.uint8)
     strip = np.empty((height, width, 3), np.uint8)
-    strip[:] = palette[np.asarray(pred, np.int64)[column_frames(n, width)]]
+    strip[:] = palette[np.asarray(pred, np.int64)[column_frames(n, width, (first, last))]]
     band = {None: UNREVIEWED_RGB, "AG": AG_RGB, "FN": FN_RGB}
     for span in spans:
-        left, right = frame_column(span[0], n, width), frame_column(span[1], n, width)
+        start, end = max(span[0], first), min(span[1], last)
+        if start > end:
+            continue
+        left, right = frame_column(start, n, width, (first, last)), frame_column(end, n, width, (first, last))
         strip[height - VERDICT_BAND_ROWS :, left : right + 1] = band[verdicts.get(span)]
     return strip
 

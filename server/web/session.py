@@ -8,7 +8,8 @@ the public members below:
 
 - state: ``app``, ``gui``, ``client``, ``author`` (the name on this browser's edits), ``frame``, ``n_frames``, ``snapshot``, ``review_run``,
   ``player_tab`` (to add folders under the player), ``status``;
-- actions: ``seek``, ``step``, ``set_review_run``, ``set_lower_strip``, ``set_status``,
+- actions: ``seek``, ``step``, ``set_view`` / ``zoom`` (the frames the strips and the Frame slider
+  span), ``set_review_run``, ``set_lower_strip``, ``set_ghosts``, ``set_status``,
   ``commit`` (after a store write: every browser refreshes, this one says what happened),
   ``deliver`` (a file download);
 - wiring: ``attempt`` (run a user action: a ``UserError`` becomes a message), ``add_button``,
@@ -37,7 +38,7 @@ from . import gui as adapter
 from .player import SPEEDS, FrameNotifier, RenderLoop, format_frame_time
 from .snapshot import VideoSnapshot
 from .timeline import DEFAULT_WIDTH as TIMELINE_WIDTH
-from .timeline import TimelineRenderer, draw_cursor, stack_strips
+from .timeline import TimelineRenderer, View, draw_cursor, in_view, stack_strips, whole_view
 
 if TYPE_CHECKING:
     from .app import AnnotatorApp
@@ -50,6 +51,9 @@ PLAYER_PANEL_WIDTH = 680
 SEEK_OPTIONS = ("Start", "-10", "-1", "+1", "+10", "End")
 SEEK_DELTAS = {"-10": -10, "-1": -1, "+1": 1, "+10": 10}
 SPEED_OPTIONS = tuple(f"{s:g}x" for s in SPEEDS)
+ZOOM_OPTIONS = ("Zoom in", "Zoom out", "Whole video")
+ZOOM_FACTOR = 2.0  # one zoom step halves (or doubles) the frames in view
+MIN_ZOOM_FRAMES = 20  # the narrowest view: 50 strip columns a frame at the default width
 
 
 class AppError(UserError):
@@ -73,6 +77,8 @@ class PlayerHandles:
     image: viser.GuiImageHandle
     timeline: viser.GuiImageHandle
     slider: viser.GuiSliderHandle
+    zoom: viser.GuiMultiSliderHandle  # the frames in view, over the whole video
+    zoom_buttons: viser.GuiButtonGroupHandle
     frame_box: viser.GuiNumberHandle
     time: viser.GuiMarkdownHandle
     seek: viser.GuiButtonGroupHandle
@@ -116,7 +122,8 @@ class ClientSession:
     _snapshot: VideoSnapshot | None = field(default=None, repr=False)
     _closed: bool = field(default=False, repr=False)
     _review_run: Run | None = field(default=None, repr=False)
-    _lower_strip: np.ndarray | None = field(default=None, repr=False)  # static strip under the timeline
+    _lower_draw: Callable[[View], np.ndarray] | None = field(default=None, repr=False)  # draws the strip under the timeline
+    _lower_strip: np.ndarray | None = field(default=None, repr=False)  # ... as drawn for the current view
 
     def __post_init__(self) -> None:
         cache = self.app.cache
@@ -173,21 +180,109 @@ class ClientSession:
             except Exception:
                 log.exception("run listener failed for run %s", None if run is None else run.id)
 
-    def set_lower_strip(self, strip: np.ndarray | None) -> None:
-        """Show ``strip`` (same width as the timeline; e.g. the predicted labels) under the timeline strip."""
-        previous = self._lower_strip
-        if previous is strip or (previous is not None and strip is not None and np.array_equal(previous, strip)):
-            return  # each redraw re-encodes the strip for this browser: only when it changed
-        self._lower_strip = strip
+    def set_lower_strip(self, draw: Callable[[View], np.ndarray] | None) -> None:
+        """Show the strip ``draw(view)`` returns (same width as the timeline, e.g. the predicted
+        labels of the frames in view) under the timeline strip; it is drawn again when the view
+        changes. None removes it."""
+        strip = None if draw is None else draw(self.view)
+        with self._lock:
+            self._lower_draw = draw
+            previous = self._lower_strip
+            if previous is strip or (previous is not None and strip is not None and np.array_equal(previous, strip)):
+                return  # each redraw re-encodes the strip for this browser: only when it changed
+            self._lower_strip = strip
         self._refresh_timeline()
+
+    def set_ghosts(self, ghosts: list[tuple[int, str]]) -> None:
+        """Mark suggested anchors on the timeline: (frame, "add" | "check")."""
+        if self.timeline.set_ghosts(ghosts):
+            self._refresh_timeline()
+
+    # ------------------------------------------------------------------ the view (zoom)
+
+    @property
+    def view(self) -> View:
+        """The frames the strips and the Frame slider span: (first, last), the whole video unless zoomed."""
+        return self.timeline.view
+
+    def set_view(self, first: int, last: int, source: str = "other") -> None:
+        """Zoom the strips and the Frame slider to frames ``first``..``last`` (at least
+        MIN_ZOOM_FRAMES of them, or the whole video when shorter); the current frame moves into the
+        view when it lies outside. ``source`` "zoom": the Zoom slider asked, and is not written back."""
+        n = self.n_frames
+        if not 0 <= int(first) <= int(last) < n:
+            raise AppError(f"view {first}..{last}: expected frames 0 <= first <= last <= {n - 1}")
+        first, last = self._widened(int(first), int(last))
+        with self._seek_lock:
+            self._apply_view((first, last), write_zoom=source != "zoom")
+            frame = self.frame
+            if not in_view(frame, (first, last)):
+                self.seek(min(max(frame, first), last))
+
+    def zoom(self, factor: float) -> None:
+        """Show ``factor`` times fewer frames (a factor below 1 shows more), keeping the current frame
+        where it is on the strip."""
+        first, last = self.view
+        frame = min(max(self.frame, first), last)
+        span = last - first
+        new_span = min(max(int(round(span / factor)), 1), self.n_frames - 1)
+        offset = 0 if span == 0 else int(round((frame - first) * new_span / span))
+        start = min(max(frame - offset, 0), self.n_frames - 1 - new_span)
+        self.set_view(*self._widened(start, start + new_span))
+        first, last = self.view
+        self.set_status(f"showing frames {first}-{last} ({last - first + 1} of {self.n_frames})")
+
+    def _widened(self, first: int, last: int) -> View:
+        """``first..last`` widened (around its middle, inside the video) to MIN_ZOOM_FRAMES frames."""
+        n = self.n_frames
+        want = min(MIN_ZOOM_FRAMES, n) - 1
+        if last - first >= want:
+            return first, last
+        start = min(max((first + last - want) // 2, 0), n - 1 - want)
+        return start, start + want
+
+    def _apply_view(self, view: View, write_zoom: bool = True) -> bool:
+        """Redraw the strips for ``view`` and put the Frame slider's range (and marks) on it; True
+        when the view changed."""
+        if not self.timeline.set_view(view):
+            return False
+        with self._lock:
+            draw = self._lower_draw
+            self._lower_strip = None if draw is None else draw(view)
+        with self.writing() as open_:
+            if open_:
+                self._write_view(view, write_zoom)
+        self._refresh_timeline()
+        return True
+
+    def _write_view(self, view: View, write_zoom: bool) -> None:
+        p = self.player
+        first, last = view
+        frame = min(max(self.frame, first), last)
+        p.slider.min, p.slider.max = first, max(last, first + 1)  # a slider needs max > min
+        p.slider.value = frame
+        adapter.set_slider_marks(p.slider, self.snapshot.anchors, self.n_frames, view)
+        if write_zoom:
+            p.zoom.value = (first, last)
+
+    def _follow(self, frame: int) -> View | None:
+        """The view to switch to so ``frame`` is in it (same span; playback pages forward, leaving
+        a tenth of the view behind the frame), or None when it is in view already."""
+        first, last = self.view
+        if in_view(frame, (first, last)):
+            return None
+        span = last - first
+        start = frame - span // 10 if frame > last else frame - span + span // 10
+        start = min(max(start, 0), self.n_frames - 1 - span)
+        return start, start + span
 
     def _timeline_image(self, frame: int) -> np.ndarray:
         """The reference strip, and under it the lower strip (if any), both with the cursor at ``frame``."""
         reference = self.timeline.render(frame)
         lower = self._lower_strip
-        if lower is None:
+        if lower is None or lower.shape[1] != reference.shape[1]:
             return reference
-        return stack_strips(reference, draw_cursor(lower, frame, self.n_frames))
+        return stack_strips(reference, draw_cursor(lower, frame, self.n_frames, self.view))
 
     def _refresh_timeline(self) -> None:
         shown = self.loop.last_shown
@@ -306,8 +401,16 @@ class ClientSession:
             blank = np.zeros((cache.display_size[1], cache.display_size[0], 3), np.uint8)
             image = gui.add_image(blank, label=None, format="jpeg")
             timeline = gui.add_image(self.timeline.render(0), label=None, format="png")
-            slider = gui.add_slider("Frame", min=0, max=max(self.n_frames - 1, 1), step=1, initial_value=0)
+            slider = gui.add_slider("Frame", min=0, max=max(self.n_frames - 1, 1), step=1, initial_value=0,
+                                    hint="spans the frames in view: zoom with I / Shift+I or the Zoom range")
             slider.on_update(self.guarded(lambda: self._seek_to_control("slider")))
+            last = max(self.n_frames - 1, 1)
+            zoom = gui.add_multi_slider("Zoom", min=0, max=last, step=1, initial_value=(0, last),
+                                        min_range=min(MIN_ZOOM_FRAMES - 1, last),
+                                        hint="the frames the strips and the Frame slider show")
+            zoom.on_update(self.guarded(lambda: self.set_view(*sorted(int(v) for v in zoom.value[:2]), source="zoom")))
+            zoom_buttons = gui.add_button_group("View", ZOOM_OPTIONS)
+            zoom_buttons.on_click(lambda _: self.attempt(lambda: self._zoom_option(zoom_buttons.value)))
             box = gui.add_number("Go to frame", initial_value=0, min=0, max=self.n_frames - 1, step=1)
             box.on_update(self.guarded(lambda: self._seek_to_control("frame_box")))
             time = gui.add_markdown(format_frame_time(0, cache.fps))
@@ -319,7 +422,7 @@ class ClientSession:
         panel.dock_left()
         panel.set_width(PLAYER_PANEL_WIDTH)
         status = gui.add_markdown("Loading…")
-        return PlayerHandles(panel, tab, image, timeline, slider, box, time, seek, play, speed, status)
+        return PlayerHandles(panel, tab, image, timeline, slider, zoom, zoom_buttons, box, time, seek, play, speed, status)
 
     def _build_player_hotkeys(self) -> None:
         keys: list[tuple[str, str, str | None, Callable[[], None]]] = [
@@ -333,6 +436,11 @@ class ClientSession:
             ("Forward 10 frames (O)", "O", None, lambda: self.step(10)),
             ("First frame", "home", None, lambda: self.seek(0)),
             ("Last frame", "end", None, lambda: self.seek(self.n_frames - 1)),
+            ("Zoom in", "I", None, lambda: self.zoom(ZOOM_FACTOR)),
+            ("Zoom out", "I", "shift", lambda: self.zoom(1 / ZOOM_FACTOR)),
+            ("Whole video", "0", None, lambda: self._zoom_option("Whole video")),
+            ("Slower playback", "U", "shift", lambda: self.change_speed(-1)),
+            ("Faster playback", "O", "shift", lambda: self.change_speed(1)),
         ]
         for label, key, modifier, action in keys:
             self.add_hotkey(label, key, action, modifier)
@@ -342,6 +450,10 @@ class ClientSession:
     def _show(self, frame: int) -> None:
         """Put ``frame`` on screen (called only by the render loop thread)."""
         jpeg = self.app.cache.display_jpeg(frame)
+        follow = self._follow(frame)  # a frame outside the view (playback, a key, the frame box) pans it
+        if follow is not None and self.timeline.set_view(follow):
+            with self._lock:
+                self._lower_strip = None if self._lower_draw is None else self._lower_draw(follow)
         strip = self._timeline_image(frame)
         with self.writing() as open_:
             if not open_:
@@ -349,6 +461,8 @@ class ClientSession:
             if self.loop.playing:
                 self._target = frame
             p = self.player
+            if follow is not None:
+                self._write_view(follow, write_zoom=True)
             adapter.show_jpeg(p.image, jpeg)  # the cached JPEG bytes go out as they are
             p.timeline.image = strip
             # The control the user is moving is not written back: its value is already newer
@@ -390,7 +504,7 @@ class ClientSession:
         self.timeline.set_anchors(snapshot.anchors, snapshot.colors)
         # Anchor ticks on the slider itself: aligned with the seek control by construction (the
         # strip above spans the full panel width, the slider's track does not).
-        adapter.set_slider_marks(self.player.slider, snapshot.anchors, self.n_frames)
+        adapter.set_slider_marks(self.player.slider, snapshot.anchors, self.n_frames, self.view)
         for listener in list(self.snapshot_listeners):
             listener(snapshot)
 
@@ -439,6 +553,15 @@ class ClientSession:
         with self._seek_lock:  # two quick key presses on two pool threads must both count
             self.seek(min(self.n_frames - 1, max(0, self.frame + delta)))
 
+    def _zoom_option(self, option: str) -> None:
+        if option == "Zoom in":
+            self.zoom(ZOOM_FACTOR)
+        elif option == "Zoom out":
+            self.zoom(1 / ZOOM_FACTOR)
+        else:
+            self.set_view(*whole_view(self.n_frames))
+            self.set_status(f"showing the whole video ({self.n_frames} frames)")
+
     def _seek_option(self, option: str) -> None:
         if option == "Start":
             self.seek(0)
@@ -459,6 +582,12 @@ class ClientSession:
             start = 0 if self.frame >= self.n_frames - 1 else self.frame
             self.loop.play(start, self.speed)
             self.set_status(f"playing at {self.speed:g}x from frame {start}")
+
+    def change_speed(self, steps: int) -> None:
+        """Play ``steps`` speeds faster (negative: slower) along 0.25x … 4x, stopping at the ends."""
+        at = SPEEDS.index(self.speed) if self.speed in SPEEDS else SPEEDS.index(1.0)
+        self.set_speed(SPEEDS[min(max(at + steps, 0), len(SPEEDS) - 1)])
+        self.set_status(f"playback speed {self.speed:g}x")
 
     def set_speed(self, speed: float) -> None:
         """Playback speed, one of 0.25, 0.5, 1, 2, 4 times real time."""
