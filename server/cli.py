@@ -797,6 +797,18 @@ def cmd_suggest(args: argparse.Namespace) -> int:
         anchors = store.anchors(video.id)
         suggestions = suggest_anchors(pred.label_index, anchors, list(pred.codes), window=window,
                                       min_frames=max(1, int(round(args.min_seconds * video.fps))))
+        if args.restore:
+            restored = store.restore_suggestions(args.run, video.id)
+            print(f"offering again the {restored} suggestions of run {args.run} dismissed on video {video.id}", file=sys.stderr)
+        for frame in args.dismiss or ():
+            at = [s for s in suggestions if s.frame == frame]
+            if not at:
+                raise CliError(f"--dismiss {frame}: run {args.run} suggests no anchor at frame {frame} of video {video.id} "
+                               f"(expected one of: {', '.join(str(s.frame) for s in suggestions) or 'none'})")
+            for s in at:
+                store.dismiss_suggestion(args.run, video.id, s.frame, s.kind, args.author)
+        dismissed = store.dismissed_suggestions(args.run, video.id)
+        suggestions = [s for s in suggestions if (s.frame, s.kind) not in dismissed]
         lag, matched = driver_lag(pred.label_index, anchors, int(round(video.fps)))
         if args.accept:
             adds = [Anchor(s.frame, s.label) for s in suggestions if s.kind == "add"]
@@ -1093,7 +1105,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=float, default=0.5, metavar="SECONDS", help="an anchor this close covers a change (0.5)")
     p.add_argument("--min-seconds", type=float, default=0.5, help="shorter predicted segments are no change (0.5)")
     p.add_argument("--accept", action="store_true", help="add every suggested anchor (one undo step)")
-    p.add_argument("--author", default="cli", help="author recorded with accepted anchors")
+    p.add_argument("--dismiss", type=int, action="append", metavar="FRAME",
+                   help="dismiss the suggestion at FRAME for this run: not offered again, here or in the page (repeatable)")
+    p.add_argument("--restore", action="store_true", help="offer this run's dismissed suggestions again")
+    p.add_argument("--author", default="cli", help="author recorded with accepted anchors and dismissals")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_suggest)
 

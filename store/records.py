@@ -24,6 +24,7 @@ RUN_TRANSITIONS: dict[str, tuple[str, ...]] = {
     "cancelled": (),
 }
 VERDICTS = VERDICT_CODES  # paper Sec. IV-C: False Negative (wrong) / Arguable (reasonable) mismatch
+SUGGESTION_KINDS = ("add", "check")  # a suggested anchor: one to add, or an anchor on no predicted change
 EDIT_ACTIONS = ("add", "relabel", "move", "delete", "import")
 HISTORY_TARGETS = ("anchor", "typical")
 

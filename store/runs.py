@@ -12,7 +12,17 @@ import numpy as np
 
 from . import validate as check
 from .errors import StoreError
-from .records import FINISHED_RUN_STATUSES, RUN_STATUSES, RUN_TRANSITIONS, VERDICTS, Predictions, Run, Verdict, Video
+from .records import (
+    FINISHED_RUN_STATUSES,
+    RUN_STATUSES,
+    RUN_TRANSITIONS,
+    SUGGESTION_KINDS,
+    VERDICTS,
+    Predictions,
+    Run,
+    Verdict,
+    Video,
+)
 
 
 def _json_rows(values: np.ndarray) -> list[str]:
@@ -400,6 +410,39 @@ class RunTable:
                 params.append(self._video_by_id(conn, video_id).id)
             rows = self._rows(conn, sql + f" ORDER BY video_id, start_frame, end_frame{then_by}", params)
             return [Verdict(**{k: row[k] for k in Verdict.__dataclass_fields__}) for row in rows]
+
+    # ---------------------------------------------------------------- dismissed suggestions
+
+    def dismiss_suggestion(self, run_id: int, video_id: int, frame: int, kind: str, author: str) -> bool:
+        """Remember that ``author`` dismissed run ``run_id``'s suggested anchor at ``frame`` of a video
+        (``kind`` 'add': an anchor to add; 'check': an anchor on no change); False when it already was."""
+        kind_text = check.one_of(kind, SUGGESTION_KINDS, "suggestion kind")
+        who = check.author(author)
+        with self._write() as conn:
+            run = self._run(conn, run_id)
+            video = self._video_by_id(conn, video_id)
+            at = check.frame_in_video(frame, video.frame_count, video.name)
+            cursor = conn.execute(
+                "INSERT INTO dismissed_suggestions (run_id, video_id, frame, kind, author, dismissed_at) "
+                "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING", (run.id, video.id, at, kind_text, who, self._clock()))
+            return cursor.rowcount == 1
+
+    def dismissed_suggestions(self, run_id: int, video_id: int) -> set[tuple[int, str]]:
+        """The (frame, kind) of every suggested anchor of run ``run_id`` on a video that was dismissed."""
+        with self._read() as conn:
+            run = self._run(conn, run_id)
+            video = self._video_by_id(conn, video_id)
+            rows = conn.execute("SELECT frame, kind FROM dismissed_suggestions WHERE run_id = ? AND video_id = ?",
+                                (run.id, video.id))
+            return {(int(f), str(k)) for f, k in rows}
+
+    def restore_suggestions(self, run_id: int, video_id: int) -> int:
+        """Forget the dismissals of run ``run_id``'s suggestions on a video; how many there were."""
+        with self._write() as conn:
+            run = self._run(conn, run_id)
+            video = self._video_by_id(conn, video_id)
+            return conn.execute("DELETE FROM dismissed_suggestions WHERE run_id = ? AND video_id = ?",
+                                (run.id, video.id)).rowcount
 
     @staticmethod
     def _span(video: Video, start_frame: Any, end_frame: Any) -> tuple[int, int]:

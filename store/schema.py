@@ -348,6 +348,20 @@ INSERT INTO reviewer_verdicts (run_id, video_id, start_frame, end_frame, author,
     SELECT run_id, video_id, start_frame, end_frame, author, verdict, note, created_at, updated_at FROM verdicts;
 """
 
+# Suggested anchors a reviewer dismissed (issue 16): remembered per run and video, so the page and
+# ``scenemark suggest`` stop offering them; a new run's suggestions start afresh.
+_V11_DISMISSED_SUGGESTIONS = """
+CREATE TABLE dismissed_suggestions (
+    run_id INTEGER NOT NULL REFERENCES runs (id) ON DELETE CASCADE,
+    video_id INTEGER NOT NULL REFERENCES videos (id) ON DELETE CASCADE,
+    frame INTEGER NOT NULL CHECK (frame >= 0),
+    kind TEXT NOT NULL CHECK (kind IN ('add', 'check')),
+    author TEXT NOT NULL,
+    dismissed_at TEXT NOT NULL,
+    PRIMARY KEY (run_id, video_id, frame, kind)
+);
+"""
+
 MIGRATIONS: tuple[Migration, ...] = (
     Migration(1, "initial schema", _v1_initial),
     sql_migration(2, "background jobs", _V2_JOBS),
@@ -359,6 +373,7 @@ MIGRATIONS: tuple[Migration, ...] = (
     sql_migration(8, "runs trained on several videos", _V8_RUN_VIDEOS),
     sql_migration(9, "anchor sets per annotator", _V9_ANCHOR_SETS),
     sql_migration(10, "verdicts per reviewer", _V10_REVIEWER_VERDICTS),
+    sql_migration(11, "dismissed suggested anchors", _V11_DISMISSED_SUGGESTIONS),
 )
 
 

@@ -285,6 +285,22 @@ def test_zoom_narrows_the_strips_and_the_frame_slider_and_follows_the_cursor(pag
     assert page.view == (0, N - 1)  # never wider than the video
 
 
+def test_every_key_the_page_answers_is_in_the_keyboard_help(page) -> None:
+    import re
+
+    from server.web.app import HELP_MARKDOWN
+
+    rows = [line for line in HELP_MARKDOWN.splitlines() if line.startswith("| ") and "---" not in line]
+    assert {"Accept suggested anchor", "Zoom in", "Next in the doubt queue", "Snap anchor to the run's change"} <= set(page.commands)
+    for label, command in page.commands.items():
+        key = command.hotkey
+        token = "1 … 9" if key.isdigit() and key != "0" else key if len(key) == 1 else key.capitalize()
+        found = [r for r in rows if re.search(rf"(^|[^\w]){re.escape(token)}([^\w]|$)", r.split("|")[1])]
+        assert found, f"{label!r} ({key}) is not in the Keyboard help"
+        if command.modifier == "shift":
+            assert any("Shift" in r.split("|")[1] for r in found), f"{label!r} (Shift+{key}) is not in the Keyboard help"
+
+
 def test_speed_keys_step_through_the_speeds(page) -> None:
     press(page, "Faster playback")
     assert page.speed == 2.0 and page.player.speed.value == "2x"

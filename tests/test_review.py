@@ -446,6 +446,53 @@ def test_a_drive_without_anchors_is_pre_annotated_from_the_runs_labels(env) -> N
         app.close()
 
 
+def test_suggested_anchors_show_as_ghost_ticks_and_are_accepted_undone_and_dismissed(env) -> None:
+    from annotator.method.suggestions import Suggestion
+    from server.web import timeline
+
+    store, data, video = env
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(20, "TR"), Anchor(58, "AT")], None, "driver")
+    run, _ = fake_run(store, data, video, labels=["SR"] * 20 + ["TR"] * 20 + ["AT"] * 20)
+    app = start_app(store, data, video)
+    try:
+        page = open_page(app)
+        panel = page.panels["review"]
+        # The run's change to AT at 40 has no anchor within 0.5 s (15 frames); the anchor at 58 no change.
+        assert panel.suggestions == [Suggestion(40, "AT", "add"), Suggestion(58, "AT", "check")]
+        assert panel.handles.suggestion.options == ("1 · frame 40 · add AT", "2 · frame 58 · check the AT anchor")
+        strip = page.player.timeline.image
+        x = timeline.frame_column(40, N)
+        assert tuple(strip[0, x]) == timeline.GHOST_RGB and tuple(strip[1, x]) == TR_RGB  # dotted: every other row
+        assert tuple(strip[0, timeline.frame_column(58, N)]) == timeline.GHOST_RGB  # the cap over the anchor
+        page.seek(10)
+        press(page, "Accept suggested anchor")
+        assert "no suggested anchor at frame 10" in page.status
+        assert [a.frame for a in store.anchors(video.id)] == [0, 20, 58]  # a refusal changes nothing
+        press(page, "Next suggested anchor")
+        assert page.frame == 40 and panel.suggested == Suggestion(40, "AT", "add")
+        press(page, "Accept suggested anchor")
+        assert [(a.frame, a.label) for a in store.anchors(video.id)] == [(0, "SR"), (20, "TR"), (40, "AT"), (58, "AT")]
+        assert store.history(video.id)[-1].author == page.author
+        assert panel.handles.suggestion.options == ("1 · frame 58 · check the AT anchor",)
+        press(page, "Undo")  # one edit: one undo step, and the suggestion is back
+        assert [a.frame for a in store.anchors(video.id)] == [0, 20, 58] and len(panel.suggestions) == 2
+        press(page, "Next suggested anchor")
+        assert page.frame == 58
+        press(page, "Dismiss suggested anchor")
+        assert store.dismissed_suggestions(run.id, video.id) == {(58, "check")}
+        assert panel.suggestions == [Suggestion(40, "AT", "add")]
+        assert tuple(page.player.timeline.image[0, timeline.frame_column(58, N) - 2]) != timeline.GHOST_RGB
+        second = open_page(app)  # remembered in the store: another page does not offer it either
+        assert second.panels["review"].suggestions == [Suggestion(40, "AT", "add")]
+        page.seek(40)  # at a suggestion's frame, the buttons act on it without choosing it first
+        group(page, "suggestion_actions", "Dismiss")
+        assert panel.handles.suggestion.options == (rv.NO_SUGGESTION_OPTION,)
+        press(page, "Next suggested anchor")
+        assert "no suggested anchors" in page.status
+    finally:
+        app.close()
+
+
 def test_the_doubt_queue_lists_mismatches_then_unsure_spans_and_q_walks_it(env) -> None:
     store, data, video = env
     run, _ = fake_run(store, data, video)

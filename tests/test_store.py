@@ -72,7 +72,7 @@ def test_open_creates_file_with_pragmas_schema_and_default_categories(db_path: P
         assert conn.execute("PRAGMA foreign_keys").fetchone()[0] == 1
         assert conn.execute("PRAGMA synchronous").fetchone()[0] == 1  # NORMAL
         assert conn.execute("PRAGMA busy_timeout").fetchone()[0] == 10000
-        assert user_version(conn) == len(MIGRATIONS) == 10
+        assert user_version(conn) == len(MIGRATIONS) == 11
         assert set(s.db.table_names()) >= {
             "videos", "categories", "anchors", "typical_frames", "trajectories", "runs",
             "prediction_sets", "predictions", "verdicts", "anchor_history", "jobs", "clips", "users",
@@ -1045,3 +1045,20 @@ def test_each_reviewer_keeps_a_verdict_and_the_span_shows_the_latest(store: Stor
     assert not store.clear_verdict(run.id, video, 2, 4, author="bo")
     assert store.clear_verdict(run.id, video, 6, 7)  # no author: the span's verdicts, every reviewer's
     assert [(v.start_frame, v.author) for v in store.reviewer_verdicts(run.id)] == [(2, "ana")]
+
+
+def test_dismissed_suggestions_are_remembered_per_run_and_video(store: Store) -> None:
+    video = add_demo_video(store, frames=10)
+    run = store.create_run(video, "fast", {})
+    other = store.create_run(video, "fast", {})
+    assert store.dismiss_suggestion(run.id, video, 4, "add", "ana")
+    assert not store.dismiss_suggestion(run.id, video, 4, "add", "bo")  # already dismissed
+    assert store.dismiss_suggestion(run.id, video, 4, "check", "ana")  # another kind at the same frame
+    assert store.dismissed_suggestions(run.id, video) == {(4, "add"), (4, "check")}
+    assert store.dismissed_suggestions(other.id, video) == set()  # a new run's suggestions start afresh
+    with pytest.raises(StoreError, match="suggestion kind"):
+        store.dismiss_suggestion(run.id, video, 4, "move", "ana")
+    with pytest.raises(StoreError, match="frame 10"):
+        store.dismiss_suggestion(run.id, video, 10, "add", "ana")
+    assert store.dismissed_suggestions(run.id, video) == {(4, "add"), (4, "check")}  # refusals changed nothing
+    assert store.restore_suggestions(run.id, video) == 2 and store.dismissed_suggestions(run.id, video) == set()

@@ -66,6 +66,14 @@ HELP_MARKDOWN = """
 | M / B | next / previous mismatch (review) |
 | F / G | tag the selected mismatch FN (wrong) / AG (arguable) |
 | C | clear the selected mismatch's verdict |
+| V | next span of the doubt queue |
+| R / T (Shift: 10) | nudge the anchor at or before this frame 1 frame earlier / later |
+| H | snap that anchor to the reviewed run's nearest change (within 1 s) |
+| Shift+N | go to the next suggested anchor (magenta on the strip) |
+| Shift+Y / Shift+X | accept / dismiss the suggested anchor here |
+| I / Shift+I | zoom the strips (and the Frame slider) in / out around this frame |
+| 0 | show the whole video |
+| Shift+U / Shift+O | slower / faster playback |
 
 Click an empty part of the page (the 3D view, not a text box) before using keys. W/A/S/D/Q/E and the arrow keys move
 the 3D camera, so they are not used.

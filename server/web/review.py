@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 import viser
 
+from annotator.method.suggestions import Suggestion
 from store import Run
 
 from ..runs.jobs import JobManager, JobProgress
@@ -65,6 +66,14 @@ TRAIN_ON = ("this video", "all videos with anchors")  # the Train panel's "Train
 NO_QUEUE_OPTION = "(no spans to review)"
 NO_FLIP_OPTION = "(no earlier run on this video)"
 QUEUE_SHOWN = 50  # the doubt queue's dropdown lists this many spans; N walks them
+NO_SUGGESTION_OPTION = "(no suggested anchors)"
+SUGGESTION_ACTIONS = ("Accept", "Dismiss")
+
+
+def suggestion_options(suggestions: list[Suggestion]) -> list[str]:
+    """The Suggested-anchors dropdown: 'n · frame F · add CODE' or 'n · frame F · check the CODE anchor'."""
+    return [f"{i + 1} · frame {s.frame} · " + (f"add {s.label}" if s.kind == "add" else f"check the {s.label} anchor")
+            for i, s in enumerate(suggestions)]
 
 
 def queue_option_index(option: str) -> int | None:
@@ -97,6 +106,8 @@ class ReviewHandles:
     queue: viser.GuiDropdownHandle
     flipped: viser.GuiDropdownHandle
     span_nav: viser.GuiButtonGroupHandle
+    suggestion: viser.GuiDropdownHandle
+    suggestion_actions: viser.GuiButtonGroupHandle
     note: viser.GuiTextHandle
     verdict: viser.GuiButtonGroupHandle
     table_one: viser.GuiMarkdownHandle
@@ -117,6 +128,8 @@ class ReviewPanel:
     data: ReviewData | None = None
     selected: int | None = None  # index into data.spans
     queued: int | None = None  # position in data.queue last gone to (V goes on from there)
+    suggestions: list[Suggestion] = field(default_factory=list)  # shown in the Suggested-anchors list
+    suggested: Suggestion | None = None  # the one chosen (accept / dismiss act on it)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _frame_shown: tuple | None = field(default=None, repr=False)  # (data, frame, names) show_frame last drew
 
@@ -198,6 +211,14 @@ class ReviewPanel:
             nav = gui.add_button_group("Mismatches", ("Previous mismatch", "Next mismatch"))
             nav.on_click(lambda _: s.attempt(self.previous_mismatch if nav.value == "Previous mismatch" else self.next_mismatch))
             h["span_nav"] = nav
+            suggestion = gui.add_dropdown("Suggested anchors", [NO_SUGGESTION_OPTION],
+                                          hint="magenta on the strip: a change the run sees with no anchor within 0.5 s "
+                                               "(dotted), an anchor it sees no change at (cap); Shift+N walks them")
+            suggestion.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_suggestion(suggestion.value)))
+            h["suggestion"] = suggestion
+            actions = gui.add_button_group("Suggestion", SUGGESTION_ACTIONS)
+            actions.on_click(lambda _: s.attempt(self.accept_suggestion if actions.value == "Accept" else self.dismiss_suggestion))
+            h["suggestion_actions"] = actions
             h["note"] = gui.add_text("Verdict note", "")
             tag = gui.add_button_group("Verdict", ("FN", "AG", "Clear"))
             tag.on_click(lambda _: s.attempt(self.clear if tag.value == "Clear" else (lambda: self.tag(tag.value))))
@@ -225,6 +246,10 @@ class ReviewPanel:
         ]
         for label, key, action in keys:
             self.session.add_hotkey(label, key, action)
+        # Shift+N next to N (next anchor); Shift+Y "yes", Shift+X "no": no free plain letter is left.
+        self.session.add_hotkey("Next suggested anchor", "N", self.next_suggestion, modifier="shift")
+        self.session.add_hotkey("Accept suggested anchor", "Y", self.accept_suggestion, modifier="shift")
+        self.session.add_hotkey("Dismiss suggested anchor", "X", self.dismiss_suggestion, modifier="shift")
 
     video_option = staticmethod(video_option)
 
@@ -357,7 +382,9 @@ class ReviewPanel:
                 self.handles.frame_text.content = message
                 self.handles.span.options = [NO_SPAN_OPTION]
                 self.handles.queue.options = [NO_QUEUE_OPTION]
+                self.handles.suggestion.options = [NO_SUGGESTION_OPTION]
                 self.handles.stale.content = ""
+            self._show_suggestions([])
             self.session.set_lower_strip(None)
             return
         verdicts = {span: v.verdict for span, v in self.hub.verdicts(run.id, app.video.id).items()}
@@ -396,7 +423,87 @@ class ReviewPanel:
                 *({"label": f"SCP {c}", "stroke": colors.get(c, "#a0a0a0"), "width": 1} for c in data.codes[: data.n_learned]),
             )
         self.session.set_lower_strip(strip)
+        self._show_suggestions(self.hub.suggestions(data))
         self.show_frame(self.session.frame)
+
+    # ------------------------------------------------------------------ suggested anchors
+
+    def _show_suggestions(self, suggestions: list[Suggestion]) -> None:
+        with self._lock:
+            self.suggestions = suggestions
+            if self.suggested not in suggestions:
+                self.suggested = None
+            chosen = self.suggested
+        options = suggestion_options(suggestions) or [NO_SUGGESTION_OPTION]
+        with self.session.writing():
+            if tuple(self.handles.suggestion.options) != tuple(options):
+                self.handles.suggestion.options = options
+            value = options[suggestions.index(chosen)] if chosen is not None else options[0]
+            if self.handles.suggestion.value != value:
+                self.handles.suggestion.value = value
+        self.session.set_ghosts([(s.frame, s.kind) for s in suggestions])
+
+    def _choose(self, suggestion: Suggestion) -> None:
+        with self._lock:
+            self.suggested = suggestion
+            index = self.suggestions.index(suggestion)
+        with self.session.writing():
+            self.handles.suggestion.value = suggestion_options(self.suggestions)[index]
+        self.session.seek(suggestion.frame)
+        what = f"add {suggestion.label} here" if suggestion.kind == "add" else \
+            f"the {suggestion.label} anchor here is on no change the run sees"
+        self.session.set_status(f"suggested anchor {index + 1} of {len(self.suggestions)} (frame {suggestion.frame}): "
+                                f"{what}; Shift+Y accepts, Shift+X dismisses")
+
+    def choose_suggestion(self, option: str) -> None:
+        """Suggested-anchors dropdown: go to that suggestion (accept and dismiss act on it)."""
+        head = option.split(" · ", 1)[0]
+        if head.isdigit() and int(head) - 1 < len(self.suggestions):
+            self._choose(self.suggestions[int(head) - 1])
+
+    def next_suggestion(self) -> None:
+        """Shift+N: the first suggested anchor after the current frame (the first one after the last)."""
+        self._require_data()
+        if not self.suggestions:
+            raise ReviewError("no suggested anchors: every change the run sees has an anchor within 0.5 s, and every "
+                              "anchor a change (or the rest were dismissed)")
+        frame = self.session.frame
+        later = [s for s in self.suggestions if s.frame > frame]
+        self._choose(later[0] if later else self.suggestions[0])
+
+    def _chosen_suggestion(self) -> Suggestion:
+        self._require_data()
+        frame = self.session.frame
+        with self._lock:
+            chosen = self.suggested
+            here = [s for s in self.suggestions if s.frame == frame]
+        if chosen is None or chosen.frame != frame:
+            chosen = here[0] if here else None
+        if chosen is None:
+            raise ReviewError(f"no suggested anchor at frame {frame}: press Shift+N or choose one under Suggested anchors")
+        return chosen
+
+    def accept_suggestion(self) -> None:
+        """Accept the chosen suggestion, one edit (Z undoes it): an anchor to add is added; an anchor
+        on no change is deleted."""
+        chosen = self._chosen_suggestion()
+        store, video_id, author = self.session.app.store, self.video_id, self.session.author
+        if chosen.kind == "add":
+            store.set_anchor(video_id, chosen.frame, chosen.label, author)
+            message = f"accepted: anchored frame {chosen.frame} as {chosen.label} (Z undoes it)"
+        else:
+            store.delete_anchor(video_id, chosen.frame, author)
+            message = f"accepted: deleted the {chosen.label} anchor at frame {chosen.frame} (Z undoes it)"
+        with self._lock:
+            self.suggested = None
+        self.session.commit(message)
+
+    def dismiss_suggestion(self) -> None:
+        """Dismiss the chosen suggestion: remembered for this run, shown no more."""
+        chosen = self._chosen_suggestion()
+        run = self._require_data().run
+        self.hub.dismiss_suggestion(run.id, self.video_id, chosen, self.session.author, origin=self)
+        self.session.set_status(f"dismissed the suggestion at frame {chosen.frame} for run {run.id}")
 
     def _span_text(self, verdicts: Mapping[tuple[int, int], str]) -> str:
         data = self.data

@@ -23,6 +23,7 @@ from annotator.method.ds import ds_histograms
 from annotator.method.evaluation import VERDICT_FROM_CODE, TableOne, evaluate, mismatch_spans, table_one
 from annotator.method.labelling import category_similarity_matrix
 from annotator.method.review_queue import QueuedSpan, review_queue
+from annotator.method.suggestions import Suggestion, suggest_anchors
 from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
@@ -40,6 +41,9 @@ if TYPE_CHECKING:
     from .review import ReviewPanel
 
 log = logging.getLogger(__name__)
+
+SUGGESTION_SECONDS = 0.5  # a suggested anchor: a predicted change with no anchor within this (issue 16)
+
 
 class ReviewError(UserError):
     """A review action that cannot be done (no model, no mismatch selected, nothing to clear)."""
@@ -70,6 +74,7 @@ class ReviewData:
     z_train: np.ndarray | None
     profiles: StoredProfiles | None
     confidence: np.ndarray | None = None  # per frame, the run's calibrated P(label right); None: not stored
+    anchors: tuple[Anchor, ...] = ()  # the reference anchors at ``revision``
 
     def scores(self, verdicts: Mapping[tuple[int, int], str]) -> dict:
         """Everything ``evaluate`` reports, with these verdicts (span -> 'AG' | 'FN')."""
@@ -89,6 +94,16 @@ class ReviewData:
             found = review_queue(self.pred, self.ref, self.confidence)
             object.__setattr__(self, "_queue", found)  # a cache on a frozen record: the same inputs, the same queue
         return found
+
+
+    def suggestions(self, window: int) -> list[Suggestion]:
+        """The suggested anchors (``annotator.method.suggestions``) with ``window`` frames as "near"
+        and segments shorter than it merged; computed once per labelling, anchor revision and window."""
+        cache = self.__dict__.setdefault("_suggestions", {})
+        if window not in cache:
+            cache[window] = suggest_anchors(self.pred, self.anchors, self.codes[: self.n_learned], window=window,
+                                            min_frames=max(window, 1))
+        return cache[window]
 
 
 def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:
@@ -115,7 +130,7 @@ def build_review_data(
     return ReviewData(
         run, predictions.video_id, revision, tuple(codes), len(learned), pred, ref, np.asarray(predictions.divergences),
         tuple(a.frame for a in anchors), tuple(mismatch_spans(pred, ref)), s_tilde, z, z_train, profiles,
-        predictions.confidence,
+        predictions.confidence, tuple(anchors),
     )
 
 
@@ -210,6 +225,7 @@ class ReviewHub:
     _stale_cache: Recent = field(default_factory=lambda: Recent(1), repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
     _verdicts: dict[tuple[int, int], dict[tuple[int, int], Verdict]] = field(default_factory=dict, repr=False)
+    _dismissed: dict[tuple[int, int], set[tuple[int, str]]] = field(default_factory=dict, repr=False)
     _catalog: tuple[int, tuple[str, ...], tuple[str, ...]] | None = field(default=None, repr=False)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
 
@@ -276,6 +292,33 @@ class ReviewHub:
             origin.show_review()
         # With the app's fan-out: ten reviewers tagging at once redraw each page ten times a second
         # at most, not once per verdict each.
+        self.app.later(self._refresh_reviews)
+
+    def suggestion_window(self) -> int:
+        """"Near" for suggested anchors: half a second of the app's video, in frames."""
+        return max(1, int(round(SUGGESTION_SECONDS * self.app.video.fps)))
+
+    def suggestions(self, data: ReviewData) -> list[Suggestion]:
+        """The run's suggested anchors on the video that nobody dismissed, in frame order."""
+        dismissed = self.dismissed(data.run.id, data.video_id)
+        return [s for s in data.suggestions(self.suggestion_window()) if (s.frame, s.kind) not in dismissed]
+
+    def dismissed(self, run_id: int, video_id: int) -> set[tuple[int, str]]:
+        """The dismissed suggestions of a run on a video (cached until one is dismissed here)."""
+        with self._lock:
+            if (run_id, video_id) not in self._dismissed:
+                self._dismissed[(run_id, video_id)] = self.store.dismissed_suggestions(run_id, video_id)
+            return self._dismissed[(run_id, video_id)]
+
+    def dismiss_suggestion(self, run_id: int, video_id: int, suggestion: Suggestion, author: str,
+                           origin: "ReviewPanel | None" = None) -> None:
+        """Remember the dismissal (committed before this returns); every page reviewing the run stops
+        showing the suggestion (``origin`` before this returns)."""
+        self.store.dismiss_suggestion(run_id, video_id, suggestion.frame, suggestion.kind, author)
+        with self._lock:
+            self._dismissed.pop((run_id, video_id), None)
+        if origin is not None:
+            origin.show_review()
         self.app.later(self._refresh_reviews)
 
     def frame_ds(self, data: ReviewData, frame: int) -> np.ndarray | None:
