@@ -251,3 +251,17 @@ def test_the_embedding_map_lays_frames_on_their_two_principal_axes() -> None:
     assert embedding_map_positions(np.zeros((1, 4))).shape == (1, 2)
     assert doubt_colors(np.array([1.0, 0.0]), 2).tolist() == [[0, 0, 128], [128, 0, 0]]
     assert doubt_colors(None, 2).tolist() == [list(NO_LABEL_RGB)] * 2
+
+
+def test_top_down_fit_centres_the_track_in_the_part_the_control_panel_leaves_free() -> None:
+    import math
+
+    from server.web.trajectory_view import top_down_fit
+
+    fov = 2 * math.atan(0.5)  # tan(fov / 2) = 0.5: at height h the canvas shows h metres top to bottom
+    # 800 x 600 px, the right 400 covered: 400 px free for 100 m wide, so 0.25 m a pixel at height 150;
+    # the free part's middle is 200 px (50 m) left of the canvas middle.
+    assert top_down_fit((100.0, 10.0), fov, (800, 600), 400, margin=1.0) == pytest.approx((50.0, 150.0))
+    assert top_down_fit((10.0, 100.0), fov, (800, 600), 400, margin=1.0) == pytest.approx((100 / 600 * 200, 100.0))
+    # A canvas the panel would leave under a third of: the whole canvas is used.
+    assert top_down_fit((100.0, 10.0), fov, (500, 600), 400, margin=1.0) == pytest.approx((0.0, 120.0))

@@ -12,6 +12,7 @@ wires them to one browser session (its own scene, so two browsers can look at di
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -37,6 +38,8 @@ COLOUR_MODES = ("Similarity to this frame (relative)", "Predicted label", "Refer
 VIEWS = ("Trajectory", "Embedding map (PCA)")  # what the points' positions are: the drive, or the run's embeddings
 MAP_EXTENT = 100.0  # the embedding map's larger side, in scene units
 SIMILARITY_MODES = (COLOUR_MODES[0], COLOUR_MODES[3])
+FIT_MARGIN = 1.15  # the fitted view shows the track's box and 15 % around it
+CONTROL_PANEL_PX = 414  # the right-hand control panel (control_width "large": 384 px and its margins) covers this
 PICK_RADIUS_FRACTION = 0.05  # a click counts when within 5 % of the track's extent of a point
 COLOUR_UPDATE_MIN_S = 0.1  # similarity colours follow playback at most 10 times a second
 SOURCES_WITHOUT_SCALE = ("odometry", "visual odometry", "vo")
@@ -143,13 +146,15 @@ class TrackGeometry:
     positions: np.ndarray  # (N, 2) metres, NaN where unknown
     centre: np.ndarray  # (2,) subtracted from positions for the scene
     extent: float  # the larger side of the bounding box, metres (>= 1)
+    size: tuple[float, float] = (1.0, 1.0)  # the bounding box's width and height, metres (each >= 1e-6)
 
     @classmethod
     def of(cls, positions: np.ndarray) -> "TrackGeometry":
         """Centre and extent of the known positions."""
         known = positions[np.isfinite(positions).all(axis=1)]
         lo, hi = known.min(axis=0), known.max(axis=0)
-        return cls(positions, (lo + hi) / 2, float(max(hi[0] - lo[0], hi[1] - lo[1], 1.0)))
+        width, height = float(hi[0] - lo[0]), float(hi[1] - lo[1])
+        return cls(positions, (lo + hi) / 2, float(max(width, height, 1.0)), (max(width, 1e-6), max(height, 1e-6)))
 
     def scene_points(self) -> tuple[np.ndarray, np.ndarray]:
         """(M, 3) float32 points of the known frames in scene units, and their frame indices (M,)."""
@@ -161,6 +166,24 @@ class TrackGeometry:
         """The frame's position in scene units, or None when unknown."""
         p = self.positions[frame]
         return None if not np.isfinite(p).all() else p - self.centre
+
+
+def top_down_fit(size: tuple[float, float], fov: float, canvas: tuple[int, int], covered_right: int,
+                 margin: float = FIT_MARGIN) -> tuple[float, float]:
+    """A top-down camera that shows a box of ``size`` (width, height) metres whole, centred in the
+    part of the canvas (``canvas`` width, height px; vertical field of view ``fov`` radians) that
+    the floating control panel (``covered_right`` px at the right edge) leaves free.
+
+    Returns (x offset of the look-at point from the box centre, height above it), metres: the
+    camera looks past the box's centre by the offset, so the box sits in the middle of the free part.
+    When the panel would leave under a third of the canvas, the whole canvas is used."""
+    width_px, height_px = canvas
+    free = width_px - covered_right if width_px - covered_right >= width_px / 3 else width_px
+    tan_half = math.tan(fov / 2)
+    # Metres per pixel at height h: 2 h tan(fov/2) / canvas height (square pixels).
+    height = max(size[0] * margin * height_px / (2 * tan_half * free), size[1] * margin / (2 * tan_half))
+    metres_per_px = 2 * height * tan_half / height_px
+    return (width_px - free) / 2 * metres_per_px, height
 
 
 def trajectory_status(source: str | None, n_known: int, n_frames: int, has_embeddings: bool) -> str:
@@ -330,11 +353,22 @@ class TrajectoryView:
         client = self.session.client
         if client is None or self.geometry is None:
             return
-        height = self.geometry.extent * 1.3
-        # Top-down with north up: a hair of y offset keeps the view direction off the up axis.
-        client.camera.position = (0.0, -height * 0.02, height)
-        client.camera.look_at = (0.0, 0.0, 0.0)
-        client.camera.up_direction = (0.0, 1.0, 0.0)
+        camera = client.camera
+        try:
+            canvas = (int(camera.image_width), int(camera.image_height))
+            fov = float(camera.fov)
+        except Exception:  # a client that has sent no camera state yet: a square guess
+            canvas, fov = (800, 800), math.radians(75)
+        if min(canvas) <= 0:
+            canvas = (800, 800)
+        offset, height = top_down_fit(self.geometry.size, fov, canvas, CONTROL_PANEL_PX)
+        # Top-down with north up, the track in the middle of what the control panel leaves free; a
+        # hair of y offset keeps the view direction off the up axis. viser moves look_at with the
+        # position: the position first, then the point looked at.
+        with client.atomic():
+            camera.position = (offset, -height * 0.02, height)
+            camera.look_at = (offset, 0.0, 0.0)
+            camera.up_direction = (0.0, 1.0, 0.0)
 
     def _update_status(self) -> None:
         if self.source == "embedding map":
