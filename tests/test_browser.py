@@ -7,6 +7,9 @@ nothing changed. A screenshot is saved to ``test-artifacts/annotator.png``.
 Review: on a run stored with known labels (tests.test_review.fake_run; training itself is covered
 by tests/test_review.py), go to the first mismatch by key, tag it FN, the next AG, and read the
 updated Table I in the page; a screenshot of the review view goes to ``test-artifacts/review.png``.
+Then the review tools: the doubt queue by key, a suggested anchor accepted and undone, a nudge, the
+zoomed strip and a click on its slider, the embedding map and a click on a point
+(``suggestions.png``, ``zoomed.png``, ``embedding-map.png``).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from annotator.core.anchors import Anchor
@@ -223,3 +227,81 @@ def test_token_login_then_edits_carry_the_logged_in_name(tmp_path):
         assert [(r.frame, r.label, r.author) for r in s.store.anchor_records(s.video.id)] == [(3, "TR", "ana")]
         ARTIFACTS.mkdir(exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "shared.png"))
+
+
+def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path):
+    """The review tools of issue 16 in a real browser: walk the doubt queue by key, accept a
+    suggested anchor and undo it, nudge an anchor, zoom the strip and click the slider to seek,
+    show the embedding map and click a point; a screenshot of each view."""
+    from server.web import trajectory_view
+
+    clip = write_barcode_video(tmp_path / "clip.mp4", 60)
+    data = DataDir(tmp_path / "data" / "scenemark.db")
+    store = open_store(data.db)
+    video = ingest(store, data, clip).video
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(20, "TR"), Anchor(58, "AT")], None, "driver")
+    # The run sees AT from 40: a mismatch span 40-57 (the queue's first) and a suggested anchor at 40.
+    run, _ = fake_run(store, data, video, labels=["SR"] * 20 + ["TR"] * 20 + ["AT"] * 20)
+    app = AnnotatorApp.start(store, data, video, app_cache(data, video), port=0)
+    ARTIFACTS.mkdir(exist_ok=True)
+    try:
+        with chromium_page(VIEWPORT) as page:
+            open_page(page, app)
+            [session] = app.sessions.values()
+            eventually(lambda: session.panels["review"].suggestions, what="the suggestions")
+            page.screenshot(path=str(ARTIFACTS / "suggestions.png"))
+            focus_canvas(page)
+            page.keyboard.press("v")
+            eventually(lambda: slider_value(page) == 40, what="the doubt queue's first span")
+            page.keyboard.press("Shift+Y")  # the suggestion here: an AT anchor at 40
+            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 40, 58], what="the accepted anchor")
+            page.keyboard.press("z")
+            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 58], what="its undo")
+            page.keyboard.press("t")  # nudge the anchor at or before 40 (TR at 20) a frame later
+            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 21, 58], what="the nudge")
+            eventually(lambda: slider_value(page) == 21, what="the cursor on the nudged anchor")
+
+            page.keyboard.press("i")  # zoom in: 30 of the 60 frames around 21
+            first, last = eventually(lambda: session.view if session.view != (0, 59) else None, what="a zoomed view")
+            slider = page.get_by_role("slider").first
+            eventually(lambda: slider.get_attribute("aria-valuemax") == str(last), what="the slider spans the view")
+            track = page.locator(".mantine-Slider-track").first.bounding_box()
+            page.mouse.click(track["x"] + 0.75 * track["width"], track["y"] + track["height"] / 2)
+            target = first + round(0.75 * (last - first))
+            eventually(lambda: abs(slider_value(page) - target) <= 1, what=f"a click on the slider at frame {target}")
+            eventually(lambda: abs(session.frame - target) <= 1, what="the page at the clicked frame")
+            page.screenshot(path=str(ARTIFACTS / "zoomed.png"))
+
+            page.get_by_role("combobox", name="Show").click()
+            page.get_by_role("option", name=trajectory_view.VIEWS[1]).click()
+            view = session.panels["trajectory"]
+            eventually(lambda: view.source == "embedding map", what="the embedding map")
+            aim = 7
+            camera = session.client.camera
+            fitted = trajectory_view.top_down_fit(view.geometry.size, camera.fov, (camera.image_width, camera.image_height),
+                                                  trajectory_view.CONTROL_PANEL_PX)
+            # The browser moves its camera there (and says so): project with what it reports.
+            eventually(lambda: abs(float(camera.position[2]) - fitted[1]) < 1e-3 * fitted[1], what="the camera on the map")
+            x, y = project_top_down(camera, view.geometry.scene_xy(aim))
+            canvas = page.locator("canvas").first.bounding_box()
+            page.mouse.click(canvas["x"] + x, canvas["y"] + y)
+            radius = trajectory_view.PICK_RADIUS_FRACTION * view.geometry.extent
+            eventually(lambda: session.frame != target, what="a seek from the map")
+            picked = view.geometry.scene_xy(session.frame)
+            assert float(np.hypot(*(picked - view.geometry.scene_xy(aim)))) <= radius
+            eventually(lambda: slider_value(page) == session.frame, what="the slider at the picked frame")
+            page.screenshot(path=str(ARTIFACTS / "embedding-map.png"))
+    finally:
+        app.close()
+        store.close()
+
+
+def project_top_down(camera, xy) -> tuple[float, float]:
+    """Canvas pixel of scene point ``xy`` (z = 0) under the page's top-down camera (square pixels)."""
+    import math
+
+    height = float(camera.position[2])
+    per_px = 2 * height * math.tan(float(camera.fov) / 2) / float(camera.image_height)
+    look = camera.look_at
+    return (camera.image_width / 2 + (float(xy[0]) - float(look[0])) / per_px,
+            camera.image_height / 2 - (float(xy[1]) - float(look[1])) / per_px)
