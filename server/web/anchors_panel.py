@@ -297,12 +297,12 @@ class AnchorPanel:
 
         store, video_id, author = self._edit
         run = self.session.review_run
-        pred = None if run is None else store.predictions(run.id, video_id)
-        if pred is None:
+        labels = None if run is None else self._run_labels(run, video_id)
+        if labels is None:
             raise AppError("snapping needs a run's labels of this video: train one, or label this video with one")
         source, low, high = self._anchor_and_room("snap")
         window = int(round(self.session.app.video.fps))
-        target = nearest_change(pred.label_index, source, window, low, high)
+        target = nearest_change(labels, source, window, low, high)
         if target is None:
             raise AppError(f"run {run.id} changes label nowhere within 1 s of the anchor at frame {source}")
         if target == source:
@@ -310,6 +310,16 @@ class AnchorPanel:
         store.move_anchor(video_id, source, target, author)
         self._commit(f"snapped the anchor at frame {source} to run {run.id}'s change at frame {target}", select=target)
         self.session.seek(target)
+
+    def _run_labels(self, run, video_id: int):
+        """The run's label index per frame of the video: the review's cached copy when the page has
+        one (a long video's predictions are a big read), else from the store (None: no labels)."""
+        hub = self.session.app.review
+        data = None if hub is None else hub.review_data(run, video_id)
+        if data is not None:
+            return data.pred
+        stored = self.session.app.store.predictions(run.id, video_id)
+        return None if stored is None else stored.label_index
 
     def delete_at_or_before(self) -> None:
         """Delete the anchor at the current frame, or else the nearest one before it."""
