@@ -94,8 +94,12 @@ def walk(store, data, train, new: list, log) -> dict:
 SUGGEST_WINDOW_S = 0.5
 
 
+JUMP_KS = (3.0, 4.0, 6.0, 8.0)  # the embedding-jump thresholds measured beside the labels alone
+
+
 def suggestion_scores(store, data, drive, log) -> dict:
-    """Leave each anchor of ``drive`` out in turn (but the first), refit, score the suggestions."""
+    """Leave each anchor of ``drive`` out in turn (but the first), refit, score the suggestions:
+    from the run's labels alone, and with the jumps in its embeddings at each of JUMP_KS."""
     from annotator.method.suggestions import matches_within, suggest_anchors
 
     codes = list(generalise.CODES)
@@ -104,29 +108,39 @@ def suggestion_scores(store, data, drive, log) -> dict:
     true_changes = (np.flatnonzero(np.diff(truth)) + 1).tolist()
     window = int(round(SUGGEST_WINDOW_S * video.fps))
     anchors = sorted(drive.anchors, key=lambda a: a.frame)
-    found, suggested, right = 0, 0, 0
+    variants = {"labels": None, **{f"labels+embeddings k={k:g}": k for k in JUMP_KS}}
+    tally = {name: [0, 0, 0] for name in variants}  # found, suggested, right
     for k in range(1, len(anchors)):
         kept = anchors[:k] + anchors[k + 1:]
         store.replace_anchors(video.id, kept, None, "bench")
         config = pipeline.train_config_for("transfer", video.fps)
         run = pipeline.create_training_run(store, video, "transfer", config, pipeline.profile_config_for("transfer"))
         pipeline.execute_run(store, data, run.id)
-        pred = store.predictions(run.id, video.id).label_index
-        adds = [s.frame for s in suggest_anchors(pred, kept, codes, window=window, min_frames=window) if s.kind == "add"]
+        stored = store.predictions(run.id, video.id)
+        z = np.load(pipeline.embeddings_path(data, run.id, video.id))
         # The true change the removed (late) anchor marked: the last one at or before it, else the next.
         before = [c for c in true_changes if c <= anchors[k].frame]
         target = before[-1] if before else min(true_changes, key=lambda c: abs(c - anchors[k].frame))
-        found += matches_within([target], adds, window)[0]
-        suggested += len(adds)
-        right += sum(matches_within(adds, true_changes, window))
+        for name, jump_k in variants.items():
+            extra = {} if jump_k is None else {"z": z, "jump_k": jump_k, "divergences": stored.divergences}
+            adds = [s.frame for s in suggest_anchors(stored.label_index, kept, codes, window=window, min_frames=window,
+                                                     **extra) if s.kind == "add"]
+            t = tally[name]
+            t[0] += matches_within([target], adds, window)[0]
+            t[1] += len(adds)
+            t[2] += sum(matches_within(adds, true_changes, window))
     store.replace_anchors(video.id, anchors, None, "bench")
-    result = {"drive": drive.name, "removed": len(anchors) - 1, "recall": round(found / max(len(anchors) - 1, 1), 4),
-              "precision": round(right / suggested, 4) if suggested else None,
-              "suggestions_per_run": round(suggested / max(len(anchors) - 1, 1), 2)}
-    precision = "n/a" if result["precision"] is None else f"{100 * result['precision']:.1f} %"
-    log(f"suggested anchors on {drive.name}, each of its {result['removed']} anchors left out in turn: recall "
-        f"{100 * result['recall']:.1f} %, precision {precision}, {result['suggestions_per_run']} suggestions a run "
-        "(target recall >= 70 % at precision >= 50 %)")
+    removed = max(len(anchors) - 1, 1)
+    result = {"drive": drive.name, "removed": len(anchors) - 1, "variants": {}}
+    for name, (found, suggested, right) in tally.items():
+        scores = {"recall": round(found / removed, 4), "precision": round(right / suggested, 4) if suggested else None,
+                  "suggestions_per_run": round(suggested / removed, 2)}
+        result["variants"][name] = scores
+        precision = "n/a" if scores["precision"] is None else f"{100 * scores['precision']:.1f} %"
+        log(f"suggested anchors on {drive.name} ({name}), each of its {result['removed']} anchors left out in turn: "
+            f"recall {100 * scores['recall']:.1f} %, precision {precision}, {scores['suggestions_per_run']} suggestions "
+            "a run (target recall >= 70 % at precision >= 50 %)")
+    result.update(result["variants"]["labels"])  # the default's figures at the top level, as before
     return result
 
 

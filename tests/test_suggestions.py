@@ -41,3 +41,31 @@ def test_the_nearest_change_and_the_drivers_lag() -> None:
     anchors = [Anchor(0, "SR"), Anchor(13, "TR"), Anchor(22, "AT")]  # 3 and 2 frames late
     assert driver_lag(pred, anchors, window=5) == (2.5, 2)
     assert driver_lag(pred, anchors[:1], window=5) == (None, 0)
+
+
+def test_embedding_jumps_and_their_peaks_are_exact() -> None:
+    from annotator.method.suggestions import embedding_jumps, jump_peaks
+
+    z = np.array([[1.0, 0.0]] * 6 + [[0.0, 1.0]] * 6)
+    # Frame t compares the mean of the 3 frames before it with the 3 from it: 1 - cos = 1 at 6.
+    # At 4: (3, 0) against (2, 1), cos 2/sqrt(5); at 5: (3, 0) against (1, 2), cos 1/sqrt(5).
+    expected = [0, 0, 0, 0, 1 - 2 / 5 ** 0.5, 1 - 1 / 5 ** 0.5, 1, 1 - 1 / 5 ** 0.5, 1 - 2 / 5 ** 0.5, 0, 0, 0]
+    assert embedding_jumps(z, 3) == pytest.approx(expected)
+    assert embedding_jumps(z, 7).tolist() == [0.0] * 12  # no room for two windows
+    score = np.array([0, .1, .1, .1, .9, .1, .1, .1, .5, .1, .1, .1, 0])
+    assert jump_peaks(score, 2, k=3) == [4, 8]  # the median and MAD of the rest: .1 and 0
+    assert jump_peaks(score, 3, k=3) == [4, 8] and jump_peaks(score, 4, k=3) == [4]  # within 4 of the higher 4
+    assert jump_peaks(np.zeros(5), 2, k=3) == []
+
+
+def test_a_jump_in_the_embeddings_is_suggested_where_the_labels_show_no_change() -> None:
+    pred = np.array([0] * 60)  # the run labels the whole video SR ...
+    rng = np.random.default_rng(0)
+    z = np.concatenate([np.tile([1.0, 0.0, 0.0], (30, 1)), np.tile([0.0, 1.0, 0.0], (30, 1))])
+    z += rng.normal(scale=0.05, size=z.shape)  # ... but its embeddings jump at 30
+    divergences = np.tile([0.1, 0.3, 0.2], (60, 1))  # SR best everywhere, AT second
+    got = suggest_anchors(pred, [Anchor(0, "SR")], CODES, window=5, z=z, divergences=divergences)
+    assert got == [Suggestion(30, "AT", "add", "embeddings")]  # the best category but the one before
+    # An anchor near the jump covers it (and is flagged, the labels showing no change at it).
+    assert suggest_anchors(pred, [Anchor(0, "SR"), Anchor(33, "TR")], CODES, window=5, z=z) == [Suggestion(33, "TR", "check")]
+    assert suggest_anchors(pred, [Anchor(0, "SR")], CODES, window=5, z=z)[0].label == "SR"  # no divergences: the labels'
