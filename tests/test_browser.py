@@ -230,7 +230,8 @@ def test_token_login_then_edits_carry_the_logged_in_name(tmp_path):
 
 
 def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path):
-    """The review tools of issue 16 in a real browser: walk the doubt queue by key, accept a
+    """The annotator's name kept by the browser over a reload, then the review tools of issue 16 in a
+    real browser: walk the doubt queue by key, accept a
     suggested anchor and undo it, nudge an anchor, zoom the strip and click the slider to seek,
     show the embedding map and click a point; a screenshot of each view."""
     from server.web import trajectory_view
@@ -247,6 +248,18 @@ def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path
     try:
         with chromium_page(VIEWPORT) as page:
             open_page(page, app)
+            # The annotator's name, typed once, is kept by the browser: a reload comes back with it.
+            page.get_by_text("Annotators", exact=True).click()
+            # viser's label is not tied to its input: the innermost row holding both.
+            row = page.locator("div").filter(has=page.get_by_text("Your name", exact=True)).filter(has=page.locator("input"))
+            name = row.last.locator("input").first
+            name.fill("ana")
+            name.press("Enter")
+            eventually(lambda: next(iter(app.sessions.values())).author == "ana", what="the name typed")
+            page.reload()
+            page.get_by_text(READY_TEXT).first.wait_for(timeout=30_000)
+            eventually(lambda: len(app.sessions) == 1 and next(iter(app.sessions.values())).author == "ana",
+                       what="the name back after a reload")
             [session] = app.sessions.values()
             eventually(lambda: session.panels["review"].suggestions, what="the suggestions")
             page.screenshot(path=str(ARTIFACTS / "suggestions.png"))
@@ -255,6 +268,7 @@ def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path
             eventually(lambda: slider_value(page) == 40, what="the doubt queue's first span")
             page.keyboard.press("Shift+Y")  # the suggestion here: an AT anchor at 40
             eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 40, 58], what="the accepted anchor")
+            assert store.history(video.id)[-1].author == "ana"
             page.keyboard.press("z")
             eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 58], what="its undo")
             page.keyboard.press("t")  # nudge the anchor at or before 40 (TR at 20) a frame later

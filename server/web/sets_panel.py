@@ -1,7 +1,8 @@
 """The Annotators panel: this browser's name, each annotator's own anchor set, and how two sets agree.
 
-A browser's edits carry its name (on a shared server, its login; else the name typed here, asked
-once per page and kept for it). "Save my anchor set" keeps the video's stored anchors, as they are,
+A browser's edits carry its name (on a shared server, its login; else the name typed here, kept in
+the browser's localStorage, so a reload or a new tab in the same browser comes back with it; a
+browser without one is asked once). "Save my anchor set" keeps the video's stored anchors, as they are,
 as this annotator's set (``store.save_anchor_set``). Two sets, or a set and the stored anchors, are
 compared (``annotator.method.agreement``): Cohen's kappa, boundary F1 within ±0.5 s, and the spans
 they disagree on as a list to walk (choosing one seeks to it). "Take B over this span" makes the
@@ -12,6 +13,7 @@ same spans agree.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import viser
@@ -28,6 +30,8 @@ from annotator.method.agreement import (
 from .session import ClientSession
 
 STORED = "stored anchors"
+NAME_KEY = "scenemark.annotator"  # the browser's localStorage key for this page's annotator name
+NAME_READ_TIMEOUT_S = 5.0
 NO_SPAN = "(compare two sets first)"
 BOUNDARY_TOLERANCE_S = 0.5
 
@@ -79,7 +83,29 @@ class AnchorSetsPanel:
         panel = cls(session)
         panel.handles = panel._build()
         session.panels["sets"] = panel
+        if session.client is not None and session.app.identities is None:
+            # The browser's answer needs a round trip: read off the connect path.
+            threading.Thread(target=panel.restore_name, name="annotator-name", daemon=True).start()
         return panel
+
+    def restore_name(self) -> None:
+        """Use the annotator name this browser kept (in its localStorage); without one, ask once."""
+        client = self.session.client
+        try:
+            stored = client.local_storage.get_item(NAME_KEY, timeout=NAME_READ_TIMEOUT_S)
+        except (RuntimeError, TimeoutError):  # gone, or a browser that blocks localStorage
+            return
+        if stored:
+            try:
+                self._apply_name(stored, remember=False)
+            except SetsError:
+                return
+            with self.session.writing() as open_:
+                if open_ and self.handles.name is not None:
+                    self.handles.name.value = self.session.author
+        else:
+            self.session.notify("Who is annotating?", "Type your name under Annotators: every edit and verdict "
+                                "from this browser is recorded with it (kept in this browser).", "blue")
 
     def _build(self) -> SetsHandles:
         s, gui = self.session, self.session.gui
@@ -89,7 +115,7 @@ class AnchorSetsPanel:
             name = None
             if not shared:
                 name = gui.add_text("Your name", s.author, hint="the name recorded with this page's edits and sets")
-                name.on_update(lambda _: s.attempt(lambda: self.set_name(name.value)))
+                name.on_update(s.guarded(lambda: self.set_name(name.value)))  # not the page's own write-back
             s.add_button("Save my anchor set", self.save_my_set, hint="keep the stored anchors, as they are now, as your set")
             options = self._set_options()
             set_a = gui.add_dropdown("Set A", options, initial_value=STORED)
@@ -124,12 +150,19 @@ class AnchorSetsPanel:
         """The name this page's edits are recorded as (not on a shared server: its login names it)."""
         if self.session.app.identities is not None:
             raise SetsError("on a shared server the login names this page's edits")
+        self._apply_name(name, remember=True)
+        self.session.set_status(f"edits from this page are recorded as {self.session.author}")
+
+    def _apply_name(self, name: str, remember: bool) -> None:
         name = name.strip()
         if not 1 <= len(name) <= 80:
             raise SetsError(f"annotator name {name!r}: expected 1 to 80 characters")
         self.session.author = name
-        self.handles.who.content = self._who_text()
-        self.session.set_status(f"edits from this page are recorded as {name}")
+        with self.session.writing() as open_:
+            if open_:
+                self.handles.who.content = self._who_text()
+        if remember and self.session.client is not None:
+            self.session.client.local_storage.set_item(NAME_KEY, name)
 
     def save_my_set(self) -> None:
         """Keep the stored anchors as this annotator's set of the video."""
