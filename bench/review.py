@@ -12,8 +12,8 @@ new drives. Target (issue 16): the queue finds at least twice what frame order f
 
 Suggested anchors (``annotator.method.suggestions``): on each training drive, every anchor but the
 first is removed in turn, a transfer run is fitted on the rest (features cached: seconds), and its
-"add" suggestions (a predicted change with no anchor within ±0.5 s, segments under 0.5 s merged)
-are scored against the truth: recall, whether one lies within ±0.5 s of the true change the
+"add" suggestions (a predicted change with no anchor within ±0.5 s, shorter segments merged, and
+the jumps in its embeddings; each of VARIANTS) are scored against the truth: recall, whether one lies within ±0.5 s of the true change the
 removed anchor marked; precision, the share of suggestions within ±0.5 s of any true change.
 Target (issue 16): recall ≥ 70 % at precision ≥ 50 % on the synthetic drives.
 
@@ -94,12 +94,21 @@ def walk(store, data, train, new: list, log) -> dict:
 SUGGEST_WINDOW_S = 0.5
 
 
-JUMP_KS = (3.0, 4.0, 6.0, 8.0)  # the embedding-jump thresholds measured beside the labels alone
+# (name, shortest predicted segment s, embedding-jump window s or None, jump quantile): the default
+# (annotator.method.suggestions) and the settings measured beside it (docs/method.md §9).
+VARIANTS = (
+    ("labels, 0.5 s segments", 0.5, None, None),
+    ("labels, 3 s segments", 3.0, None, None),
+    ("default: labels 3 s + jumps 0.75 s, q 0.4", 3.0, 0.75, 0.4),
+    ("labels 3 s + jumps 0.5 s, q 0.5", 3.0, 0.5, 0.5),
+    ("labels 0.5 s + jumps 0.5 s, q 0.4", 0.5, 0.5, 0.4),
+)
+DEFAULT_VARIANT = VARIANTS[2][0]
 
 
 def suggestion_scores(store, data, drive, log) -> dict:
-    """Leave each anchor of ``drive`` out in turn (but the first), refit, score the suggestions:
-    from the run's labels alone, and with the jumps in its embeddings at each of JUMP_KS."""
+    """Leave each anchor of ``drive`` out in turn (but the first), refit, score the suggestions of
+    each of VARIANTS (from the run's labels alone, and with the jumps in its embeddings)."""
     from annotator.method.suggestions import matches_within, suggest_anchors
 
     codes = list(generalise.CODES)
@@ -108,8 +117,7 @@ def suggestion_scores(store, data, drive, log) -> dict:
     true_changes = (np.flatnonzero(np.diff(truth)) + 1).tolist()
     window = int(round(SUGGEST_WINDOW_S * video.fps))
     anchors = sorted(drive.anchors, key=lambda a: a.frame)
-    variants = {"labels": None, **{f"labels+embeddings k={k:g}": k for k in JUMP_KS}}
-    tally = {name: [0, 0, 0] for name in variants}  # found, suggested, right
+    tally = {name: [0, 0, 0] for name, *_ in VARIANTS}  # found, suggested, right
     for k in range(1, len(anchors)):
         kept = anchors[:k] + anchors[k + 1:]
         store.replace_anchors(video.id, kept, None, "bench")
@@ -121,10 +129,11 @@ def suggestion_scores(store, data, drive, log) -> dict:
         # The true change the removed (late) anchor marked: the last one at or before it, else the next.
         before = [c for c in true_changes if c <= anchors[k].frame]
         target = before[-1] if before else min(true_changes, key=lambda c: abs(c - anchors[k].frame))
-        for name, jump_k in variants.items():
-            extra = {} if jump_k is None else {"z": z, "jump_k": jump_k, "divergences": stored.divergences}
-            adds = [s.frame for s in suggest_anchors(stored.label_index, kept, codes, window=window, min_frames=window,
-                                                     **extra) if s.kind == "add"]
+        for name, min_s, jump_s, quantile in VARIANTS:
+            extra = {} if jump_s is None else {"z": z, "jump_window": int(round(jump_s * video.fps)),
+                                               "jump_quantile": quantile, "divergences": stored.divergences}
+            adds = [s.frame for s in suggest_anchors(stored.label_index, kept, codes, window=window,
+                                                     min_frames=int(round(min_s * video.fps)), **extra) if s.kind == "add"]
             t = tally[name]
             t[0] += matches_within([target], adds, window)[0]
             t[1] += len(adds)
@@ -140,7 +149,7 @@ def suggestion_scores(store, data, drive, log) -> dict:
         log(f"suggested anchors on {drive.name} ({name}), each of its {result['removed']} anchors left out in turn: "
             f"recall {100 * scores['recall']:.1f} %, precision {precision}, {scores['suggestions_per_run']} suggestions "
             "a run (target recall >= 70 % at precision >= 50 %)")
-    result.update(result["variants"]["labels"])  # the default's figures at the top level, as before
+    result.update(result["variants"][DEFAULT_VARIANT])  # the default's figures at the top level
     return result
 
 

@@ -787,16 +787,28 @@ def cmd_predict_online(args: argparse.Namespace) -> int:
 
 
 def cmd_suggest(args: argparse.Namespace) -> int:
-    from annotator.method.suggestions import driver_lag, suggest_anchors
+    from annotator.method.suggestions import JUMP_WINDOW_SECONDS, driver_lag, suggest_anchors
 
-    store, _ = open_data(args)
+    store, data = open_data(args)
     with store:
         video = video_ref(store, args.video)
         pred = predictions_of(store, args.run, video)
         window = int(round(args.window * video.fps))
         anchors = store.anchors(video.id)
+        z = None
+        if not args.labels_only:
+            from server.runs.pipeline import embeddings_path
+
+            import numpy as np
+
+            try:  # the run's embeddings of the video: their jumps are suggestions too
+                z = np.load(embeddings_path(data, args.run, video.id))
+            except (OSError, ValueError):
+                z = None
         suggestions = suggest_anchors(pred.label_index, anchors, list(pred.codes), window=window,
-                                      min_frames=max(1, int(round(args.min_seconds * video.fps))))
+                                      min_frames=max(1, int(round(args.min_seconds * video.fps))), z=z,
+                                      jump_window=max(1, int(round(JUMP_WINDOW_SECONDS * video.fps))),
+                                      divergences=pred.divergences)
         if args.restore:
             restored = store.restore_suggestions(args.run, video.id)
             print(f"offering again the {restored} suggestions of run {args.run} dismissed on video {video.id}", file=sys.stderr)
@@ -1103,7 +1115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", type=int)
     p.add_argument("video", help="video id, path or name")
     p.add_argument("--window", type=float, default=0.5, metavar="SECONDS", help="an anchor this close covers a change (0.5)")
-    p.add_argument("--min-seconds", type=float, default=0.5, help="shorter predicted segments are no change (0.5)")
+    p.add_argument("--min-seconds", type=float, default=3.0,
+                   help="shorter predicted segments are no change (3; bench/review.py chose it)")
+    p.add_argument("--labels-only", action="store_true",
+                   help="only the run's label changes, not the jumps in its embeddings of the video")
     p.add_argument("--accept", action="store_true", help="add every suggested anchor (one undo step)")
     p.add_argument("--dismiss", type=int, action="append", metavar="FRAME",
                    help="dismiss the suggestion at FRAME for this run: not offered again, here or in the page (repeatable)")

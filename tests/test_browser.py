@@ -229,13 +229,14 @@ def test_token_login_then_edits_carry_the_logged_in_name(tmp_path):
         page.screenshot(path=str(ARTIFACTS / "shared.png"))
 
 
-def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path):
+def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path, monkeypatch):
     """The annotator's name kept by the browser over a reload, then the review tools of issue 16 in a
     real browser: walk the doubt queue by key, accept a
     suggested anchor and undo it, nudge an anchor, zoom the strip and click the slider to seek,
     show the embedding map and click a point; a screenshot of each view."""
     from server.web import trajectory_view
 
+    monkeypatch.setattr("server.web.review_data.SUGGEST_MIN_SECONDS", 0.5)  # a 2 s clip: segments under 3 s
     clip = write_barcode_video(tmp_path / "clip.mp4", 60)
     data = DataDir(tmp_path / "data" / "scenemark.db")
     store = open_store(data.db)

@@ -512,10 +512,11 @@ def test_suggest_lists_changes_without_an_anchor_and_accepts_them_in_one_undo_st
         labels = [0] * 12 + [1] * 21 + [2] * 7  # no change at 25: TR goes on to 33, then AT
         store.put_predictions(run_id, 1, labels, [[0.0, 0.0, 0.0]] * 40, codes=["SR", "TR", "AT"])
     capsys.readouterr()
-    assert run("suggest", str(run_id), "1", "--json", "--db", str(db)) == 0
+    short = ("--min-seconds", "0.5")  # the clip is 4 s long: its segments are under the default 3 s
+    assert run("suggest", str(run_id), "1", "--json", *short, "--db", str(db)) == 0
     assert json.loads(capsys.readouterr().out) == [{"frame": 25, "label": "AT", "kind": "check"},
                                                    {"frame": 33, "label": "AT", "kind": "add"}]
-    assert run("suggest", str(run_id), "1", "--accept", "--db", str(db)) == 0
+    assert run("suggest", str(run_id), "1", "--accept", *short, "--db", str(db)) == 0
     with open_store(db) as store:
         assert [(a.frame, a.label) for a in store.anchors(1)] == [(0, "SR"), (12, "TR"), (25, "AT"), (33, "AT")]
         store.undo(1)
@@ -529,11 +530,12 @@ def test_suggest_dismisses_a_suggestion_for_the_run_and_restores_them(env, capsy
         run_id = store.create_run(1, "fast", {}).id
         store.put_predictions(run_id, 1, [0] * 12 + [1] * 21 + [2] * 7, [[0.0, 0.0, 0.0]] * 40, codes=["SR", "TR", "AT"])
     capsys.readouterr()
-    assert run("suggest", str(run_id), "1", "--dismiss", "25", "--author", "ana", "--json", "--db", str(db)) == 0
+    short = ("--min-seconds", "0.5")  # the clip is 4 s long: its segments are under the default 3 s
+    assert run("suggest", str(run_id), "1", "--dismiss", "25", "--author", "ana", "--json", *short, "--db", str(db)) == 0
     assert json.loads(capsys.readouterr().out) == [{"frame": 33, "label": "AT", "kind": "add"}]
     with open_store(db) as store:
         assert store.dismissed_suggestions(run_id, 1) == {(25, "check")}
-    assert run("suggest", str(run_id), "1", "--dismiss", "7", "--db", str(db)) == 1
+    assert run("suggest", str(run_id), "1", "--dismiss", "7", *short, "--db", str(db)) == 1
     assert "--dismiss 7: run 1 suggests no anchor at frame 7 of video 1 (expected one of: 25, 33)" in capsys.readouterr().err
-    assert run("suggest", str(run_id), "1", "--restore", "--json", "--db", str(db)) == 0
+    assert run("suggest", str(run_id), "1", "--restore", "--json", *short, "--db", str(db)) == 0
     assert len(json.loads(capsys.readouterr().out)) == 2

@@ -446,10 +446,11 @@ def test_a_drive_without_anchors_is_pre_annotated_from_the_runs_labels(env) -> N
         app.close()
 
 
-def test_suggested_anchors_show_as_ghost_ticks_and_are_accepted_undone_and_dismissed(env) -> None:
+def test_suggested_anchors_show_as_ghost_ticks_and_are_accepted_undone_and_dismissed(env, monkeypatch) -> None:
     from annotator.method.suggestions import Suggestion
     from server.web import timeline
 
+    monkeypatch.setattr("server.web.review_data.SUGGEST_MIN_SECONDS", 0.5)  # a 2 s clip: segments under 3 s
     store, data, video = env
     store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(20, "TR"), Anchor(58, "AT")], None, "driver")
     run, _ = fake_run(store, data, video, labels=["SR"] * 20 + ["TR"] * 20 + ["AT"] * 20)

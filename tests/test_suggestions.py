@@ -52,10 +52,18 @@ def test_embedding_jumps_and_their_peaks_are_exact() -> None:
     expected = [0, 0, 0, 0, 1 - 2 / 5 ** 0.5, 1 - 1 / 5 ** 0.5, 1, 1 - 1 / 5 ** 0.5, 1 - 2 / 5 ** 0.5, 0, 0, 0]
     assert embedding_jumps(z, 3) == pytest.approx(expected)
     assert embedding_jumps(z, 7).tolist() == [0.0] * 12  # no room for two windows
+    from annotator.method.suggestions import anchored_floor, robust_floor
+
     score = np.array([0, .1, .1, .1, .9, .1, .1, .1, .5, .1, .1, .1, 0])
-    assert jump_peaks(score, 2, k=3) == [4, 8]  # the median and MAD of the rest: .1 and 0
-    assert jump_peaks(score, 3, k=3) == [4, 8] and jump_peaks(score, 4, k=3) == [4]  # within 4 of the higher 4
-    assert jump_peaks(np.zeros(5), 2, k=3) == []
+    assert robust_floor(score, 3) == pytest.approx(0.1)  # the median and MAD of the non-zero scores: .1 and 0
+    assert jump_peaks(score, 2, floor=0.2) == [4, 8]
+    assert jump_peaks(score, 3, floor=0.2) == [4, 8] and jump_peaks(score, 4, floor=0.2) == [4]  # 8 is within 4 of 4
+    assert jump_peaks(score, 2, floor=0.6) == [4] and jump_peaks(np.zeros(5), 2, floor=0.0) == []
+    # The largest score from 2 windows before each anchor (the first left out) to one after: .9, .5, .1.
+    anchors = [Anchor(0, "SR"), Anchor(5, "TR"), Anchor(9, "AT"), Anchor(12, "SR")]
+    assert anchored_floor(score, anchors, 1, 0.5) == pytest.approx(0.5)
+    assert anchored_floor(score, anchors, 1, 0.0) == pytest.approx(0.1)
+    assert anchored_floor(score, anchors[:3], 1, 0.5) is None  # under three anchors after the first
 
 
 def test_a_jump_in_the_embeddings_is_suggested_where_the_labels_show_no_change() -> None:

@@ -10,13 +10,14 @@ After a run, a driver wants to know which changes they missed and which anchors 
   sees no change where the driver marked one, so the anchor may be misplaced or its label the same
   as the segment before;
 - **add**, from the embeddings (with ``z``): a jump in the run's frame embeddings, where the mean
-  embedding of the ``window`` frames before a frame and of the ``window`` frames from it differ
-  most (a local maximum of ``1 - cos``, at least ``jump_k`` robust deviations above the video's
-  median), with no anchor and no label-change suggestion within ``window``. A run fitted to anchors
-  that leave a change out labels the missed segment as the one before it, so its labels show no
-  change there; its embeddings often still do. The label suggested is the run's best category over
-  the frames after the jump other than the one before it (from ``divergences``, lower = better),
-  else the predicted label after it.
+  embedding of the ``jump_window`` frames before a frame and of those from it differ most (a local
+  maximum of ``1 - cos``) and by as much as the driver's own changes do (at least the
+  ``jump_quantile`` quantile of the largest jump near each anchor; with under three anchors, a
+  robust ``JUMP_K`` deviations above the video's median), with no anchor and no label-change
+  suggestion within ``window``. A run fitted to anchors that leave a change out labels the missed
+  segment as the one before it, so its labels show no change there; its embeddings often still do.
+  The label suggested is the run's best category over the frames after the jump other than the one
+  before it (from ``divergences``, lower = better), else the predicted label after it.
 
 Pure: integer labels and anchors in, suggestions out; accepting one is an ordinary anchor edit.
 """
@@ -30,7 +31,13 @@ import numpy as np
 
 from ..core.anchors import Anchor, anchors_from_labels
 
-JUMP_K = 4.0  # an embedding jump: this many robust deviations above the median (bench/review.py)
+# Chosen by bench/review.py (docs/method.md §9): suggestions from label changes need segments of
+# SUGGEST_MIN_SECONDS; an embedding jump compares JUMP_WINDOW_SECONDS either side and must reach the
+# JUMP_QUANTILE quantile of the jumps at the driver's anchors (JUMP_K robust deviations without them).
+SUGGEST_MIN_SECONDS = 3.0
+JUMP_WINDOW_SECONDS = 0.75
+JUMP_QUANTILE = 0.4
+JUMP_K = 6.0
 
 
 @dataclass(frozen=True)
@@ -61,21 +68,35 @@ def embedding_jumps(z: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def jump_peaks(score: np.ndarray, window: int, k: float) -> list[int]:
-    """Frames where ``score`` is the largest within ``window`` frames either side (the first of a
-    tie) and above ``median + k * 1.4826 * MAD`` of the non-zero scores."""
-    score = np.asarray(score, np.float64)
-    valid = score[score > 0]
+def robust_floor(score: np.ndarray, k: float) -> float:
+    """``median + k * 1.4826 * MAD`` of the non-zero scores (inf when there are none)."""
+    valid = np.asarray(score, np.float64)
+    valid = valid[valid > 0]
     if valid.size == 0:
-        return []
+        return float("inf")
     median = float(np.median(valid))
-    floor = median + float(k) * 1.4826 * float(np.median(np.abs(valid - median)))
+    return median + float(k) * 1.4826 * float(np.median(np.abs(valid - median)))
+
+
+def anchored_floor(score: np.ndarray, anchors: Sequence[Anchor], window: int, quantile: float) -> float | None:
+    """The ``quantile`` of the largest score near each anchor after the first (from ``2 * window``
+    frames before it, a driver marks late, to ``window`` after); None with under three such anchors."""
+    score = np.asarray(score, np.float64)
+    frames = sorted(int(a.frame) for a in anchors)[1:]
+    near = [float(score[max(0, f - 2 * window) : f + window + 1].max()) for f in frames if f < len(score)]
+    return float(np.quantile(near, quantile)) if len(near) >= 3 else None
+
+
+def jump_peaks(score: np.ndarray, window: int, floor: float) -> list[int]:
+    """Frames where ``score`` is the largest within ``window`` frames either side (the first of a
+    tie) and at least ``floor`` (and above 0)."""
+    score = np.asarray(score, np.float64)
     w = max(int(window), 1)
     peaks = []
-    for t in np.flatnonzero(score > max(floor, 1e-12)):
+    for t in np.flatnonzero((score >= floor) & (score > 0)):
         lo, hi = max(0, t - w), min(len(score), t + w + 1)
         local = score[lo:hi]
-        if score[t] == local.max() and t == lo + int(np.argmax(local)):
+        if t == lo + int(np.argmax(local)):
             peaks.append(int(t))
     return peaks
 
@@ -86,10 +107,10 @@ def predicted_changes(pred: np.ndarray, codes: Sequence[str], min_frames: int) -
 
 
 def suggest_anchors(pred: np.ndarray, anchors: Sequence[Anchor], codes: Sequence[str], *, window: int,
-                    min_frames: int = 1, z: np.ndarray | None = None, jump_k: float = JUMP_K,
-                    divergences: np.ndarray | None = None) -> list[Suggestion]:
+                    min_frames: int = 1, z: np.ndarray | None = None, jump_window: int | None = None,
+                    jump_quantile: float = JUMP_QUANTILE, divergences: np.ndarray | None = None) -> list[Suggestion]:
     """The suggestions of one labelled video, in frame order (see the module); with ``z`` (N, D),
-    also the jumps in the embeddings."""
+    also the jumps in the embeddings (``jump_window`` frames either side, default ``window``)."""
     if int(window) < 0:
         raise ValueError(f"window {window}: expected frames >= 0")
     changes = predicted_changes(pred, codes, min_frames)[1:]  # the first segment's start is no change
@@ -103,7 +124,10 @@ def suggest_anchors(pred: np.ndarray, anchors: Sequence[Anchor], codes: Sequence
     out = [Suggestion(c.frame, c.label, "add") for c in changes if not near(c.frame, marked_arr)]
     if z is not None and len(z) == len(pred):
         taken = np.asarray(sorted([*marked, *(s.frame for s in out)]), dtype=np.int64)
-        for t in jump_peaks(embedding_jumps(z, window), window, jump_k):
+        jw = max(1, int(window if jump_window is None else jump_window))
+        score = embedding_jumps(z, jw)
+        floor = anchored_floor(score, anchors, jw, jump_quantile)
+        for t in jump_peaks(score, jw, robust_floor(score, JUMP_K) if floor is None else floor):
             if not near(t, taken):
                 out.append(Suggestion(t, jump_label(pred, codes, t, window, divergences), "add", "embeddings"))
                 taken = np.sort(np.append(taken, t))

@@ -23,7 +23,7 @@ from annotator.method.ds import ds_histograms
 from annotator.method.evaluation import VERDICT_FROM_CODE, TableOne, evaluate, mismatch_spans, table_one
 from annotator.method.labelling import category_similarity_matrix
 from annotator.method.review_queue import QueuedSpan, review_queue
-from annotator.method.suggestions import Suggestion, suggest_anchors
+from annotator.method.suggestions import JUMP_WINDOW_SECONDS, SUGGEST_MIN_SECONDS, Suggestion, suggest_anchors
 from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
@@ -96,14 +96,18 @@ class ReviewData:
         return found
 
 
-    def suggestions(self, window: int) -> list[Suggestion]:
-        """The suggested anchors (``annotator.method.suggestions``) with ``window`` frames as "near"
-        and segments shorter than it merged; computed once per labelling, anchor revision and window."""
+    def suggestions(self, window: int, min_frames: int, jump_window: int) -> list[Suggestion]:
+        """The suggested anchors (``annotator.method.suggestions``: label changes with segments of
+        ``min_frames``, and jumps in the embeddings when this video's are at hand) with ``window``
+        frames as "near"; computed once per labelling, anchor revision and setting."""
         cache = self.__dict__.setdefault("_suggestions", {})
-        if window not in cache:
-            cache[window] = suggest_anchors(self.pred, self.anchors, self.codes[: self.n_learned], window=window,
-                                            min_frames=max(window, 1))
-        return cache[window]
+        key = (window, min_frames, jump_window)
+        if key not in cache:
+            z = self.z if self.z is not None and len(self.z) == len(self.pred) else None
+            cache[key] = suggest_anchors(self.pred, self.anchors, self.codes[: self.n_learned], window=window,
+                                         min_frames=max(min_frames, 1), z=z, jump_window=jump_window,
+                                         divergences=self.divergences)
+        return cache[key]
 
 
 def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:
@@ -301,7 +305,10 @@ class ReviewHub:
     def suggestions(self, data: ReviewData) -> list[Suggestion]:
         """The run's suggested anchors on the video that nobody dismissed, in frame order."""
         dismissed = self.dismissed(data.run.id, data.video_id)
-        return [s for s in data.suggestions(self.suggestion_window()) if (s.frame, s.kind) not in dismissed]
+        fps = self.app.video.fps
+        found = data.suggestions(self.suggestion_window(), int(round(SUGGEST_MIN_SECONDS * fps)),
+                                 max(1, int(round(JUMP_WINDOW_SECONDS * fps))))
+        return [s for s in found if (s.frame, s.kind) not in dismissed]
 
     def dismissed(self, run_id: int, video_id: int) -> set[tuple[int, str]]:
         """The dismissed suggestions of a run on a video (cached until one is dismissed here)."""
