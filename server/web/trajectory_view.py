@@ -40,6 +40,7 @@ MAP_EXTENT = 100.0  # the embedding map's larger side, in scene units
 SIMILARITY_MODES = (COLOUR_MODES[0], COLOUR_MODES[3])
 FIT_MARGIN = 1.15  # the fitted view shows the track's box and 15 % around it
 CONTROL_PANEL_PX = 414  # the right-hand control panel (control_width "large": 384 px and its margins) covers this
+REFIT_GRACE_S = 3.0  # a canvas resize this soon after a fit refits even if the camera moved (the page laying out)
 PICK_RADIUS_FRACTION = 0.05  # a click counts when within 5 % of the track's extent of a point
 COLOUR_UPDATE_MIN_S = 0.1  # similarity colours follow playback at most 10 times a second
 SOURCES_WITHOUT_SCALE = ("odometry", "visual odometry", "vo")
@@ -237,6 +238,7 @@ class TrajectoryView:
     _closed: bool = False
     _estimating: bool = False
     _click_registered: bool = False
+    _fitted: tuple[tuple[int, int], np.ndarray, float] | None = None  # (canvas, camera position, when) of the last fit
 
     # -------------------------------------------------------------- building
 
@@ -252,8 +254,23 @@ class TrajectoryView:
         session.app.listeners.append(view.on_snapshot)
         session.close_listeners.append(view.close)
         session.panels["trajectory"] = view
+        if session.client is not None:
+            session.client.camera.on_update(view._on_camera)
         threading.Thread(target=view._colour_worker, name="trajectory-colours", daemon=True).start()
         return view
+
+    def _on_camera(self, camera: Any) -> None:
+        """The browser's canvas changed size (its first report comes before the side panel takes its
+        place; a window resize): fit again, unless the user has moved the camera since the fit."""
+        fitted = self._fitted
+        if fitted is None or self.geometry is None or self._closed:
+            return
+        canvas = (int(camera.image_width), int(camera.image_height))
+        if canvas == fitted[0]:
+            return
+        untouched = np.allclose(np.asarray(camera.position, float), fitted[1], rtol=1e-3, atol=1e-6 * self.geometry.extent)
+        if untouched or time.monotonic() - fitted[2] < REFIT_GRACE_S:
+            self._place_camera()
 
     @property
     def scene(self):
@@ -362,10 +379,14 @@ class TrajectoryView:
         if min(canvas) <= 0:
             canvas = (800, 800)
         offset, height = top_down_fit(self.geometry.size, fov, canvas, CONTROL_PANEL_PX)
+        self._fitted = (canvas, np.asarray((offset, -height * 0.02, height), float), time.monotonic())
         # Top-down with north up, the track in the middle of what the control panel leaves free; a
         # hair of y offset keeps the view direction off the up axis. viser moves look_at with the
         # position: the position first, then the point looked at.
         with client.atomic():
+            # viser's default far plane is 1000 scene units: a long drive fitted from higher up vanished.
+            camera.far = max(1000.0, 4.0 * height)
+            camera.near = max(0.01, height * 1e-4)
             camera.position = (offset, -height * 0.02, height)
             camera.look_at = (offset, 0.0, 0.0)
             camera.up_direction = (0.0, 1.0, 0.0)
