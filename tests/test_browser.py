@@ -264,8 +264,7 @@ def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path
             [session] = app.sessions.values()
             eventually(lambda: session.panels["review"].suggestions, what="the suggestions")
             page.screenshot(path=str(ARTIFACTS / "suggestions.png"))
-            focus_canvas(page)
-            page.keyboard.press("v")
+            page.keyboard.press("v")  # no click first: a freshly loaded page takes keys
             eventually(lambda: slider_value(page) == 40, what="the doubt queue's first span")
             page.keyboard.press("Shift+Y")  # the suggestion here: an AT anchor at 40
             eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 40, 58], what="the accepted anchor")

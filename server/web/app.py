@@ -75,8 +75,9 @@ HELP_MARKDOWN = """
 | 0 | show the whole video |
 | Shift+U / Shift+O | slower / faster playback |
 
-Click an empty part of the page (the 3D view, not a text box) before using keys. W/A/S/D/Q/E and the arrow keys move
-the 3D camera, so they are not used.
+Keys work as soon as the page has loaded, also with a button or the slider focused; not while typing in a text
+box (click an empty part of the page to leave it). W/A/S/D/Q/E and the arrow keys move the 3D camera, so they are
+not used.
 """
 
 
