@@ -94,14 +94,15 @@ def walk(store, data, train, new: list, log) -> dict:
 SUGGEST_WINDOW_S = 0.5
 
 
-# (name, shortest predicted segment s, embedding-jump window s or None, jump quantile): the default
-# (annotator.method.suggestions) and the settings measured beside it (docs/method.md §9).
+# (name, shortest predicted segment s, jump window s or None, jump quantile, scores in the jump): the
+# default (annotator.method.suggestions) and the settings measured beside it (docs/method.md §9).
 VARIANTS = (
-    ("labels, 0.5 s segments", 0.5, None, None),
-    ("labels, 3 s segments", 3.0, None, None),
-    ("default: labels 3 s + jumps 0.75 s, q 0.4", 3.0, 0.75, 0.4),
-    ("labels 3 s + jumps 0.5 s, q 0.5", 3.0, 0.5, 0.5),
-    ("labels 0.5 s + jumps 0.5 s, q 0.4", 0.5, 0.5, 0.4),
+    ("labels, 0.5 s segments", 0.5, None, None, False),
+    ("labels, 3 s segments", 3.0, None, None, False),
+    ("default: labels 3 s + embedding and score jumps 0.5 s, q 0.15", 3.0, 0.5, 0.15, True),
+    ("labels 3 s + embedding and score jumps 0.5 s, q 0.25", 3.0, 0.5, 0.25, True),
+    ("labels 3 s + embedding and score jumps 0.4 s, q 0.25", 3.0, 0.4, 0.25, True),
+    ("labels 3 s + embedding jumps 0.75 s, q 0.4", 3.0, 0.75, 0.4, False),
 )
 DEFAULT_VARIANT = VARIANTS[2][0]
 
@@ -129,9 +130,10 @@ def suggestion_scores(store, data, drive, log) -> dict:
         # The true change the removed (late) anchor marked: the last one at or before it, else the next.
         before = [c for c in true_changes if c <= anchors[k].frame]
         target = before[-1] if before else min(true_changes, key=lambda c: abs(c - anchors[k].frame))
-        for name, min_s, jump_s, quantile in VARIANTS:
+        for name, min_s, jump_s, quantile, with_scores in VARIANTS:
             extra = {} if jump_s is None else {"z": z, "jump_window": int(round(jump_s * video.fps)),
-                                               "jump_quantile": quantile, "divergences": stored.divergences}
+                                               "jump_quantile": quantile, "divergences": stored.divergences,
+                                               "jump_scores": with_scores}
             adds = [s.frame for s in suggest_anchors(stored.label_index, kept, codes, window=window,
                                                      min_frames=int(round(min_s * video.fps)), **extra) if s.kind == "add"]
             t = tally[name]

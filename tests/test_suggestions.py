@@ -77,3 +77,17 @@ def test_a_jump_in_the_embeddings_is_suggested_where_the_labels_show_no_change()
     # An anchor near the jump covers it (and is flagged, the labels showing no change at it).
     assert suggest_anchors(pred, [Anchor(0, "SR"), Anchor(33, "TR")], CODES, window=5, z=z) == [Suggestion(33, "TR", "check")]
     assert suggest_anchors(pred, [Anchor(0, "SR")], CODES, window=5, z=z)[0].label == "SR"  # no divergences: the labels'
+
+
+def test_score_jumps_and_the_change_score_are_exact() -> None:
+    from annotator.method.suggestions import change_score, embedding_jumps, score_jumps
+
+    d = np.array([[1.0, 0.0]] * 4 + [[0.0, 1.0]] * 4)
+    # At 3: the mean of (1, 0), (1, 0) against that of (1, 0), (0, 1); at 4: (1, 0) against (0, 1).
+    assert score_jumps(d, 2) == pytest.approx([0, 0, 0, 0.5 ** 0.5, 2 ** 0.5, 0.5 ** 0.5, 0, 0])
+    z = d.copy()
+    jumps = embedding_jumps(z, 2)
+    assert change_score(z, None, 2) == pytest.approx(jumps / np.median(jumps[jumps > 0]))
+    both = change_score(z, d, 2)
+    assert both == pytest.approx(jumps / np.median(jumps[jumps > 0]) + score_jumps(d, 2) / 0.5 ** 0.5)
+    assert change_score(z, np.ones((8, 2)), 2) == pytest.approx(change_score(z, None, 2))  # flat scores add nothing

@@ -9,15 +9,17 @@ After a run, a driver wants to know which changes they missed and which anchors 
 - **check**: an anchor (not the first) with no predicted change within ``window`` frames: the run
   sees no change where the driver marked one, so the anchor may be misplaced or its label the same
   as the segment before;
-- **add**, from the embeddings (with ``z``): a jump in the run's frame embeddings, where the mean
-  embedding of the ``jump_window`` frames before a frame and of those from it differ most (a local
-  maximum of ``1 - cos``) and by as much as the driver's own changes do (at least the
-  ``jump_quantile`` quantile of the largest jump near each anchor; with under three anchors, a
-  robust ``JUMP_K`` deviations above the video's median), with no anchor and no label-change
+- **add**, from a jump (with ``z``): where the run's frame embeddings and its category scores
+  change most between the ``jump_window`` frames before a frame and those from it (``change_score``:
+  ``1 - cos`` of the mean embeddings plus the distance between the mean score vectors, each over
+  its median on the video; a local maximum) and by as much as at the driver's own changes (at
+  least the ``jump_quantile`` quantile of the largest score near each anchor; with under three
+  anchors, a robust ``JUMP_K`` deviations above the median), with no anchor and no label-change
   suggestion within ``window``. A run fitted to anchors that leave a change out labels the missed
-  segment as the one before it, so its labels show no change there; its embeddings often still do.
-  The label suggested is the run's best category over the frames after the jump other than the one
-  before it (from ``divergences``, lower = better), else the predicted label after it.
+  segment as the one before it, so its labels show no change there; its embeddings and the
+  runner-up's score often still do. The label suggested is the run's best category over the frames
+  after the jump other than the one before it (from ``divergences``, lower = better), else the
+  predicted label after it.
 
 Pure: integer labels and anchors in, suggestions out; accepting one is an ordinary anchor edit.
 """
@@ -35,8 +37,8 @@ from ..core.anchors import Anchor, anchors_from_labels
 # SUGGEST_MIN_SECONDS; an embedding jump compares JUMP_WINDOW_SECONDS either side and must reach the
 # JUMP_QUANTILE quantile of the jumps at the driver's anchors (JUMP_K robust deviations without them).
 SUGGEST_MIN_SECONDS = 3.0
-JUMP_WINDOW_SECONDS = 0.75
-JUMP_QUANTILE = 0.4
+JUMP_WINDOW_SECONDS = 0.5
+JUMP_QUANTILE = 0.15
 JUMP_K = 6.0
 
 
@@ -66,6 +68,32 @@ def embedding_jumps(z: np.ndarray, window: int) -> np.ndarray:
     cos = np.einsum("ij,ij->i", before, after) / np.maximum(norms, 1e-12)
     out[t] = 1.0 - cos
     return out
+
+
+def score_jumps(divergences: np.ndarray, window: int) -> np.ndarray:
+    """Per frame ``t``, the distance between the mean category-score vector of the ``window`` frames
+    before ``t`` and of the ``window`` frames from it (0 where either side is short)."""
+    d = np.asarray(divergences, np.float64)
+    n, w = len(d), int(window)
+    out = np.zeros(n)
+    if w < 1 or n < 2 * w:
+        return out
+    c = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(d, axis=0)])
+    t = np.arange(w, n - w + 1)
+    out[t] = np.linalg.norm((c[t] - c[t - w]) - (c[t + w] - c[t]), axis=1) / w
+    return out
+
+
+def change_score(z: np.ndarray, divergences: np.ndarray | None, window: int) -> np.ndarray:
+    """``embedding_jumps`` plus ``score_jumps`` (without divergences, the first alone), each divided
+    by its median over the frames where it is above 0, so neither unit dominates."""
+    def unit(x: np.ndarray) -> np.ndarray:
+        positive = x[x > 0]
+        return x / float(np.median(positive)) if positive.size else x
+    total = unit(embedding_jumps(z, window))
+    if divergences is not None and len(divergences) == len(total):
+        total = total + unit(score_jumps(divergences, window))
+    return total
 
 
 def robust_floor(score: np.ndarray, k: float) -> float:
@@ -108,9 +136,11 @@ def predicted_changes(pred: np.ndarray, codes: Sequence[str], min_frames: int) -
 
 def suggest_anchors(pred: np.ndarray, anchors: Sequence[Anchor], codes: Sequence[str], *, window: int,
                     min_frames: int = 1, z: np.ndarray | None = None, jump_window: int | None = None,
-                    jump_quantile: float = JUMP_QUANTILE, divergences: np.ndarray | None = None) -> list[Suggestion]:
+                    jump_quantile: float = JUMP_QUANTILE, divergences: np.ndarray | None = None,
+                    jump_scores: bool = True) -> list[Suggestion]:
     """The suggestions of one labelled video, in frame order (see the module); with ``z`` (N, D),
-    also the jumps in the embeddings (``jump_window`` frames either side, default ``window``)."""
+    also the jumps (``jump_window`` frames either side, default ``window``; with ``jump_scores``
+    False, of the embeddings alone)."""
     if int(window) < 0:
         raise ValueError(f"window {window}: expected frames >= 0")
     changes = predicted_changes(pred, codes, min_frames)[1:]  # the first segment's start is no change
@@ -125,7 +155,7 @@ def suggest_anchors(pred: np.ndarray, anchors: Sequence[Anchor], codes: Sequence
     if z is not None and len(z) == len(pred):
         taken = np.asarray(sorted([*marked, *(s.frame for s in out)]), dtype=np.int64)
         jw = max(1, int(window if jump_window is None else jump_window))
-        score = embedding_jumps(z, jw)
+        score = change_score(z, divergences if jump_scores else None, jw)
         floor = anchored_floor(score, anchors, jw, jump_quantile)
         for t in jump_peaks(score, jw, robust_floor(score, JUMP_K) if floor is None else floor):
             if not near(t, taken):
