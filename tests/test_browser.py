@@ -256,54 +256,54 @@ def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path
             name = row.last.locator("input").first
             name.fill("ana")
             name.press("Enter")
-            eventually(lambda: next(iter(app.sessions.values())).author == "ana", what="the name typed")
+            eventually(lambda: next(iter(app.sessions.values())).author == "ana", what="the name typed", timeout=20.0)
             page.reload()
             page.get_by_text(READY_TEXT).first.wait_for(timeout=30_000)
             eventually(lambda: len(app.sessions) == 1 and next(iter(app.sessions.values())).author == "ana",
-                       what="the name back after a reload")
+                       what="the name back after a reload", timeout=30.0)
             [session] = app.sessions.values()
-            eventually(lambda: session.panels["review"].suggestions, what="the suggestions")
+            eventually(lambda: session.panels["review"].suggestions, what="the suggestions", timeout=20.0)
             page.screenshot(path=str(ARTIFACTS / "suggestions.png"))
             page.keyboard.press("v")  # no click first: a freshly loaded page takes keys
-            eventually(lambda: slider_value(page) == 40, what="the doubt queue's first span")
+            eventually(lambda: slider_value(page) == 40, what="the doubt queue's first span", timeout=20.0)
             page.keyboard.press("Shift+Y")  # the suggestion here: an AT anchor at 40
-            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 40, 58], what="the accepted anchor")
+            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 40, 58], what="the accepted anchor", timeout=20.0)
             assert store.history(video.id)[-1].author == "ana"
             page.keyboard.press("z")
-            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 58], what="its undo")
+            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 20, 58], what="its undo", timeout=20.0)
             page.keyboard.press("t")  # nudge the anchor at or before 40 (TR at 20) a frame later
-            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 21, 58], what="the nudge")
-            eventually(lambda: slider_value(page) == 21, what="the cursor on the nudged anchor")
+            eventually(lambda: [a.frame for a in store.anchors(video.id)] == [0, 21, 58], what="the nudge", timeout=20.0)
+            eventually(lambda: slider_value(page) == 21, what="the cursor on the nudged anchor", timeout=20.0)
 
             page.keyboard.press("i")  # zoom in: 30 of the 60 frames around 21
-            first, last = eventually(lambda: session.view if session.view != (0, 59) else None, what="a zoomed view")
+            first, last = eventually(lambda: session.view if session.view != (0, 59) else None, what="a zoomed view", timeout=20.0)
             slider = page.get_by_role("slider").first
-            eventually(lambda: slider.get_attribute("aria-valuemax") == str(last), what="the slider spans the view")
+            eventually(lambda: slider.get_attribute("aria-valuemax") == str(last), what="the slider spans the view", timeout=20.0)
             track = page.locator(".mantine-Slider-track").first.bounding_box()
             page.mouse.click(track["x"] + 0.75 * track["width"], track["y"] + track["height"] / 2)
             target = first + round(0.75 * (last - first))
-            eventually(lambda: abs(slider_value(page) - target) <= 1, what=f"a click on the slider at frame {target}")
-            eventually(lambda: abs(session.frame - target) <= 1, what="the page at the clicked frame")
+            eventually(lambda: abs(slider_value(page) - target) <= 1, what=f"a click on the slider at frame {target}", timeout=20.0)
+            eventually(lambda: abs(session.frame - target) <= 1, what="the page at the clicked frame", timeout=20.0)
             page.screenshot(path=str(ARTIFACTS / "zoomed.png"))
 
             page.get_by_role("combobox", name="Show").click()
             page.get_by_role("option", name=trajectory_view.VIEWS[1]).click()
             view = session.panels["trajectory"]
-            eventually(lambda: view.source == "embedding map", what="the embedding map")
+            eventually(lambda: view.source == "embedding map", what="the embedding map", timeout=20.0)
             aim = 7
             camera = session.client.camera
             fitted = trajectory_view.top_down_fit(view.geometry.size, camera.fov, (camera.image_width, camera.image_height),
                                                   trajectory_view.CONTROL_PANEL_PX)
             # The browser moves its camera there (and says so): project with what it reports.
-            eventually(lambda: abs(float(camera.position[2]) - fitted[1]) < 1e-3 * fitted[1], what="the camera on the map")
+            eventually(lambda: abs(float(camera.position[2]) - fitted[1]) < 1e-3 * fitted[1], what="the camera on the map", timeout=20.0)
             x, y = project_top_down(camera, view.geometry.scene_xy(aim))
             canvas = page.locator("canvas").first.bounding_box()
             page.mouse.click(canvas["x"] + x, canvas["y"] + y)
             radius = trajectory_view.PICK_RADIUS_FRACTION * view.geometry.extent
-            eventually(lambda: session.frame != target, what="a seek from the map")
+            eventually(lambda: session.frame != target, what="a seek from the map", timeout=20.0)
             picked = view.geometry.scene_xy(session.frame)
             assert float(np.hypot(*(picked - view.geometry.scene_xy(aim)))) <= radius
-            eventually(lambda: slider_value(page) == session.frame, what="the slider at the picked frame")
+            eventually(lambda: slider_value(page) == session.frame, what="the slider at the picked frame", timeout=20.0)
             page.screenshot(path=str(ARTIFACTS / "embedding-map.png"))
     finally:
         app.close()

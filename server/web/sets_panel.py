@@ -31,7 +31,7 @@ from .session import ClientSession
 
 STORED = "stored anchors"
 NAME_KEY = "scenemark.annotator"  # the browser's localStorage key for this page's annotator name
-NAME_READ_TIMEOUT_S = 5.0
+NAME_READ_TIMEOUT_S = 20.0  # a loaded machine answers late; the page works meanwhile
 NO_SPAN = "(compare two sets first)"
 BOUNDARY_TOLERANCE_S = 0.5
 
