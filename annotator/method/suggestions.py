@@ -53,20 +53,27 @@ class Suggestion:
     source: str = "labels"
 
 
+def _window_sums(x: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """For every frame ``t`` with ``window`` frames on both sides: ``t``, the sum of the rows of
+    ``x`` over the ``window`` frames before it and over the ``window`` from it (None: no such t)."""
+    n, w = len(x), int(window)
+    if w < 1 or n < 2 * w:
+        return None
+    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    t = np.arange(w, n - w + 1)
+    return t, c[t] - c[t - w], c[t + w] - c[t]
+
+
 def embedding_jumps(z: np.ndarray, window: int) -> np.ndarray:
     """Per frame ``t``, ``1 - cos`` between the mean of ``z[t - window : t]`` and of
     ``z[t : t + window]`` (float64 (N,); 0 where either side has fewer than ``window`` frames)."""
     z = np.asarray(z, np.float64)
-    n, w = len(z), int(window)
-    out = np.zeros(n)
-    if w < 1 or n < 2 * w:
-        return out
-    c = np.concatenate([np.zeros((1, z.shape[1])), np.cumsum(z, axis=0)])
-    t = np.arange(w, n - w + 1)
-    before, after = c[t] - c[t - w], c[t + w] - c[t]
-    norms = np.linalg.norm(before, axis=1) * np.linalg.norm(after, axis=1)
-    cos = np.einsum("ij,ij->i", before, after) / np.maximum(norms, 1e-12)
-    out[t] = 1.0 - cos
+    out = np.zeros(len(z))
+    sums = _window_sums(z, window)
+    if sums is not None:
+        t, before, after = sums
+        norms = np.linalg.norm(before, axis=1) * np.linalg.norm(after, axis=1)
+        out[t] = 1.0 - np.einsum("ij,ij->i", before, after) / np.maximum(norms, 1e-12)
     return out
 
 
@@ -74,13 +81,11 @@ def score_jumps(divergences: np.ndarray, window: int) -> np.ndarray:
     """Per frame ``t``, the distance between the mean category-score vector of the ``window`` frames
     before ``t`` and of the ``window`` frames from it (0 where either side is short)."""
     d = np.asarray(divergences, np.float64)
-    n, w = len(d), int(window)
-    out = np.zeros(n)
-    if w < 1 or n < 2 * w:
-        return out
-    c = np.concatenate([np.zeros((1, d.shape[1])), np.cumsum(d, axis=0)])
-    t = np.arange(w, n - w + 1)
-    out[t] = np.linalg.norm((c[t] - c[t - w]) - (c[t + w] - c[t]), axis=1) / w
+    out = np.zeros(len(d))
+    sums = _window_sums(d, window)
+    if sums is not None:
+        t, before, after = sums
+        out[t] = np.linalg.norm(before - after, axis=1) / int(window)
     return out
 
 
