@@ -515,7 +515,19 @@ def test_the_doubt_queue_lists_mismatches_then_unsure_spans_and_q_walks_it(env) 
         assert page.frame == 5 and panel.selected_span() == (5, 7)  # a mismatch: selected for its verdict
         for _ in range(len(queue) - 1):
             press(page, "Next in the doubt queue")
-        assert page.frame == 22 and page.status.startswith(f"doubt queue {len(queue)} of {len(queue)}: frames 22-27, unsure")
+        assert page.frame == 22 and page.status.startswith(
+            f"doubt queue {len(queue)} of {len(queue)} (likeliest wrong first): frames 22-27, unsure")
+        # The toggle: in frame order V goes to the first queued span after the current frame, then on.
+        group(page, "queue_order", rv.QUEUE_ORDERS[1])
+        assert [o.split(" · ")[1] for o in panel.handles.queue.options] == sorted(
+            (f"{q.start}-{q.end}" for q in queue), key=lambda t: int(t.split("-")[0]))
+        page.seek(10)
+        press(page, "Next in the doubt queue")
+        assert page.frame == 22  # the unsure span 22-27 is the first after frame 10
+        press(page, "Next in the doubt queue")
+        assert page.frame == 30 and panel.selected_span() == (30, 31)
+        # The driver's lag is in the review text: the anchors at 20 and 40 against the run's changes.
+        assert "The driver's lag: anchors lie a median" in panel.handles.review_text.content
     finally:
         app.close()
 

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 import viser
 
+from annotator.method.review_queue import QueuedSpan
 from annotator.method.suggestions import Suggestion
 from store import Run
 
@@ -76,18 +77,34 @@ def suggestion_options(suggestions: list[Suggestion]) -> list[str]:
             for i, s in enumerate(suggestions)]
 
 
+def lag_text(lag_frames: float | None, matched: int, fps: float) -> str:
+    """The driver's lag as the review says it (empty without one)."""
+    if lag_frames is None:
+        return ""
+    return (f" The driver's lag: anchors lie a median {lag_frames / fps:+.2f} s from the run's nearest change "
+            f"({matched} with one within 1 s).")
+
+
 def queue_option_index(option: str) -> int | None:
     """The 0-based queue position a doubt-queue option names (None for the placeholder)."""
     head = option.split(" · ", 1)[0]
     return int(head) - 1 if head.isdigit() else None
 
 
-def queue_options(data: ReviewData) -> list[str]:
+QUEUE_ORDERS = ("likeliest wrong first", "frame order")  # the doubt queue's order toggle
+
+
+def ordered_queue(data: ReviewData, order: str = QUEUE_ORDERS[0]) -> list[QueuedSpan]:
+    """The queue's spans in doubt order (``review_queue``'s), or with "frame order" by first frame."""
+    return list(data.queue) if order == QUEUE_ORDERS[0] else sorted(data.queue, key=lambda q: (q.start, q.end))
+
+
+def queue_options(data: ReviewData, order: str = QUEUE_ORDERS[0]) -> list[str]:
     """The doubt queue's dropdown texts: 'n · start-end · kind · reference → predicted · doubt'."""
     def name(i: int) -> str:
         return data.codes[i] if i >= 0 else "-"
     return [f"{i + 1} · {q.start}-{q.end} · {q.kind} · {name(int(data.ref[q.start]))} → {name(int(data.pred[q.start]))} · "
-            f"doubt {q.doubt:.2f}" for i, q in enumerate(data.queue[:QUEUE_SHOWN])]
+            f"doubt {q.doubt:.2f}" for i, q in enumerate(ordered_queue(data, order)[:QUEUE_SHOWN])]
 
 
 @dataclass(frozen=True)
@@ -104,6 +121,7 @@ class ReviewHandles:
     review_text: viser.GuiMarkdownHandle
     span: viser.GuiDropdownHandle
     queue: viser.GuiDropdownHandle
+    queue_order: viser.GuiDropdownHandle
     flipped: viser.GuiDropdownHandle
     span_nav: viser.GuiButtonGroupHandle
     suggestion: viser.GuiDropdownHandle
@@ -127,7 +145,8 @@ class ReviewPanel:
     handles: ReviewHandles | None = None
     data: ReviewData | None = None
     selected: int | None = None  # index into data.spans
-    queued: int | None = None  # position in data.queue last gone to (V goes on from there)
+    queued: int | None = None  # position in the ordered queue last gone to (V goes on from there)
+    queue_order: str = QUEUE_ORDERS[0]
     suggestions: list[Suggestion] = field(default_factory=list)  # shown in the Suggested-anchors list
     suggested: Suggestion | None = None  # the one chosen (accept / dismiss act on it)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
@@ -204,6 +223,10 @@ class ReviewPanel:
                                      hint="mismatch spans, then spans the run is unsure of, the likeliest wrong first (V walks it)")
             queue.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_queued(queue.value)))
             h["queue"] = queue
+            order = gui.add_dropdown("Queue order", QUEUE_ORDERS, initial_value=QUEUE_ORDERS[0],
+                                     hint="V walks the queue in this order: the likeliest wrong first, or as the drive runs")
+            order.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.set_queue_order(order.value)))
+            h["queue_order"] = order
             flipped = gui.add_dropdown("Flipped since", [NO_FLIP_OPTION],
                                        hint="frames whose label changed since the previous run on this video")
             flipped.on_update(lambda _: None if is_echo() else s.attempt(lambda: self.choose_flipped(flipped.value)))
@@ -397,7 +420,7 @@ class ReviewPanel:
         )
         count = len(data.spans)
         options = [span_option(i, count, span, verdicts.get(span)) for i, span in enumerate(data.spans)] or [NO_SPAN_OPTION]
-        queued = queue_options(data) or [NO_QUEUE_OPTION]
+        queued = queue_options(data, self.queue_order) or [NO_QUEUE_OPTION]
         with self._lock:
             if self.selected is not None and self.selected >= count:
                 self.selected = None
@@ -510,6 +533,7 @@ class ReviewPanel:
         assert data is not None
         run = data.run
         head = f"Reviewing **run {run.id}** on this video: {len(data.spans)} mismatch span{'s' if len(data.spans) != 1 else ''}, {len(verdicts)} judged."
+        head += lag_text(*self.hub.driver_lag(data), self.hub.app.video.fps)
         if self.selected is None:
             return head + " Press M (or Next) to go to the first mismatch."
         s, e = data.spans[self.selected]
@@ -559,27 +583,47 @@ class ReviewPanel:
         if index is not None:
             self._go_to_queued(index)
 
+    def set_queue_order(self, order: str) -> None:
+        """Queue order dropdown: V walks the queue in doubt order or in frame order from now on."""
+        if order not in QUEUE_ORDERS:
+            raise ReviewError(f"queue order {order!r}: expected one of {', '.join(QUEUE_ORDERS)}")
+        with self._lock:
+            self.queue_order, self.queued = order, None
+        data = self.data
+        if data is not None:
+            with self.session.writing():
+                self.handles.queue.options = queue_options(data, order) or [NO_QUEUE_OPTION]
+        self.session.set_status(f"the doubt queue in {order}")
+
     def next_queued(self) -> None:
-        """V: the next span of the doubt queue after the one gone to last (the first one at first)."""
+        """V: the next span of the queue, in its order, after the one gone to last (the first one at
+        first; in frame order, the first after the current frame)."""
         data = self._require_data()
         if not data.queue:
             raise ReviewError("the doubt queue is empty: no mismatch and no span the run is unsure of")
-        at = self.queued
-        self._go_to_queued(0 if at is None or at >= len(data.queue) else (at + 1) % min(len(data.queue), QUEUE_SHOWN))
+        spans = ordered_queue(data, self.queue_order)
+        at, shown = self.queued, min(len(spans), QUEUE_SHOWN)
+        if self.queue_order == QUEUE_ORDERS[1] and at is None:
+            frame = self.session.frame
+            later = [i for i, q in enumerate(spans[:shown]) if q.start > frame]
+            self._go_to_queued(later[0] if later else 0)
+            return
+        self._go_to_queued(0 if at is None or at >= len(spans) else (at + 1) % shown)
 
     def _go_to_queued(self, index: int) -> None:
         data = self._require_data()
-        span = data.queue[index]
+        spans = ordered_queue(data, self.queue_order)
+        span = spans[index]
         with self._lock:
             self.queued = index
         with self.session.writing():
-            self.handles.queue.value = queue_options(data)[index]
+            self.handles.queue.value = queue_options(data, self.queue_order)[index]
         if span.kind == "mismatch" and (span.start, span.end) in data.spans:
             self._select(data.spans.index((span.start, span.end)))
         else:
             self.session.seek(span.start)
-        self.session.set_status(f"doubt queue {index + 1} of {len(data.queue)}: frames {span.start}-{span.end}, "
-                                f"{span.kind}, doubt {span.doubt:.2f}")
+        self.session.set_status(f"doubt queue {index + 1} of {len(spans)} ({self.queue_order}): frames "
+                                f"{span.start}-{span.end}, {span.kind}, doubt {span.doubt:.2f}")
 
     def choose_span(self, option: str) -> None:
         """Mismatch dropdown: go to that span."""

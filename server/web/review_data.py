@@ -23,7 +23,13 @@ from annotator.method.ds import ds_histograms
 from annotator.method.evaluation import VERDICT_FROM_CODE, TableOne, evaluate, mismatch_spans, table_one
 from annotator.method.labelling import category_similarity_matrix
 from annotator.method.review_queue import QueuedSpan, review_queue
-from annotator.method.suggestions import JUMP_WINDOW_SECONDS, SUGGEST_MIN_SECONDS, Suggestion, suggest_anchors
+from annotator.method.suggestions import (
+    JUMP_WINDOW_SECONDS,
+    SUGGEST_MIN_SECONDS,
+    Suggestion,
+    driver_lag,
+    suggest_anchors,
+)
 from store import Predictions, Run, Store, Verdict
 
 from ..runs.jobs import JobManager, JobProgress
@@ -309,6 +315,15 @@ class ReviewHub:
         found = data.suggestions(self.suggestion_window(), int(round(SUGGEST_MIN_SECONDS * fps)),
                                  max(1, int(round(JUMP_WINDOW_SECONDS * fps))))
         return [s for s in found if (s.frame, s.kind) not in dismissed]
+
+    def driver_lag(self, data: ReviewData) -> tuple[float | None, int]:
+        """How late the driver marks changes against this run (``suggestions.driver_lag`` within
+        1 s): (median frames or None, anchors measured); once per labelling and anchor revision."""
+        found = data.__dict__.get("_lag")
+        if found is None:
+            found = driver_lag(data.pred, data.anchors, max(1, int(round(self.app.video.fps))))
+            object.__setattr__(data, "_lag", found)
+        return found
 
     def dismissed(self, run_id: int, video_id: int) -> set[tuple[int, str]]:
         """The dismissed suggestions of a run on a video (cached until one is dismissed here)."""
