@@ -600,3 +600,7 @@ def test_recent_keeps_the_newest_keys_and_makes_each_value_once() -> None:
 
     assert [recent.get_or_make(k, make(k)) for k in ("a", "b", "a", "c", "b", "a")] == ["A", "B", "A", "C", "B", "A"]
     assert made == ["a", "b", "c", "a"]  # "a" made again only after "b" and "c" pushed it out
+    recent.put("b", "bee")  # replaces, and is the newest: "a" goes first
+    recent.put("d", "D")
+    assert recent.get_or_make("b", make("b")) == "bee" and recent.get_or_make("a", make("a")) == "A"
+    assert made == ["a", "b", "c", "a", "a"]

@@ -59,15 +59,18 @@ def _window_sums(x: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray, np
     n, w = len(x), int(window)
     if w < 1 or n < 2 * w:
         return None
-    c = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
-    t = np.arange(w, n - w + 1)
-    return t, c[t] - c[t - w], c[t + w] - c[t]
+    c = np.empty((n + 1, x.shape[1]), np.float64)
+    c[0] = 0.0
+    np.cumsum(x, axis=0, dtype=np.float64, out=c[1:])
+    # Slices, not index arrays: for t = w .. n - w, c[t] - c[t - w] and c[t + w] - c[t].
+    middle = c[w : n - w + 1]
+    return np.arange(w, n - w + 1), middle - c[: n - 2 * w + 1], c[2 * w :] - middle
 
 
 def embedding_jumps(z: np.ndarray, window: int) -> np.ndarray:
     """Per frame ``t``, ``1 - cos`` between the mean of ``z[t - window : t]`` and of
     ``z[t : t + window]`` (float64 (N,); 0 where either side has fewer than ``window`` frames)."""
-    z = np.asarray(z, np.float64)
+    z = np.asarray(z)
     out = np.zeros(len(z))
     sums = _window_sums(z, window)
     if sums is not None:
@@ -80,7 +83,7 @@ def embedding_jumps(z: np.ndarray, window: int) -> np.ndarray:
 def score_jumps(divergences: np.ndarray, window: int) -> np.ndarray:
     """Per frame ``t``, the distance between the mean category-score vector of the ``window`` frames
     before ``t`` and of the ``window`` frames from it (0 where either side is short)."""
-    d = np.asarray(divergences, np.float64)
+    d = np.asarray(divergences)
     out = np.zeros(len(d))
     sums = _window_sums(d, window)
     if sums is not None:
@@ -125,13 +128,13 @@ def jump_peaks(score: np.ndarray, window: int, floor: float) -> list[int]:
     tie) and at least ``floor`` (and above 0)."""
     score = np.asarray(score, np.float64)
     w = max(int(window), 1)
-    peaks = []
-    for t in np.flatnonzero((score >= floor) & (score > 0)):
-        lo, hi = max(0, t - w), min(len(score), t + w + 1)
-        local = score[lo:hi]
-        if t == lo + int(np.argmax(local)):
-            peaks.append(int(t))
-    return peaks
+    if score.size == 0:
+        return []
+    # Each frame's window, padded with -inf at the ends: a frame is a peak when the first maximum of
+    # its window is itself (the middle, index w).
+    padded = np.concatenate([np.full(w, -np.inf), score, np.full(w, -np.inf)])
+    first_max = np.lib.stride_tricks.sliding_window_view(padded, 2 * w + 1).argmax(axis=1)
+    return np.flatnonzero((first_max == w) & (score >= floor) & (score > 0)).tolist()
 
 
 def predicted_changes(pred: np.ndarray, codes: Sequence[str], min_frames: int) -> list[Anchor]:
@@ -142,10 +145,11 @@ def predicted_changes(pred: np.ndarray, codes: Sequence[str], min_frames: int) -
 def suggest_anchors(pred: np.ndarray, anchors: Sequence[Anchor], codes: Sequence[str], *, window: int,
                     min_frames: int = 1, z: np.ndarray | None = None, jump_window: int | None = None,
                     jump_quantile: float = JUMP_QUANTILE, divergences: np.ndarray | None = None,
-                    jump_scores: bool = True) -> list[Suggestion]:
+                    jump_scores: bool = True, change: np.ndarray | None = None) -> list[Suggestion]:
     """The suggestions of one labelled video, in frame order (see the module); with ``z`` (N, D),
     also the jumps (``jump_window`` frames either side, default ``window``; with ``jump_scores``
-    False, of the embeddings alone)."""
+    False, of the embeddings alone). ``change``: ``change_score`` already computed for these
+    arguments (it depends on the run's labelling only, not on the anchors)."""
     if int(window) < 0:
         raise ValueError(f"window {window}: expected frames >= 0")
     changes = predicted_changes(pred, codes, min_frames)[1:]  # the first segment's start is no change
@@ -160,7 +164,7 @@ def suggest_anchors(pred: np.ndarray, anchors: Sequence[Anchor], codes: Sequence
     if z is not None and len(z) == len(pred):
         taken = np.asarray(sorted([*marked, *(s.frame for s in out)]), dtype=np.int64)
         jw = max(1, int(window if jump_window is None else jump_window))
-        score = change_score(z, divergences if jump_scores else None, jw)
+        score = change_score(z, divergences if jump_scores else None, jw) if change is None else change
         floor = anchored_floor(score, anchors, jw, jump_quantile)
         for t in jump_peaks(score, jw, robust_floor(score, JUMP_K) if floor is None else floor):
             if not near(t, taken):

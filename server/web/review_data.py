@@ -27,6 +27,7 @@ from annotator.method.suggestions import (
     JUMP_WINDOW_SECONDS,
     SUGGEST_MIN_SECONDS,
     Suggestion,
+    change_score,
     driver_lag,
     suggest_anchors,
 )
@@ -102,18 +103,30 @@ class ReviewData:
         return found
 
 
-    def suggestions(self, window: int, min_frames: int, jump_window: int) -> list[Suggestion]:
+    def suggestions(self, window: int, min_frames: int, jump_window: int,
+                    change: np.ndarray | None = None) -> list[Suggestion]:
         """The suggested anchors (``annotator.method.suggestions``: label changes with segments of
-        ``min_frames``, and jumps in the embeddings when this video's are at hand) with ``window``
-        frames as "near"; computed once per labelling, anchor revision and setting."""
+        ``min_frames``, and jumps when this video's embeddings are at hand) with ``window`` frames
+        as "near"; computed once per labelling, anchor revision and setting. ``change``: the jump
+        score, computed once per labelling (``jump_score``)."""
         cache = self.__dict__.setdefault("_suggestions", {})
         key = (window, min_frames, jump_window)
         if key not in cache:
-            z = self.z if self.z is not None and len(self.z) == len(self.pred) else None
+            z = self.embeddings_here
             cache[key] = suggest_anchors(self.pred, self.anchors, self.codes[: self.n_learned], window=window,
                                          min_frames=max(min_frames, 1), z=z, jump_window=jump_window,
-                                         divergences=self.divergences)
+                                         divergences=self.divergences, change=None if z is None else change)
         return cache[key]
+
+    @property
+    def embeddings_here(self) -> np.ndarray | None:
+        """This video's embeddings under the run, when they are at hand and one per frame."""
+        return self.z if self.z is not None and len(self.z) == len(self.pred) else None
+
+    def jump_score(self, jump_window: int) -> np.ndarray | None:
+        """``suggestions.change_score`` of this labelling (None without embeddings)."""
+        z = self.embeddings_here
+        return None if z is None else change_score(z, self.divergences, jump_window)
 
 
 def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:
@@ -205,6 +218,14 @@ class Recent:
         self._items: dict[Any, Any] = {}
         self._lock = threading.Lock()
 
+    def put(self, key: Any, value: Any) -> None:
+        """Keep ``value`` under ``key`` (the newest)."""
+        with self._lock:
+            self._items.pop(key, None)
+            self._items[key] = value
+            while len(self._items) > self.size:
+                self._items.pop(next(iter(self._items)))
+
     def get_or_make(self, key: Any, make: Callable[[], Any]) -> Any:
         """The value kept under ``key``, else ``make()`` kept under it."""
         with self._lock:
@@ -231,6 +252,7 @@ class ReviewHub:
     _inputs: Recent = field(default_factory=lambda: Recent(4), repr=False)
     _ds_cache: Recent = field(default_factory=lambda: Recent(256), repr=False)
     _strip_cache: Recent = field(default_factory=lambda: Recent(32), repr=False)  # a few views per page
+    _change_scores: Recent = field(default_factory=lambda: Recent(4), repr=False)
     _scores_cache: Recent = field(default_factory=lambda: Recent(8), repr=False)
     _stale_cache: Recent = field(default_factory=lambda: Recent(1), repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
@@ -312,8 +334,15 @@ class ReviewHub:
         """The run's suggested anchors on the video that nobody dismissed, in frame order."""
         dismissed = self.dismissed(data.run.id, data.video_id)
         fps = self.app.video.fps
-        found = data.suggestions(self.suggestion_window(), int(round(SUGGEST_MIN_SECONDS * fps)),
-                                 max(1, int(round(JUMP_WINDOW_SECONDS * fps))))
+        jump_window = max(1, int(round(JUMP_WINDOW_SECONDS * fps)))
+        # The jump score depends on the labelling only: one computation serves every anchor revision.
+        key = (data.run.id, data.video_id, jump_window)
+        kept = self._change_scores.get_or_make(key, lambda: (data.z, data.jump_score(jump_window)))
+        if kept[0] is not data.z:  # the run labelled the video again: new embeddings
+            kept = (data.z, data.jump_score(jump_window))
+            self._change_scores.put(key, kept)
+        change = kept[1]
+        found = data.suggestions(self.suggestion_window(), int(round(SUGGEST_MIN_SECONDS * fps)), jump_window, change)
         return [s for s in found if (s.frame, s.kind) not in dismissed]
 
     def driver_lag(self, data: ReviewData) -> tuple[float | None, int]:
