@@ -22,6 +22,7 @@ from tqdm import tqdm
 from annotator.core.anchors import Anchor
 from annotator.core.errors import UserError
 from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
+from annotator.method.suggestions import NEAR_SECONDS, SUGGEST_MIN_SECONDS
 from store import Store, StoreError, Video, open_store
 
 from .runs.ingest import import_anchors, ingest, read_anchor_file
@@ -803,8 +804,9 @@ def cmd_suggest(args: argparse.Namespace) -> int:
 
             try:  # the run's embeddings of the video: their jumps are suggestions too
                 z = np.load(embeddings_path(data, args.run, video.id))
-            except (OSError, ValueError):
-                z = None
+            except (OSError, ValueError) as exc:
+                print(f"run {args.run} has no readable embeddings of video {video.id} ({exc}): suggesting from its "
+                      "label changes only", file=sys.stderr)
         suggestions = suggest_anchors(pred.label_index, anchors, list(pred.codes), window=window,
                                       min_frames=max(1, int(round(args.min_seconds * video.fps))), z=z,
                                       jump_window=max(1, int(round(JUMP_WINDOW_SECONDS * video.fps))),
@@ -1114,9 +1116,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("suggest", parents=[db], help="anchors a run's labels suggest: changes without one, anchors on no change")
     p.add_argument("run", type=int)
     p.add_argument("video", help="video id, path or name")
-    p.add_argument("--window", type=float, default=0.5, metavar="SECONDS", help="an anchor this close covers a change (0.5)")
-    p.add_argument("--min-seconds", type=float, default=3.0,
-                   help="shorter predicted segments are no change (3; bench/review.py chose it)")
+    p.add_argument("--window", type=float, default=NEAR_SECONDS, metavar="SECONDS",
+                   help=f"an anchor this close covers a change ({NEAR_SECONDS:g})")
+    p.add_argument("--min-seconds", type=float, default=SUGGEST_MIN_SECONDS,
+                   help=f"shorter predicted segments are no change ({SUGGEST_MIN_SECONDS:g}; bench/review.py chose it)")
     p.add_argument("--labels-only", action="store_true",
                    help="only the run's label changes, not the jumps in its embeddings of the video")
     p.add_argument("--accept", action="store_true", help="add every suggested anchor (one undo step)")

@@ -36,6 +36,7 @@ from ..core.anchors import Anchor, anchors_from_labels
 # Chosen by bench/review.py (docs/method.md §9): suggestions from label changes need segments of
 # SUGGEST_MIN_SECONDS; an embedding jump compares JUMP_WINDOW_SECONDS either side and must reach the
 # JUMP_QUANTILE quantile of the jumps at the driver's anchors (JUMP_K robust deviations without them).
+NEAR_SECONDS = 0.5  # an anchor this close to a change covers it (the page and `scenemark suggest`)
 SUGGEST_MIN_SECONDS = 3.0
 JUMP_WINDOW_SECONDS = 0.5
 JUMP_QUANTILE = 0.15

@@ -25,6 +25,7 @@ from annotator.method.labelling import category_similarity_matrix
 from annotator.method.review_queue import QueuedSpan, review_queue
 from annotator.method.suggestions import (
     JUMP_WINDOW_SECONDS,
+    NEAR_SECONDS,
     SUGGEST_MIN_SECONDS,
     Suggestion,
     change_score,
@@ -48,9 +49,6 @@ if TYPE_CHECKING:
     from .review import ReviewPanel
 
 log = logging.getLogger(__name__)
-
-SUGGESTION_SECONDS = 0.5  # a suggested anchor: a predicted change with no anchor within this (issue 16)
-
 
 class ReviewError(UserError):
     """A review action that cannot be done (no model, no mismatch selected, nothing to clear)."""
@@ -117,6 +115,14 @@ class ReviewData:
                                          min_frames=max(min_frames, 1), z=z, jump_window=jump_window,
                                          divergences=self.divergences, change=None if z is None else change)
         return cache[key]
+
+    def driver_lag(self, window: int) -> tuple[float | None, int]:
+        """``suggestions.driver_lag`` within ``window`` frames: (median frames or None, anchors
+        measured); once per labelling, anchor revision and window."""
+        cache = self.__dict__.setdefault("_lag", {})
+        if window not in cache:
+            cache[window] = driver_lag(self.pred, self.anchors, window)
+        return cache[window]
 
     @property
     def embeddings_here(self) -> np.ndarray | None:
@@ -328,7 +334,7 @@ class ReviewHub:
 
     def suggestion_window(self) -> int:
         """"Near" for suggested anchors: half a second of the app's video, in frames."""
-        return max(1, int(round(SUGGESTION_SECONDS * self.app.video.fps)))
+        return max(1, int(round(NEAR_SECONDS * self.app.video.fps)))
 
     def suggestions(self, data: ReviewData) -> list[Suggestion]:
         """The run's suggested anchors on the video that nobody dismissed, in frame order."""
@@ -346,13 +352,8 @@ class ReviewHub:
         return [s for s in found if (s.frame, s.kind) not in dismissed]
 
     def driver_lag(self, data: ReviewData) -> tuple[float | None, int]:
-        """How late the driver marks changes against this run (``suggestions.driver_lag`` within
-        1 s): (median frames or None, anchors measured); once per labelling and anchor revision."""
-        found = data.__dict__.get("_lag")
-        if found is None:
-            found = driver_lag(data.pred, data.anchors, max(1, int(round(self.app.video.fps))))
-            object.__setattr__(data, "_lag", found)
-        return found
+        """How late the driver marks changes against this run, within 1 s of the video."""
+        return data.driver_lag(max(1, int(round(self.app.video.fps))))
 
     def dismissed(self, run_id: int, video_id: int) -> set[tuple[int, str]]:
         """The dismissed suggestions of a run on a video (cached until one is dismissed here)."""

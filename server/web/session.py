@@ -241,14 +241,20 @@ class ClientSession:
         start = min(max((first + last - want) // 2, 0), n - 1 - want)
         return start, start + want
 
-    def _apply_view(self, view: View, write_zoom: bool = True) -> bool:
-        """Redraw the strips for ``view`` and put the Frame slider's range (and marks) on it; True
-        when the view changed."""
+    def _move_view(self, view: View) -> bool:
+        """Make ``view`` the strips' view and redraw the lower strip for it; True when it changed."""
         if not self.timeline.set_view(view):
             return False
         with self._lock:
             draw = self._lower_draw
             self._lower_strip = None if draw is None else draw(view)
+        return True
+
+    def _apply_view(self, view: View, write_zoom: bool = True) -> bool:
+        """Redraw the strips for ``view`` and put the Frame slider's range (and marks) on it; True
+        when the view changed."""
+        if not self._move_view(view):
+            return False
         with self.writing() as open_:
             if open_:
                 self._write_view(view, write_zoom)
@@ -280,7 +286,7 @@ class ClientSession:
         """The reference strip, and under it the lower strip (if any), both with the cursor at ``frame``."""
         reference = self.timeline.render(frame)
         lower = self._lower_strip
-        if lower is None or lower.shape[1] != reference.shape[1]:
+        if lower is None:
             return reference
         return stack_strips(reference, draw_cursor(lower, frame, self.n_frames, self.view))
 
@@ -451,9 +457,8 @@ class ClientSession:
         """Put ``frame`` on screen (called only by the render loop thread)."""
         jpeg = self.app.cache.display_jpeg(frame)
         follow = self._follow(frame)  # a frame outside the view (playback, a key, the frame box) pans it
-        if follow is not None and self.timeline.set_view(follow):
-            with self._lock:
-                self._lower_strip = None if self._lower_draw is None else self._lower_draw(follow)
+        if follow is not None:
+            self._move_view(follow)
         strip = self._timeline_image(frame)
         with self.writing() as open_:
             if not open_:

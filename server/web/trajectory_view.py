@@ -374,7 +374,7 @@ class TrajectoryView:
         try:
             canvas = (int(camera.image_width), int(camera.image_height))
             fov = float(camera.fov)
-        except Exception:  # a client that has sent no camera state yet: a square guess
+        except AssertionError:  # viser asserts on a client that has sent no camera state yet: a square guess
             canvas, fov = (800, 800), math.radians(75)
         if min(canvas) <= 0:
             canvas = (800, 800)
