@@ -24,9 +24,16 @@ step time. ``--online`` also labels each new drive as ``scenemark predict --onli
 from its file one frame at a time, and scores those labels (and their agreement with the offline
 ones) beside them. ``--json`` prints one JSON object; the table goes to stderr then.
 
+``--at-rule ahead`` scores the MetaDrive group under a camera's share of the recorder's rule:
+each committed drive's truth and simulated anchors are derived again from its truth CSV (the
+recorder's own arithmetic, ``recorder_labels``) without the clause "any vehicle under 4 m", which
+is mostly a car beside or behind the ego car; only "the vehicle ahead under 1 s of headway or 6 m"
+makes a frame AT. md_dev is left out then (its CSV has no distances). The default, ``recorder``,
+is the rule the drives were recorded with, and the one the issue's targets are set on.
+
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
                                [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
-                               [--keep DIR] [--online] [--json]
+                               [--keep DIR] [--online] [--at-rule recorder|ahead] [--json]
 """
 
 from __future__ import annotations
@@ -180,6 +187,59 @@ def alerting_causes(truth: list[str], ahead: np.ndarray | None) -> dict | None:
     return {"at_frames": int(at.sum()), "ahead": round(share, 4), "beside": round(1 - share, 4)}
 
 
+AT_RULES = ("recorder", "ahead")
+
+
+def recorder_labels(rows: list[dict], fps: int = 10, beside: bool = True) -> list[str]:
+    """Per-frame truth codes of a MetaDrive truth CSV's rows, by the recorder's rule
+    (../shared/tools/metadrive/drive.py): TR where the heading turns faster than 8 deg/s over a
+    centred 1 s; else AT where the vehicle ahead is under 1 s of headway or 6 m, or (``beside``)
+    any vehicle is under 4 m; else SR; then a 0.5 s majority filter. A tie in the filter keeps the
+    frame's own code where it is among the tied (the recorder's tie order follows Python's set
+    order, so 2 of md_s102's 629 frames differ from its file; every other drive's are equal)."""
+    n = len(rows)
+    heading = np.unwrap(np.radians([float(r["heading_deg"]) for r in rows]))
+    i = np.arange(n)
+    a, b = np.maximum(0, i - fps // 2), np.minimum(n - 1, i + fps // 2)
+    rate = np.abs(np.degrees(heading[b] - heading[a])) / np.maximum((b - a) / fps, 1e-6)
+    speed = np.maximum(np.array([float(r["speed_kmh"]) for r in rows]) / 3.6, 0.5)
+    front = np.array([float(r["front_m"]) if r["front_m"] else 1e9 for r in rows])
+    near = np.array([float(r["nearest_m"]) if r["nearest_m"] else 1e9 for r in rows])
+    at = (front / speed < 1.0) | (front < 6) | ((near < 4) if beside else False)
+    raw = np.where(rate > 8, "TR", np.where(at, "AT", "SR"))
+    out = []
+    for k in range(n):
+        window = list(raw[max(0, k - 2) : k + 3])
+        counts = {c: window.count(c) for c in window}
+        tied = [c for c, m in counts.items() if m == max(counts.values())]
+        out.append(str(raw[k]) if raw[k] in tied else tied[0])
+    return out
+
+
+def simulated_anchors(labels: list[str], seed: int) -> list[Anchor]:
+    """The recorder's simulated driver: an anchor at frame 0 and one 3-6 frames after each change
+    of ``labels`` (seeded as the recorder seeds it, so the recorder's labels give its anchors)."""
+    rng = np.random.default_rng(seed)
+    anchors = [Anchor(0, labels[0])]
+    for k in range(1, len(labels)):
+        if labels[k] != labels[k - 1]:
+            frame = min(len(labels) - 1, k + int(rng.integers(3, 7)))
+            if frame > anchors[-1].frame:
+                anchors.append(Anchor(frame, labels[k]))
+    return anchors
+
+
+def relabelled(drive: "Drive", truth_csv: Path, anchors_json: Path, rule: str) -> "Drive":
+    """``drive`` with its truth and anchors derived again by ``rule`` (see AT_RULES)."""
+    if rule == "recorder":
+        return drive
+    with open(truth_csv, newline="") as f:
+        rows = list(csv.DictReader(f))
+    truth = recorder_labels(rows, beside=False)
+    seed = int(json.loads(anchors_json.read_text())["seed"])
+    return Drive(drive.name, drive.path, truth, simulated_anchors(truth, seed), at_ahead=drive.at_ahead)
+
+
 def read_drive_anchors(path: Path) -> list[Anchor]:
     """Anchors of drive.py's ``[frame, label]`` pairs, or of a scenemark anchors JSON."""
     doc = json.loads(path.read_text())
@@ -196,9 +256,10 @@ def metadrive_drive_files(name: str) -> tuple[Path, Path, Path] | None:
     return None
 
 
-def metadrive_drives(log) -> list[Drive] | None:
+def metadrive_drives(log, at_rule: str = "recorder") -> list[Drive] | None:
     """The MetaDrive drives of METADRIVE_DRIVES (rendered into bench/out/metadrive when missing),
-    then the shared development drive md_dev (new, when ../shared/data has it)."""
+    then the shared development drive md_dev (new, when ../shared/data has it, and only under the
+    recorder's rule: its CSV has no distances to derive another from)."""
     folder = OUT / "metadrive"
     drives = []
     for name, map_, seed, density, steps in METADRIVE_DRIVES:
@@ -216,9 +277,10 @@ def metadrive_drives(log) -> list[Drive] | None:
                 log(f"metadrive: {name} failed to render:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
                 return None
         video, truth, anchors = metadrive_drive_files(name)
-        drives.append(Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_ahead=alerting_ahead(truth)))
+        drive = Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_ahead=alerting_ahead(truth))
+        drives.append(relabelled(drive, truth, anchors, at_rule))
     shared = SHARED / "metadrive"
-    if (shared / "md_dev.mp4").exists():
+    if at_rule == "recorder" and (shared / "md_dev.mp4").exists():
         drives.append(Drive("md_dev", shared / "md_dev.mp4", read_truth_csv(shared / "md_dev_truth.csv"),
                             read_drive_anchors(shared / "md_dev_anchors.json")))
     return drives
@@ -330,7 +392,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
     video = train_videos[0]
     segments = []
     for drive, v in zip(trains, train_videos):
-        if drive.anchors and not store.anchors(v.id):
+        if drive.anchors and store.anchors(v.id) != sorted(drive.anchors):  # the drive's anchors are the bench's
             store.replace_anchors(v.id, drive.anchors, None, "bench")
         segments += segment_truth(store.anchors(v.id), v.frame_count)
     anchors = [a for v in train_videos for a in store.anchors(v.id)]
@@ -496,6 +558,9 @@ def main() -> int:
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
     ap.add_argument("--online", action="store_true",
                     help="also label each new drive as a stream from its file (scenemark predict --online) and score that")
+    ap.add_argument("--at-rule", choices=AT_RULES, default="recorder",
+                    help="MetaDrive truth and anchors: the recorder's rule (default), or 'ahead': AT only for the "
+                         "vehicle ahead, without 'any vehicle under 4 m' (derived again from each drive's truth CSV)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     presets = [p for p in args.presets.split(",") if p]
@@ -508,12 +573,16 @@ def main() -> int:
     work = Path(args.keep or tmp.name)
     work.mkdir(parents=True, exist_ok=True)
     data = DataDir(work / "scenemark.db")
-    report = {"cpu": cpu_description(), "load_average_start": [round(x, 2) for x in os.getloadavg()], "groups": {}}
+    report = {"cpu": cpu_description(), "load_average_start": [round(x, 2) for x in os.getloadavg()],
+              "at_rule": args.at_rule, "groups": {}}
     log(machine_line(report["cpu"]))
     with open_store(data.db) as store:
         for group in args.groups.split(","):
             if group == "metadrive":
-                drives = metadrive_drives(log)
+                drives = metadrive_drives(log, args.at_rule)
+                if args.at_rule != "recorder":
+                    log(f"metadrive: truth and anchors under the '{args.at_rule}' AT rule, not the recorder's "
+                        "(the issue's targets are set on the recorder's)")
                 if drives is None:
                     report["groups"][group] = {"skipped": True}
                     continue

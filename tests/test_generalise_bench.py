@@ -110,6 +110,60 @@ def test_alerting_ahead_and_its_causes_split_ahead_from_beside(tmp_path: Path) -
     assert generalise.alerting_ahead(plain) is None and generalise.alerting_causes(["AT"], None) is None
 
 
+def test_recorder_labels_follow_the_rule_and_the_ahead_rule_drops_beside(tmp_path: Path) -> None:
+    # 12 frames at 10 fps, straight at 36 km/h: frames 0-5 a vehicle 8 m ahead (0.8 s of headway),
+    # frames 6-11 nothing ahead but one 3 m beside.
+    rows = [{"heading_deg": "0", "speed_kmh": "36", "front_m": "8.0" if k < 6 else "", "nearest_m": "8.0" if k < 6 else "3.0"}
+            for k in range(12)]
+    assert generalise.recorder_labels(rows) == ["AT"] * 12
+    assert generalise.recorder_labels(rows, beside=False) == ["AT"] * 6 + ["SR"] * 6
+    turning = [{**r, "heading_deg": str(2.0 * k)} for k, r in enumerate(rows)]  # 20 deg/s
+    assert generalise.recorder_labels(turning) == ["TR"] * 12
+    # the majority filter over 5 frames removes a one-frame flicker
+    flicker = [dict(r, front_m="", nearest_m="9") if k != 6 else dict(r, front_m="3", nearest_m="3") for k, r in enumerate(rows)]
+    assert generalise.recorder_labels(flicker) == ["SR"] * 12
+
+
+def test_simulated_anchors_come_3_to_6_frames_after_each_change() -> None:
+    labels = ["SR"] * 10 + ["TR"] * 10 + ["SR"] * 10
+    anchors = generalise.simulated_anchors(labels, seed=0)
+    assert [a.label for a in anchors] == ["SR", "TR", "SR"] and anchors[0].frame == 0
+    assert 13 <= anchors[1].frame <= 16 and 23 <= anchors[2].frame <= 26
+    assert generalise.simulated_anchors(labels, seed=0) == anchors  # seeded
+
+
+@pytest.mark.parametrize("name", [d[0] for d in generalise.METADRIVE_DRIVES])
+def test_recorder_labels_reproduce_each_committed_drive(name: str) -> None:
+    import csv
+
+    _, truth, anchors = generalise.metadrive_drive_files(name)
+    with open(truth, newline="") as f:
+        rows = list(csv.DictReader(f))
+    labels = generalise.recorder_labels(rows)
+    committed = generalise.read_truth_csv(truth)
+    differ = sum(a != b for a, b in zip(labels, committed))
+    # the recorder breaks the filter's ties in Python's set order: 2 frames of md_s102 differ
+    assert differ == (2 if name == "md_s102" else 0)
+    if differ == 0:
+        seed = json.loads(anchors.read_text())["seed"]
+        assert generalise.simulated_anchors(labels, seed) == generalise.read_drive_anchors(anchors)
+    # dropping a clause of the AT rule can only take frames out of AT
+    assert generalise.recorder_labels(rows, beside=False).count("AT") <= labels.count("AT")
+
+
+def test_relabelled_drive_takes_the_ahead_rules_truth_and_anchors(tmp_path: Path) -> None:
+    truth = tmp_path / "d_truth.csv"
+    truth.write_text("frame,x,y,heading_deg,speed_kmh,front_m,nearest_m,label\n" + "".join(
+        f"{k},0,0,0,36,{'8.0' if k < 6 else ''},{'8.0' if k < 6 else '3.0'},AT\n" for k in range(12)))
+    anchors = tmp_path / "d_anchors.json"
+    anchors.write_text(json.dumps({"seed": 7, "anchors": [[0, "AT"]]}))
+    drive = generalise.Drive("d", tmp_path / "d.mp4", generalise.read_truth_csv(truth), [Anchor(0, "AT")])
+    assert generalise.relabelled(drive, truth, anchors, "recorder") is drive
+    ahead = generalise.relabelled(drive, truth, anchors, "ahead")
+    assert ahead.truth == ["AT"] * 6 + ["SR"] * 6
+    assert ahead.anchors == generalise.simulated_anchors(ahead.truth, 7) and ahead.anchors[1].label == "SR"
+
+
 def test_ahead_recall_counts_only_the_at_frames_a_front_camera_sees() -> None:
     truth = ["AT", "AT", "AT", "SR"]
     ahead = np.array([True, True, False, True])
