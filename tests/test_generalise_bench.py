@@ -164,6 +164,16 @@ def test_relabelled_drive_takes_the_ahead_rules_truth_and_anchors(tmp_path: Path
     assert ahead.anchors == generalise.simulated_anchors(ahead.truth, 7) and ahead.anchors[1].label == "SR"
 
 
+def test_metadrive_drives_under_the_ahead_rule_leave_md_dev_out_and_keep_their_turns() -> None:
+    recorder = {d.name: d for d in generalise.metadrive_drives(lambda _: None)}
+    ahead = {d.name: d for d in generalise.metadrive_drives(lambda _: None, "ahead")}
+    assert "md_dev" not in ahead and set(ahead) == {d[0] for d in generalise.METADRIVE_DRIVES}
+    assert sum(d.truth.count("AT") for d in ahead.values()) == 509  # of the recorder's 939
+    for name, drive in ahead.items():
+        assert drive.path == recorder[name].path and len(drive.truth) == len(recorder[name].truth)
+        assert drive.anchors[0].frame == 0 and {a.label for a in drive.anchors} <= set(generalise.CODES)
+
+
 def test_ahead_recall_counts_only_the_at_frames_a_front_camera_sees() -> None:
     truth = ["AT", "AT", "AT", "SR"]
     ahead = np.array([True, True, False, True])
