@@ -580,12 +580,12 @@ def main() -> int:
         for group in args.groups.split(","):
             if group == "metadrive":
                 drives = metadrive_drives(log, args.at_rule)
-                if args.at_rule != "recorder":
-                    log(f"metadrive: truth and anchors under the '{args.at_rule}' AT rule, not the recorder's "
-                        "(the issue's targets are set on the recorder's)")
                 if drives is None:
                     report["groups"][group] = {"skipped": True}
                     continue
+                if args.at_rule != "recorder":
+                    log(f"metadrive: truth and anchors under the '{args.at_rule}' AT rule, not the recorder's "
+                        "(the issue's targets are set on the recorder's)")
                 if args.train is not None and (args.train == "all" or args.train.startswith("all:")):
                     k = int(args.train.partition(":")[2] or 1)
                     report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online, k))
