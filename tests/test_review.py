@@ -604,3 +604,32 @@ def test_recent_keeps_the_newest_keys_and_makes_each_value_once() -> None:
     recent.put("d", "D")
     assert recent.get_or_make("b", make("b")) == "bee" and recent.get_or_make("a", make("a")) == "A"
     assert made == ["a", "b", "c", "a", "a"]
+
+
+def test_the_jump_score_is_computed_once_per_labelling_across_anchor_revisions(monkeypatch) -> None:
+    from server.web import review_data
+    from store import Predictions
+
+    n = 40
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(n, 4)).astype(np.float32)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)  # a run's embeddings are unit vectors
+    pred = np.r_[np.zeros(20, np.int64), np.ones(20, np.int64)]
+    predictions = Predictions(12, 1, ("SR", "TR"), np.arange(n), np.array(["SR", "TR"])[pred], pred,
+                              rng.random((n, 2)))
+    run = Run(12, 1, "fast", {}, "done", None, "2026-12-15T03:40:00Z", None, "2026-12-15T03:44:59Z", None, None, 0, None)
+    calls = []
+    real = review_data.change_score
+    monkeypatch.setattr(review_data, "change_score", lambda *a: calls.append(a[2]) or real(*a))
+    inputs = review_data.ReviewInputs(predictions, z, None, None)
+    first = review_data.build_review_data(predictions, run, [Anchor(0, "SR")], n, 1, z, None, None, inputs.labelling_cache)
+    second = review_data.build_review_data(predictions, run, [Anchor(0, "SR"), Anchor(20, "TR")], n, 2, z, None, None,
+                                           inputs.labelling_cache)
+    assert first.jump_score(3) is second.jump_score(3)  # an anchor edit reuses the labelling's score
+    first.suggestions(2, 1, 3), second.suggestions(2, 1, 3)
+    assert calls == [3]
+    second.jump_score(5)
+    assert calls == [3, 5]  # another window is another score
+    alone = review_data.build_review_data(predictions, run, [Anchor(0, "SR")], n, 1, z, None, None)
+    assert alone.jump_score(3) is not first.jump_score(3)  # without the labelling's cache: its own
+    np.testing.assert_array_equal(alone.jump_score(3), first.jump_score(3))

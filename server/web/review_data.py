@@ -80,6 +80,9 @@ class ReviewData:
     profiles: StoredProfiles | None
     confidence: np.ndarray | None = None  # per frame, the run's calibrated P(label right); None: not stored
     anchors: tuple[Anchor, ...] = ()  # the reference anchors at ``revision``
+    # What depends on the labelling alone (not on the anchors), shared by every revision's ReviewData
+    # of the same ReviewInputs: computed once per labelling.
+    labelling_cache: dict = field(default_factory=dict, repr=False)
 
     def scores(self, verdicts: Mapping[tuple[int, int], str]) -> dict:
         """Everything ``evaluate`` reports, with these verdicts (span -> 'AG' | 'FN')."""
@@ -101,19 +104,19 @@ class ReviewData:
         return found
 
 
-    def suggestions(self, window: int, min_frames: int, jump_window: int,
-                    change: np.ndarray | None = None) -> list[Suggestion]:
+    def suggestions(self, window: int, min_frames: int, jump_window: int) -> list[Suggestion]:
         """The suggested anchors (``annotator.method.suggestions``: label changes with segments of
         ``min_frames``, and jumps when this video's embeddings are at hand) with ``window`` frames
-        as "near"; computed once per labelling, anchor revision and setting. ``change``: the jump
-        score, computed once per labelling (``jump_score``)."""
+        as "near"; computed once per labelling, anchor revision and setting (the jump score, which
+        does not depend on the anchors, once per labelling: ``jump_score``)."""
         cache = self.__dict__.setdefault("_suggestions", {})
         key = (window, min_frames, jump_window)
         if key not in cache:
             z = self.embeddings_here
             cache[key] = suggest_anchors(self.pred, self.anchors, self.codes[: self.n_learned], window=window,
                                          min_frames=max(min_frames, 1), z=z, jump_window=jump_window,
-                                         divergences=self.divergences, change=None if z is None else change)
+                                         divergences=self.divergences,
+                                         change=None if z is None else self.jump_score(jump_window))
         return cache[key]
 
     def driver_lag(self, window: int) -> tuple[float | None, int]:
@@ -130,9 +133,13 @@ class ReviewData:
         return self.z if self.z is not None and len(self.z) == len(self.pred) else None
 
     def jump_score(self, jump_window: int) -> np.ndarray | None:
-        """``suggestions.change_score`` of this labelling (None without embeddings)."""
-        z = self.embeddings_here
-        return None if z is None else change_score(z, self.divergences, jump_window)
+        """``suggestions.change_score`` of this labelling (None without embeddings), once per
+        labelling: an anchor edit makes a new ReviewData with the same ``labelling_cache``."""
+        key = ("change_score", jump_window)
+        if key not in self.labelling_cache:
+            z = self.embeddings_here
+            self.labelling_cache[key] = None if z is None else change_score(z, self.divergences, jump_window)
+        return self.labelling_cache[key]
 
 
 def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, int, int]]:
@@ -143,8 +150,10 @@ def verdict_spans(verdicts: Mapping[tuple[int, int], str]) -> list[tuple[int, in
 def build_review_data(
     predictions: Predictions, run: Run, anchors: Sequence[Anchor], n_frames: int, revision: int,
     z: np.ndarray | None, z_train: np.ndarray | None, profiles: StoredProfiles | None,
+    labelling_cache: dict | None = None,
 ) -> ReviewData:
-    """Reference labels, mismatch spans and S̃ of a stored labelling (pure: no store, no files)."""
+    """Reference labels, mismatch spans and S̃ of a stored labelling (pure: no store, no files);
+    ``labelling_cache``: the labelling's (``ReviewInputs.labelling_cache``), else a new one."""
     learned = list(predictions.codes)
     unknown = sorted({a.label for a in anchors} - set(learned))
     codes = learned + unknown
@@ -159,7 +168,7 @@ def build_review_data(
     return ReviewData(
         run, predictions.video_id, revision, tuple(codes), len(learned), pred, ref, np.asarray(predictions.divergences),
         tuple(a.frame for a in anchors), tuple(mismatch_spans(pred, ref)), s_tilde, z, z_train, profiles,
-        predictions.confidence, tuple(anchors),
+        predictions.confidence, tuple(anchors), {} if labelling_cache is None else labelling_cache,
     )
 
 
@@ -171,6 +180,7 @@ class ReviewInputs:
     z: np.ndarray | None
     z_train: np.ndarray | None
     profiles: StoredProfiles | None
+    labelling_cache: dict = field(default_factory=dict, repr=False)  # see ReviewData.labelling_cache
 
 
 def load_review_inputs(store: Store, data, run: Run, video_id: int) -> ReviewInputs | None:
@@ -200,7 +210,7 @@ def load_review_data(store: Store, data, run: Run, video_id: int, inputs: Review
         return None
     video = store.get_video(video_id)
     return build_review_data(inputs.predictions, run, store.anchors(video_id), video.frame_count, revision, inputs.z,
-                             inputs.z_train, inputs.profiles)
+                             inputs.z_train, inputs.profiles, inputs.labelling_cache)
 
 
 def frame_ds(data: ReviewData, frame: int) -> np.ndarray | None:
@@ -258,7 +268,6 @@ class ReviewHub:
     _inputs: Recent = field(default_factory=lambda: Recent(4), repr=False)
     _ds_cache: Recent = field(default_factory=lambda: Recent(256), repr=False)
     _strip_cache: Recent = field(default_factory=lambda: Recent(32), repr=False)  # a few views per page
-    _change_scores: Recent = field(default_factory=lambda: Recent(4), repr=False)
     _scores_cache: Recent = field(default_factory=lambda: Recent(8), repr=False)
     _stale_cache: Recent = field(default_factory=lambda: Recent(1), repr=False)
     _data: dict[tuple[int, int, int], ReviewData] = field(default_factory=dict, repr=False)
@@ -340,15 +349,8 @@ class ReviewHub:
         """The run's suggested anchors on the video that nobody dismissed, in frame order."""
         dismissed = self.dismissed(data.run.id, data.video_id)
         fps = self.app.video.fps
-        jump_window = max(1, int(round(JUMP_WINDOW_SECONDS * fps)))
-        # The jump score depends on the labelling only: one computation serves every anchor revision.
-        key = (data.run.id, data.video_id, jump_window)
-        kept = self._change_scores.get_or_make(key, lambda: (data.z, data.jump_score(jump_window)))
-        if kept[0] is not data.z:  # the run labelled the video again: new embeddings
-            kept = (data.z, data.jump_score(jump_window))
-            self._change_scores.put(key, kept)
-        change = kept[1]
-        found = data.suggestions(self.suggestion_window(), int(round(SUGGEST_MIN_SECONDS * fps)), jump_window, change)
+        found = data.suggestions(self.suggestion_window(), int(round(SUGGEST_MIN_SECONDS * fps)),
+                                 max(1, int(round(JUMP_WINDOW_SECONDS * fps))))
         return [s for s in found if (s.frame, s.kind) not in dismissed]
 
     def driver_lag(self, data: ReviewData) -> tuple[float | None, int]:
