@@ -84,6 +84,11 @@ METADRIVE_DRIVES = (
     ("md_s104", "SOSCXS", 104, 0.3, 1200),
     ("md_s106", "XSOSXCT", 106, 0.6, 1200),
     ("md_s107", "SXOXSTX", 107, 0.6, 1200),
+    # Recorded 2026-12-22 in denser traffic, for more alerting traffic to train and score on.
+    ("md_s108", "SCSXSOS", 108, 0.8, 1200),
+    ("md_s109", "CSXSTSC", 109, 0.7, 1200),
+    ("md_s110", "SXCSOSTS", 110, 0.8, 1200),
+    ("md_s111", "STSCXSC", 111, 0.7, 1200),
 )
 REAL_TRAIN = ("dad/dad_000478.mp4", "dad/dad_000487.mp4", "dad/dad_000493.mp4")
 REAL_NEW = ("dad/dad_000512.mp4", "dad/dad_000528.mp4", "nuscenes/nuscenes_boston_a", "udacity/solidWhiteRight.mp4",
@@ -196,7 +201,8 @@ def recorder_labels(rows: list[dict], fps: int = 10, beside: bool = True) -> lis
     centred 1 s; else AT where the vehicle ahead is under 1 s of headway or 6 m, or (``beside``)
     any vehicle is under 4 m; else SR; then a 0.5 s majority filter. A tie in the filter keeps the
     frame's own code where it is among the tied (the recorder's tie order follows Python's set
-    order, so 2 of md_s102's 629 frames differ from its file; every other drive's are equal)."""
+    order, so 2 of md_s102's 629 frames and 4 of md_s108's 973 differ from their files; every other
+    drive's are equal)."""
     n = len(rows)
     heading = np.unwrap(np.radians([float(r["heading_deg"]) for r in rows]))
     i = np.arange(n)

@@ -142,8 +142,9 @@ def test_recorder_labels_reproduce_each_committed_drive(name: str) -> None:
     labels = generalise.recorder_labels(rows)
     committed = generalise.read_truth_csv(truth)
     differ = sum(a != b for a, b in zip(labels, committed))
-    # the recorder breaks the filter's ties in Python's set order: 2 frames of md_s102 differ
-    assert differ == (2 if name == "md_s102" else 0)
+    # the recorder breaks the filter's ties in Python's set order: 2 frames of md_s102 and 4 of
+    # md_s108 differ
+    assert differ == {"md_s102": 2, "md_s108": 4}.get(name, 0)
     if differ == 0:
         seed = json.loads(anchors.read_text())["seed"]
         assert generalise.simulated_anchors(labels, seed) == generalise.read_drive_anchors(anchors)
@@ -168,7 +169,7 @@ def test_metadrive_drives_under_the_ahead_rule_leave_md_dev_out_and_keep_their_t
     recorder = {d.name: d for d in generalise.metadrive_drives(lambda _: None)}
     ahead = {d.name: d for d in generalise.metadrive_drives(lambda _: None, "ahead")}
     assert "md_dev" not in ahead and set(ahead) == {d[0] for d in generalise.METADRIVE_DRIVES}
-    assert sum(d.truth.count("AT") for d in ahead.values()) == 509  # of the recorder's 939
+    assert sum(d.truth.count("AT") for d in ahead.values()) == 1260  # of the recorder's 1974
     for name, drive in ahead.items():
         assert drive.path == recorder[name].path and len(drive.truth) == len(recorder[name].truth)
         assert drive.anchors[0].frame == 0 and {a.label for a in drive.anchors} <= set(generalise.CODES)
