@@ -17,7 +17,7 @@ import pytest
 
 from annotator.media import framecache
 from annotator.media.framecache import CACHE_FORMAT_VERSION, FrameIndexError, TqdmProgress, build_cache, open_cache
-from annotator.media.video import FrameSource, VideoError, downscale, fingerprint, open_source, rgb_from_i420
+from annotator.media.video import I420, FrameSource, VideoError, downscale, fingerprint, open_source, rgb_from_i420
 from tests.test_video import (
     H,
     W,
@@ -108,6 +108,17 @@ def test_display_jpeg_from_planes_matches_a_jpeg_of_the_rgb_frame(built, long_go
     assert abs(shown.mean() - display_rgb.mean()) < 1.0  # no washed-out limited range
     assert np.abs(shown - display_rgb).mean() <= np.abs(via_rgb - display_rgb).mean() + 1.0
 
+
+
+def test_range_expansion_is_the_formula_for_every_byte():
+    # The single SIMD pass must give exactly the rounded, clipped BT.601 expansion.
+    x = np.arange(256, dtype=np.uint8)
+    y, u, v = framecache._full_range_planes(I420(x.reshape(16, 16), x.reshape(16, 16), x.reshape(16, 16)))
+    want_y = np.clip(np.round((x.astype(float) - 16) * 255 / 219), 0, 255)
+    want_c = np.clip(np.round((x.astype(float) - 128) * 255 / 224 + 128), 0, 255)
+    np.testing.assert_array_equal(y.ravel(), want_y)
+    np.testing.assert_array_equal(u.ravel(), want_c)
+    np.testing.assert_array_equal(v.ravel(), want_c)
 
 
 def test_model_frames_larger_than_the_display_come_from_the_source(long_gop_video, tmp_path):

@@ -82,10 +82,15 @@ _WRITEBACK_BYTES = 32 << 20
 _datasync = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
 _FINGERPRINT_RE = re.compile(r"[0-9a-f]{32}")
 # JFIF's YCbCr is full range (0-255); video's and I420's is limited (Y 16-235, Cb/Cr 16-240).
-# These tables expand decoded planes to full range so they go into the JPEG as they are, with
-# no detour through RGB (BT.601 is JFIF's matrix too, so only the range differs).
-_Y_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255 / 219), 0, 255).astype(np.uint8)
-_C_TO_FULL = np.clip(np.round((np.arange(256) - 128) * 255 / 224 + 128), 0, 255).astype(np.uint8)
+# Decoded planes are expanded to full range so they go into the JPEG as they are, with no detour
+# through RGB (BT.601 is JFIF's matrix too, so only the range differs). The expansion is
+# round(clip((x - 16) * 255 / 219)) for Y and round(clip((x - 128) * 255 / 224 + 128)) for
+# Cb/Cr, done as one SIMD pass, x * alpha + beta with rounding and saturation, after x is raised
+# to at least 16 (the pass takes absolute values, so inputs below 16 must not go negative);
+# tests check it against the formula for all 256 inputs. Measured on 640x360 planes: 0.07 ms a
+# frame against 0.14 ms for a lookup table.
+_Y_ALPHA, _Y_BETA = 255 / 219, -16 * 255 / 219
+_C_ALPHA, _C_BETA = 255 / 224, 128 - 128 * 255 / 224
 
 ProgressCallback = Callable[[int, "int | None"], None]
 """Called as ``progress(frames_done, total_estimate)``; the estimate may be None or wrong, and
@@ -389,14 +394,23 @@ def _write_meta(directory: Path, meta: CacheMeta) -> None:
     os.rename(tmp, directory / META_FILE)
 
 
+def _full_range_planes(planes: I420) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Limited-range (video) I420 planes expanded to JFIF's full range, as new arrays."""
+    return (
+        cv2.convertScaleAbs(cv2.max(planes.y, 16), alpha=_Y_ALPHA, beta=_Y_BETA),
+        cv2.convertScaleAbs(cv2.max(planes.u, 16), alpha=_C_ALPHA, beta=_C_BETA),
+        cv2.convertScaleAbs(cv2.max(planes.v, 16), alpha=_C_ALPHA, beta=_C_BETA),
+    )
+
+
 def _encode_jpeg(planes: I420, quality: int) -> bytes:
     """JPEG bytes (4:2:0) of a frame's I420 planes, with libjpeg-turbo via simplejpeg.
 
-    The planes go in as they are, range-expanded (measured on 640x360: 0.7 ms, against 1.0 ms
+    The planes go in as they are, range-expanded (measured on 640x360: 0.8 ms, against 1.0 ms
     for the RGB frame through OpenCV's imencode, which needs the RGB conversion first, a BGR
     copy, and then its own RGB -> YCbCr pass).
     """
-    y, u, v = (cv2.LUT(p, lut) for p, lut in zip(planes, (_Y_TO_FULL, _C_TO_FULL, _C_TO_FULL)))
+    y, u, v = _full_range_planes(planes)
     try:
         return simplejpeg.encode_jpeg_yuv_planes(y, u, v, quality=quality)
     except (ValueError, RuntimeError) as e:
