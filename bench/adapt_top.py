@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -96,7 +97,9 @@ def load_drives(keep: Path, at_rule: str, net: B.EfficientNetLite0, split: int, 
         path = folder / f"adapt-activations-b{split}.npy"
         if not path.exists():
             started = time.perf_counter()
-            np.save(path, front_activations(net, model[picked], split))
+            partial = path.with_suffix(".partial.npy")
+            np.save(partial, front_activations(net, model[picked], split))
+            os.replace(partial, path)  # a killed run never leaves a short file under the final name
             log(f"{drive.name}: activations at block {split} in {time.perf_counter() - started:.1f} s")
         out.append(DriveData(drive, raw, picked, source.fps, len(model), np.load(path)))
     return out
