@@ -296,11 +296,20 @@ def test_queue_suggestion_nudge_zoom_and_embedding_map_by_key_and_click(tmp_path
                                                   trajectory_view.CONTROL_PANEL_PX)
             # The browser moves its camera there (and says so): project with what it reports.
             eventually(lambda: abs(float(camera.position[2]) - fitted[1]) < 1e-3 * fitted[1], what="the camera on the map", timeout=20.0)
-            x, y = project_top_down(camera, view.geometry.scene_xy(aim))
-            canvas = page.locator("canvas").first.bounding_box()
-            page.mouse.click(canvas["x"] + x, canvas["y"] + y)
+            # One click can go unanswered in a loaded CI run (seen once in a full run, never alone):
+            # software WebGL redraws the scene in 100-150 ms, and the camera may still be settling.
+            # So click again, projected anew, until the page seeks; where it lands is checked below.
+            for _ in range(5):
+                x, y = project_top_down(camera, view.geometry.scene_xy(aim))
+                canvas = page.locator("canvas").first.bounding_box()
+                page.mouse.click(canvas["x"] + x, canvas["y"] + y)
+                try:
+                    eventually(lambda: session.frame != target, what="a seek from the map", timeout=5.0)
+                    break
+                except AssertionError:
+                    continue
+            assert session.frame != target, "five clicks on the embedding map and no seek"
             radius = trajectory_view.PICK_RADIUS_FRACTION * view.geometry.extent
-            eventually(lambda: session.frame != target, what="a seek from the map", timeout=20.0)
             picked = view.geometry.scene_xy(session.frame)
             assert float(np.hypot(*(picked - view.geometry.scene_xy(aim)))) <= radius
             eventually(lambda: slider_value(page) == session.frame, what="the slider at the picked frame", timeout=20.0)
