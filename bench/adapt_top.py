@@ -209,8 +209,9 @@ def main() -> int:
                     help="only label DRIVE with the frozen features fitted on all the others, to compare with the pipeline")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    if not 0 <= args.split < len(B.EfficientNetLite0()._blocks):
-        raise SystemExit(f"--split {args.split}: expected a block index 0..15")
+    n_blocks = sum(repeats for *_, repeats in B.STAGES)
+    if not 0 <= args.split < n_blocks:
+        raise SystemExit(f"--split {args.split}: expected a block index 0..{n_blocks - 1}")
 
     def log(text: str) -> None:
         print(text, file=sys.stderr if args.json else sys.stdout, flush=True)

@@ -87,8 +87,8 @@ _FINGERPRINT_RE = re.compile(r"[0-9a-f]{32}")
 # round(clip((x - 16) * 255 / 219)) for Y and round(clip((x - 128) * 255 / 224 + 128)) for
 # Cb/Cr, done as one SIMD pass, x * alpha + beta with rounding and saturation, after x is raised
 # to at least 16 (the pass takes absolute values, so inputs below 16 must not go negative);
-# tests check it against the formula for all 256 inputs. Measured on 640x360 planes: 0.07 ms a
-# frame against 0.14 ms for a lookup table.
+# tests check it against the formula for all 256 inputs. Measured on 640x360 planes (2-core AMD
+# EPYC, AVX2 only, no AMX): 0.07 ms a frame against 0.14 ms for a lookup table.
 _Y_ALPHA, _Y_BETA = 255 / 219, -16 * 255 / 219
 _C_ALPHA, _C_BETA = 255 / 224, 128 - 128 * 255 / 224
 
