@@ -29,7 +29,10 @@ each committed drive's truth and simulated anchors are derived again from its tr
 recorder's own arithmetic, ``recorder_labels``) without the clause "any vehicle under 4 m", which
 is mostly a car beside or behind the ego car; only "the vehicle ahead under 1 s of headway or 6 m"
 makes a frame AT. md_dev is left out then (its CSV has no distances). The default, ``recorder``,
-is the rule the drives were recorded with, and the one the issue's targets are set on.
+is the rule the drives were recorded with, and the one the issue's targets are set on. Under
+it, each MetaDrive drive's row also gives the "in-view labeller": the recorder's labels without
+that clause (``in_view_labels``), scored as a run's labels are. It is what a labeller right
+about everything the camera shows, and calling AT for nothing else, would score on that drive.
 
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
                                [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
@@ -105,6 +108,7 @@ class Drive:
     anchors: list[Anchor]
     fps: float | None = None  # for image folders
     at_ahead: np.ndarray | None = None  # MetaDrive: frames whose AT cause a front camera sees (alerting_ahead)
+    in_view: list[str] | None = None  # MetaDrive: the recorder's labels without what the camera cannot see (in_view_labels)
 
 
 # ----------------------------------------------------------------------------- scores
@@ -195,6 +199,44 @@ def alerting_causes(truth: list[str], ahead: np.ndarray | None) -> dict | None:
 AT_RULES = ("recorder", "ahead")
 
 
+def in_view_labels(path: Path) -> list[str] | None:
+    """Per frame of a MetaDrive truth CSV: the recorder's labels by its rule without the clause
+    "any vehicle under 4 m" (``recorder_labels(beside=False)``); None when the CSV has no distances.
+
+    A vehicle under 4 m whose centre is within the camera's +-30 deg is under 6 m ahead, which the
+    other clause makes AT already; so what the dropped clause adds is a vehicle whose centre is
+    out of the picture. These labels are what a labeller would say that is right about everything
+    the camera shows and calls AT only for what it shows; scored against the full rule
+    (``in_view_scores``) they say how far that much gets on a drive. It is no hard bound: a
+    labeller can beat it by inferring cars out of the picture from what comes before and after,
+    and can raise balanced accuracy (not strict) by guessing AT.
+    """
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "front_m" not in rows[0] or "nearest_m" not in rows[0]:
+        return None
+    return recorder_labels(rows, beside=False)
+
+
+def in_view_scores(in_view: list[str] | None, truth: list[str], majority: str, pred: list[str] | None = None) -> dict | None:
+    """Strict and balanced accuracy and per-class recall of ``in_view`` labels (``in_view_labels``)
+    against the drive's truth, or None without them. With a run's labels ``pred``, also where its
+    wrong frames are: the shares of the drive's frames it gets wrong where the picture decides the
+    label (``in_view`` equals the truth) and where it does not, and how many of the latter it
+    gets right."""
+    if in_view is None:
+        return None
+    s = drive_scores(in_view, truth, majority)
+    out = {"strict": s["strict"], "balanced": s["balanced"], "recall": s["recall"]}
+    if pred is not None:
+        p, t, v = np.asarray(pred), np.asarray(truth), np.asarray(in_view)
+        unseen, wrong = v != t, p != t
+        out.update(out_of_view_frames=int(unseen.sum()), out_of_view_right=int((unseen & ~wrong).sum()),
+                   run_wrong_in_view=round(float((wrong & ~unseen).mean()), 4),
+                   run_wrong_out_of_view=round(float((wrong & unseen).mean()), 4))
+    return out
+
+
 def recorder_labels(rows: list[dict], fps: int = 10, beside: bool = True) -> list[str]:
     """Per-frame truth codes of a MetaDrive truth CSV's rows, by the recorder's rule
     (../shared/tools/metadrive/drive.py): TR where the heading turns faster than 8 deg/s over a
@@ -283,7 +325,8 @@ def metadrive_drives(log, at_rule: str = "recorder") -> list[Drive] | None:
                 log(f"metadrive: {name} failed to render:\n{done.stdout[-2000:]}{done.stderr[-2000:]}")
                 return None
         video, truth, anchors = metadrive_drive_files(name)
-        drive = Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_ahead=alerting_ahead(truth))
+        drive = Drive(name, video, read_truth_csv(truth), read_drive_anchors(anchors), at_ahead=alerting_ahead(truth),
+                      in_view=in_view_labels(truth))
         drives.append(relabelled(drive, truth, anchors, at_rule))
     shared = SHARED / "metadrive"
     if at_rule == "recorder" and (shared / "md_dev.mp4").exists():
@@ -429,7 +472,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
                   "step_seconds": round(seconds / n_steps, 3) if n_steps else None,
                   "train_drive": drive_scores(own, [c for d in trains for c in d.truth], majority),
                   "new": {}}
-        pooled, ahead_masks, confidences, pooled_online = [], [], [], []
+        pooled, ahead_masks, confidences, pooled_online, in_views = [], [], [], [], []
         for drive in new:
             pipeline.predict_video(store, data, run.id, videos[drive.name].id)
             stored = store.predictions(run.id, videos[drive.name].id)
@@ -442,6 +485,9 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
             confidences.append(confidence)
             ahead = None if drive.at_ahead is None else drive.at_ahead[keep]
             result["new"][drive.name]["recall_at_ahead"] = ahead_recall(pred, truth, ahead)
+            in_view = None if drive.in_view is None else [drive.in_view[i] for i in keep]
+            result["new"][drive.name]["in_view_labeller"] = in_view_scores(in_view, truth, majority, pred)
+            in_views.append(in_view)
             pooled.append((pred, truth))
             if online:
                 live, speed = online_labels(store, data, run.id, drive)
@@ -454,6 +500,8 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
         result["new_pooled"] = pooled_scores(pooled, majority)
         result["new_pooled"]["doubt"] = None if any(c is None for c in confidences) else doubt_scores(
             np.concatenate(confidences), [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t])
+        result["new_pooled"]["in_view_labeller"] = None if any(v is None for v in in_views) else in_view_scores(
+            [c for v in in_views for c in v], [c for _, t in pooled for c in t], majority, [c for p, _ in pooled for c in p])
         has_causes = any(d.at_ahead is not None for d in new)
         result["new_pooled"]["recall_at_ahead"] = ahead_recall(
             [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t],
@@ -534,6 +582,12 @@ def format_result(group: str, preset: str, r: dict) -> str:
             rec += (f" · doubt AUROC {d['auroc']:.2f}, least sure 20 % hold {100 * found['doubt']:.0f} % of errors "
                     f"(frame order {100 * found['frame_order']:.0f} %), sure {100 * d['mean_confidence']:.0f} % / "
                     f"right {100 * d['share_right']:.0f} %")
+        if v := s.get("in_view_labeller"):
+            rec += f" · in-view labeller {100 * v['strict']:5.1f} / {100 * v['balanced']:5.1f}"
+            if "run_wrong_in_view" in v:
+                rec += (f", run wrong in / out of view {100 * v['run_wrong_in_view']:4.1f} / "
+                        f"{100 * v['run_wrong_out_of_view']:4.1f} % ({v['out_of_view_right']} of {v['out_of_view_frames']} "
+                        "out of view right)")
         return (f"  {name:<22} strict {100 * s['strict']:5.1f}  balanced {100 * s['balanced']:5.1f}  "
                 f"majority {100 * s['majority_baseline']:5.1f}  recall {rec}")
     work = f"{r['steps']} steps, {r['train_seconds']} s training ({r['step_seconds']} s a step)" if r["steps"] else \

@@ -213,3 +213,48 @@ def test_set_pairs_go_to_the_presets_whose_config_has_the_field_read_as_its_type
         generalise.preset_settings(["fast"], ["epochs=3"])
     with pytest.raises(SystemExit, match="n_negatives expects an integer"):
         generalise.preset_settings(["fast"], ["n_negatives=many"])
+
+
+def test_in_view_labels_drop_only_the_clause_outside_the_picture(tmp_path: Path) -> None:
+    # frames 0-5 a vehicle 8 m ahead at 36 km/h (0.8 s of headway), 6-11 only one 3 m beside
+    truth = tmp_path / "d_truth.csv"
+    truth.write_text("frame,x,y,heading_deg,speed_kmh,front_m,nearest_m,label\n" + "".join(
+        f"{k},0,0,0,36,{'8.0' if k < 6 else ''},{'8.0' if k < 6 else '3.0'},AT\n" for k in range(12)))
+    labels = generalise.in_view_labels(truth)
+    assert labels == ["AT"] * 6 + ["SR"] * 6
+    scores = generalise.in_view_scores(labels, generalise.read_truth_csv(truth), "SR")
+    assert scores == {"strict": 0.5, "balanced": 0.5, "recall": {"AT": 0.5}}
+    assert generalise.in_view_scores(None, ["AT"], "SR") is None
+    # a run right on frames 0-3 and 8-9, wrong on 4-5 (in view) and 6-7, 10-11 (out of view)
+    pred = ["AT"] * 4 + ["SR"] * 4 + ["AT"] * 2 + ["SR"] * 2
+    split = generalise.in_view_scores(labels, generalise.read_truth_csv(truth), "SR", pred)
+    assert split == {"strict": 0.5, "balanced": 0.5, "recall": {"AT": 0.5}, "out_of_view_frames": 6,
+                     "out_of_view_right": 2, "run_wrong_in_view": round(2 / 12, 4), "run_wrong_out_of_view": round(4 / 12, 4)}
+    plain = tmp_path / "plain_truth.csv"
+    plain.write_text("frame,label\n0,AT\n")
+    assert generalise.in_view_labels(plain) is None
+
+
+def test_the_in_view_labeller_of_the_committed_drives() -> None:
+    # What a labeller right about everything in the camera's view scores under the recorder's rule
+    # (method.md section 8): on these six of the ten drives it misses a MetaDrive target.
+    drives = {d.name: d for d in generalise.metadrive_drives(lambda _: None)}
+    got = {name: generalise.in_view_scores(d.in_view, d.truth, "SR") for name, d in drives.items()}
+    short = {name: (s["strict"], s["balanced"]) for name, s in got.items()
+             if s is not None and (s["strict"] < 0.9 or s["balanced"] < 0.8)}
+    assert short == {"md_s102": (0.9603, 0.7397), "md_s105": (0.7869, 0.6868), "md_s106": (0.9, 0.7727),
+                     "md_s107": (0.8908, 0.9179), "md_s109": (0.9444, 0.6667), "md_s110": (0.8825, 0.9371)}
+    assert got["md_dev"] is None  # its CSV has no distances
+    assert all(s["recall"]["SR"] == 1.0 for s in got.values() if s is not None)  # it only drops AT
+    ahead = {d.name: d.truth for d in generalise.metadrive_drives(lambda _: None, "ahead")}
+    assert all(drives[name].in_view == labels for name, labels in ahead.items())
+    assert all(d.in_view is None for d in generalise.metadrive_drives(lambda _: None, "ahead"))
+
+
+def test_a_drives_row_shows_its_in_view_labeller() -> None:
+    scores = generalise.drive_scores(["SR", "AT"], ["SR", "AT"], "SR")
+    scores["in_view_labeller"] = {"strict": 0.8825, "balanced": 0.9371, "recall": {}, "out_of_view_frames": 141,
+                                  "out_of_view_right": 0, "run_wrong_in_view": 0.153, "run_wrong_out_of_view": 0.1175}
+    result = {"steps": 0, "train_seconds": 1.0, "train_drive": scores, "new": {"md_s110": scores}, "new_pooled": scores}
+    text = generalise.format_result("metadrive", "transfer", result)
+    assert "in-view labeller  88.2 /  93.7, run wrong in / out of view 15.3 / 11.8 % (0 of 141 out of view right)" in text
