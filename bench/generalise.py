@@ -9,6 +9,9 @@ Three groups of drives, each scored per preset and per new drive against its tru
   the group is skipped with a message. The first drive of ``METADRIVE_DRIVES`` trains unless
   ``--train NAME`` names another, or ``--train A,B,C`` several (one transfer run on all their
   anchors, issue 17); the rest (and md_dev) are new.
+- ``held-out``: three more MetaDrive drives (``METADRIVE_HELD_OUT``), kept out of every choice
+  made on the ``metadrive`` drives: one transfer run trained on all of those labels only these.
+  A setting chosen on the ``metadrive`` group is checked here once, and not chosen here.
 - ``synth``: the project's synthetic demo drives (part I trains, part II is new; both are the
   same generated world, so this group says less than the others).
 - ``real``: real dashcam clips from ../shared/data with anchors marked by eye
@@ -34,7 +37,7 @@ it, each MetaDrive drive's row also gives the "in-view labeller": the recorder's
 that clause (``in_view_labels``), scored as a run's labels are. It is what a labeller right
 about everything the camera shows, and calling AT for nothing else, would score on that drive.
 
-    python bench/generalise.py [--presets fast,paper] [--groups metadrive,synth,real] [--steps N]
+    python bench/generalise.py [--presets fast,paper] [--groups metadrive,held-out,synth,real] [--steps N]
                                [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
                                [--keep DIR] [--online] [--at-rule recorder|ahead] [--json]
 """
@@ -92,6 +95,14 @@ METADRIVE_DRIVES = (
     ("md_s109", "CSXSTSC", 109, 0.7, 1200),
     ("md_s110", "SXCSOSTS", 110, 0.8, 1200),
     ("md_s111", "STSCXSC", 111, 0.7, 1200),
+)
+# Recorded 2026-12-23 and kept out of every choice made on the drives above: ``--groups held-out``
+# trains one transfer run on all of those (and md_dev) and labels only these.
+METADRIVE_HELD_OUT = (
+    ("md_s112", "SCXSTCS", 112, 0.5, 1200),
+    ("md_s113", "XSTSOCS", 113, 0.7, 1200),
+    ("md_s114", "CSOSXTS", 114, 0.4, 1200),
+    ("md_s115", "SXCSOSCS", 115, 0.8, 1200),
 )
 REAL_TRAIN = ("dad/dad_000478.mp4", "dad/dad_000487.mp4", "dad/dad_000493.mp4")
 REAL_NEW = ("dad/dad_000512.mp4", "dad/dad_000528.mp4", "nuscenes/nuscenes_boston_a", "udacity/solidWhiteRight.mp4",
@@ -243,8 +254,8 @@ def recorder_labels(rows: list[dict], fps: int = 10, beside: bool = True) -> lis
     centred 1 s; else AT where the vehicle ahead is under 1 s of headway or 6 m, or (``beside``)
     any vehicle is under 4 m; else SR; then a 0.5 s majority filter. A tie in the filter keeps the
     frame's own code where it is among the tied (the recorder's tie order follows Python's set
-    order, so 2 of md_s102's 629 frames and 4 of md_s108's 973 differ from their files; every other
-    drive's are equal)."""
+    order, so 2 of md_s102's 629 frames, 4 of md_s108's 973, 2 of md_s112's 735 and 1 of md_s115's
+    1045 differ from their files; every other drive's are equal)."""
     n = len(rows)
     heading = np.unwrap(np.radians([float(r["heading_deg"]) for r in rows]))
     i = np.arange(n)
@@ -304,13 +315,14 @@ def metadrive_drive_files(name: str) -> tuple[Path, Path, Path] | None:
     return None
 
 
-def metadrive_drives(log, at_rule: str = "recorder") -> list[Drive] | None:
-    """The MetaDrive drives of METADRIVE_DRIVES (rendered into bench/out/metadrive when missing),
-    then the shared development drive md_dev (new, when ../shared/data has it, and only under the
-    recorder's rule: its CSV has no distances to derive another from)."""
+def metadrive_drives(log, at_rule: str = "recorder", table: tuple = METADRIVE_DRIVES,
+                     with_dev: bool = True) -> list[Drive] | None:
+    """The MetaDrive drives of ``table`` (rendered into bench/out/metadrive when missing), then
+    (``with_dev``) the shared development drive md_dev (when ../shared/data has it, and only under
+    the recorder's rule: its CSV has no distances to derive another from)."""
     folder = OUT / "metadrive"
     drives = []
-    for name, map_, seed, density, steps in METADRIVE_DRIVES:
+    for name, map_, seed, density, steps in table:
         if metadrive_drive_files(name) is None:
             if not (METADRIVE_VENV.exists() and METADRIVE_TOOL.exists()):
                 log(f"metadrive: skipped: {name} is in neither {DRIVES} nor {folder} and there is no simulator venv at "
@@ -329,7 +341,7 @@ def metadrive_drives(log, at_rule: str = "recorder") -> list[Drive] | None:
                       in_view=in_view_labels(truth))
         drives.append(relabelled(drive, truth, anchors, at_rule))
     shared = SHARED / "metadrive"
-    if at_rule == "recorder" and (shared / "md_dev.mp4").exists():
+    if with_dev and at_rule == "recorder" and (shared / "md_dev.mp4").exists():
         drives.append(Drive("md_dev", shared / "md_dev.mp4", read_truth_csv(shared / "md_dev_truth.csv"),
                             read_drive_anchors(shared / "md_dev_anchors.json")))
     return drives
@@ -651,6 +663,13 @@ def main() -> int:
                     report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online, k))
                     continue
                 train, new = split_training_drive(drives, args.train)
+            elif group == "held-out":
+                drives = metadrive_drives(log, args.at_rule)
+                held = None if drives is None else metadrive_drives(log, args.at_rule, METADRIVE_HELD_OUT, with_dev=False)
+                if held is None:
+                    report["groups"][group] = {"skipped": True}
+                    continue
+                train, new = drives, held
             elif group == "synth":
                 train, new = synth_drives(store, data, args.minutes)
             elif group == "real":
@@ -660,7 +679,7 @@ def main() -> int:
                     continue
                 train, new = found
             else:
-                raise SystemExit(f"--groups: {group!r}: expected some of metadrive, synth, real")
+                raise SystemExit(f"--groups: {group!r}: expected some of metadrive, held-out, synth, real")
             report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log, args.online)
     if args.json:
         print(json.dumps(report, indent=1))
