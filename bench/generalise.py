@@ -9,7 +9,7 @@ Three groups of drives, each scored per preset and per new drive against its tru
   the group is skipped with a message. The first drive of ``METADRIVE_DRIVES`` trains unless
   ``--train NAME`` names another, or ``--train A,B,C`` several (one transfer run on all their
   anchors, issue 17); the rest (and md_dev) are new.
-- ``held-out``: three more MetaDrive drives (``METADRIVE_HELD_OUT``), kept out of every choice
+- ``held-out``: four more MetaDrive drives (``METADRIVE_HELD_OUT``), kept out of every choice
   made on the ``metadrive`` drives: one transfer run trained on all of those labels only these.
   A setting chosen on the ``metadrive`` group is checked here once, and not chosen here.
 - ``synth``: the project's synthetic demo drives (part I trains, part II is new; both are the
