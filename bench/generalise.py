@@ -39,7 +39,7 @@ about everything the camera shows, and calling AT for nothing else, would score 
 
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,held-out,synth,real] [--steps N]
                                [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
-                               [--keep DIR] [--online] [--at-rule recorder|ahead] [--json]
+                               [--keep DIR] [--online] [--at-rule recorder|ahead] [--rule RULE] [--json]
 """
 
 from __future__ import annotations
@@ -166,6 +166,15 @@ def doubt_scores(confidence: np.ndarray | None, pred: list[str], truth: list[str
 
 def _round(x: float | None) -> float | None:
     return None if x is None else round(x, 4)
+
+
+def target_counts(per_drive: list[dict]) -> dict:
+    """How many new drives reach MetaDrive's targets (balanced >= 80 %, strict >= 90 %, both), of
+    ``drive_scores`` results."""
+    return {"drives": len(per_drive),
+            "balanced_80": sum(s["balanced"] >= 0.8 for s in per_drive),
+            "strict_90": sum(s["strict"] >= 0.9 for s in per_drive),
+            "both": sum(s["balanced"] >= 0.8 and s["strict"] >= 0.9 for s in per_drive)}
 
 
 def pooled_scores(per_drive: list[tuple[list[str], list[str]]], majority: str) -> dict:
@@ -438,7 +447,7 @@ def online_labels(store: Store, data: DataDir, run_id: int, drive: Drive) -> tup
 
 
 def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive], new: list[Drive], presets: list[str],
-              steps: int | None, overrides: dict, log, online: bool = False) -> dict:
+              steps: int | None, overrides: dict, log, online: bool = False, rule: str | None = None) -> dict:
     """Train each preset on ``train``'s anchors, label every new drive, score them all; with
     ``online`` also label each new drive as a stream from its file and score that too. A list of
     training drives trains one run on all of them (the transfer preset; the others are skipped)."""
@@ -475,7 +484,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
         config = pipeline.train_config_for(preset, video.fps, steps=steps if cls is TrainConfig else None,
                                            **overrides.get(preset, {}))
         run = pipeline.create_training_run(store, train_videos if len(trains) > 1 else video, preset, config,
-                                           pipeline.profile_config_for(preset))
+                                           pipeline.profile_config_for(preset, rule=rule))
         outcome = pipeline.execute_run(store, data, run.id)
         seconds = outcome.run.metrics["train_seconds"]
         n_steps = getattr(config, "steps", 0)  # a transfer run trains no network
@@ -510,6 +519,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
                 pooled_online.append((live, truth))
             ahead_masks.append(np.zeros(len(keep), bool) if ahead is None else ahead)
         result["new_pooled"] = pooled_scores(pooled, majority)
+        result["targets"] = target_counts(list(result["new"].values()))
         result["new_pooled"]["doubt"] = None if any(c is None for c in confidences) else doubt_scores(
             np.concatenate(confidences), [c for p, _ in pooled for c in p], [c for _, t in pooled for c in t])
         result["new_pooled"]["in_view_labeller"] = None if any(v is None for v in in_views) else in_view_scores(
@@ -537,6 +547,7 @@ def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
         mean[preset] = {key: round(float(np.mean([p[key] for p in pooled])), 4) for key in ("strict", "balanced", "majority_baseline")}
         mean[preset]["recall"] = {c: round(float(np.mean([p["recall"][c] for p in pooled if c in p["recall"]])), 4)
                                   for c in CODES if any(c in p["recall"] for p in pooled)}
+        mean[preset]["targets"] = target_counts([s for g in groups for s in g["presets"][preset]["new"].values()])
         doubts = [p["doubt"] for p in pooled if p.get("doubt")]
         if doubts:
             mean[preset]["doubt"] = {
@@ -548,7 +559,7 @@ def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
 
 
 def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str], steps: int | None, overrides: dict,
-             log, online: bool = False, k: int = 1) -> dict:
+             log, online: bool = False, k: int = 1, rule: str | None = None) -> dict:
     """Each drive trains in turn and labels all the others (``metadrive:NAME`` groups), then
     ``metadrive:mean``: per preset, the mean over training drives of the pooled new-drive scores.
     Says more than one training drive does: which drive trains moves the figures by 10 points.
@@ -561,7 +572,7 @@ def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str
         names = ",".join(d.name for d in combo)
         label = f"metadrive:{'+'.join(d.name for d in combo)}"
         groups[label] = run_group(store, data, label, *split_training_drive(drives, names), presets, steps, overrides, log,
-                                  online)
+                                  online, rule)
     ran = [p for p in presets if all(p in g["presets"] for g in groups.values())]
     mean = rotation_mean(list(groups.values()), ran)
     for preset, m in mean.items():
@@ -569,6 +580,8 @@ def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str
             f"pooled new drives: strict "
             f"{100 * m['strict']:5.1f}  balanced {100 * m['balanced']:5.1f}  majority {100 * m['majority_baseline']:5.1f}  "
             "recall " + " ".join(f"{c} {100 * v:5.1f}" for c, v in m["recall"].items())
+            + f" · of {m['targets']['drives']} new drives balanced >= 80 % on {m['targets']['balanced_80']}, strict >= 90 % "
+              f"on {m['targets']['strict_90']}, both on {m['targets']['both']}"
             + ("" if "doubt" not in m else f" · doubt AUROC {m['doubt']['auroc']:.2f}, least sure 20 % hold "
                f"{100 * m['doubt']['found_at_0.2']:.0f} % of errors (frame order {100 * m['doubt']['frame_order_at_0.2']:.0f} %)"))
     groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "drives_per_run": k, "runs": len(groups),
@@ -611,6 +624,9 @@ def format_result(group: str, preset: str, r: dict) -> str:
         if "online" in s:
             lines.append(online_row(s["online"]))
     lines.append(row("all new drives", r["new_pooled"]))
+    if t := r.get("targets"):
+        lines.append(f"  of {t['drives']} new drives: balanced >= 80 % on {t['balanced_80']}, strict >= 90 % on "
+                     f"{t['strict_90']}, both on {t['both']}")
     if "online" in r["new_pooled"]:
         lines.append(online_row(r["new_pooled"]["online"]))
     return "\n".join(lines)
@@ -633,6 +649,8 @@ def main() -> int:
     ap.add_argument("--at-rule", choices=AT_RULES, default="recorder",
                     help="MetaDrive truth and anchors: the recorder's rule (default), or 'ahead': AT only for the "
                          "vehicle ahead, without 'any vehicle under 4 m' (derived again from each drive's truth CSV)")
+    ap.add_argument("--rule", choices=pipeline.RULES,
+                    help="every preset's labelling rule (default: each preset's own; 'calibrated': docs/method.md section 8)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     presets = [p for p in args.presets.split(",") if p]
@@ -660,7 +678,8 @@ def main() -> int:
                         "(the issue's targets are set on the recorder's)")
                 if args.train is not None and (args.train == "all" or args.train.startswith("all:")):
                     k = int(args.train.partition(":")[2] or 1)
-                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online, k))
+                    report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online, k,
+                                                     args.rule))
                     continue
                 train, new = split_training_drive(drives, args.train)
             elif group == "held-out":
@@ -680,7 +699,8 @@ def main() -> int:
                 train, new = found
             else:
                 raise SystemExit(f"--groups: {group!r}: expected some of metadrive, held-out, synth, real")
-            report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log, args.online)
+            report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log, args.online,
+                                                args.rule)
     if args.json:
         print(json.dumps(report, indent=1))
     return 0

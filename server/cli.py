@@ -1088,8 +1088,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="any other field of the preset's config, e.g. --set motion_gate=2 (transfer: no gate) or "
                         "--set lr=0.0005; an unknown field lists the preset's")
-    p.add_argument("--rule", choices=["ds_scp", "centroid"],
-                   help="labelling rule: the paper's DS/SCP JS-D, or the nearest class centroid (default: the preset's)")
+    p.add_argument("--rule", choices=["ds_scp", "centroid", "calibrated"],
+                   help="labelling rule: the paper's DS/SCP JS-D, the nearest class centroid, or the centroids' cosines "
+                        "through a softmax fitted on the training frames (default: the preset's)")
     p.add_argument("--smooth", type=float, metavar="SECONDS",
                    help="average the per-category scores over a centred window this long; 0 = per frame (default: the preset's)")
     p.set_defaults(func=cmd_train)

@@ -198,12 +198,13 @@ def test_split_training_drive_takes_the_named_drive_and_keeps_the_order() -> Non
 
 def test_the_rotation_mean_averages_each_training_drives_pooled_scores() -> None:
     def group(strict: float, balanced: float, recall: dict) -> dict:
-        return {"presets": {"transfer": {"new_pooled": {"strict": strict, "balanced": balanced, "majority_baseline": 0.5,
-                                                        "recall": recall}}}}
-    mean = generalise.rotation_mean([group(0.6, 0.5, {"SR": 0.8, "AT": 0.2}), group(0.8, 0.7, {"SR": 0.6, "TR": 1.0})],
+        pooled = {"strict": strict, "balanced": balanced, "majority_baseline": 0.5, "recall": recall}
+        return {"presets": {"transfer": {"new_pooled": pooled, "new": {"d": pooled}}}}
+    mean = generalise.rotation_mean([group(0.6, 0.5, {"SR": 0.8, "AT": 0.2}), group(0.9, 0.85, {"SR": 0.6, "TR": 1.0})],
                                     ["transfer"])
-    assert mean == {"transfer": {"strict": 0.7, "balanced": 0.6, "majority_baseline": 0.5,
-                                 "recall": {"SR": 0.7, "TR": 1.0, "AT": 0.2}}}
+    assert mean == {"transfer": {"strict": 0.75, "balanced": 0.675, "majority_baseline": 0.5,
+                                 "recall": {"SR": 0.7, "TR": 1.0, "AT": 0.2},
+                                 "targets": {"drives": 2, "balanced_80": 1, "strict_90": 1, "both": 1}}}
 
 
 def test_set_pairs_go_to_the_presets_whose_config_has_the_field_read_as_its_type() -> None:
@@ -267,3 +268,9 @@ def test_the_held_out_drives_are_apart_from_every_drive_that_trains() -> None:
     assert not {d.name for d in held} & {d.name for d in trains}
     assert not {d[2] for d in generalise.METADRIVE_HELD_OUT} & {d[2] for d in generalise.METADRIVE_DRIVES}  # seeds
     assert all(d.in_view is not None and d.at_ahead is not None for d in held)
+
+
+def test_target_counts_count_each_target_and_both() -> None:
+    drives = [{"strict": 0.92, "balanced": 0.85}, {"strict": 0.95, "balanced": 0.70},
+              {"strict": 0.80, "balanced": 0.81}, {"strict": 0.90, "balanced": 0.80}]
+    assert generalise.target_counts(drives) == {"drives": 4, "balanced_80": 3, "strict_90": 3, "both": 2}

@@ -416,3 +416,39 @@ def test_build_profiles_in_one_pass_equals_each_category_on_its_own() -> None:
     assert built.auto_chosen == [False, True, False, False]
     with pytest.raises(ProfilingError, match=r"typical_frame 400 is outside the training video \(0..399\)"):
         build_profiles(ds, {0: 400}, ref)
+
+
+def test_calibrated_scores_are_one_minus_a_softmax_of_scaled_cosines_plus_biases() -> None:
+    from annotator.method.labelling import calibrated_scores, frame_scores
+
+    z = np.array([[1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)]])
+    centroids = np.eye(2)
+    calibration = np.array([2.0, 0.0, np.log(3.0)])
+    got = calibrated_scores(z, centroids, calibration)
+    cos = z @ centroids.T
+    weights = np.exp(2.0 * cos) * np.array([1.0, 3.0])
+    np.testing.assert_allclose(got, 1.0 - weights / weights.sum(axis=1, keepdims=True), rtol=1e-12)
+    np.testing.assert_allclose(frame_scores("calibrated", z, centroids=centroids, calibration=calibration), got)
+    with pytest.raises(ProfilingError, match="calibration"):
+        frame_scores("calibrated", z, centroids=centroids)
+    with pytest.raises(ProfilingError, match="C \\+ 1"):
+        calibrated_scores(z, centroids, np.zeros(2))
+
+
+def test_the_calibration_learns_the_bias_a_class_imbalance_calls_for() -> None:
+    from annotator.method.labelling import calibrated_scores, fit_centroid_calibration
+
+    # Where the cosines are equal class 1 is three times as common: its bias comes out log(3)
+    # above class 0's; frames whose cosines differ are told apart by the scale. Unlabelled frames
+    # (-1) take no part.
+    a, b, mid = [1.0, 0.0], [0.0, 1.0], [np.sqrt(0.5), np.sqrt(0.5)]
+    z = np.array([mid] * 4 + [a] * 20 + [b] * 20)
+    labels = np.array([0, 1, 1, 1] + [0] * 20 + [1] * 20)
+    calibration = fit_centroid_calibration(z, labels, np.eye(2))
+    assert abs((calibration[2] - calibration[1]) - np.log(3.0)) < 0.05
+    p = 1.0 - calibrated_scores(z, np.eye(2), calibration)
+    assert p[4:24, 0].min() > 0.95 and p[24:, 1].min() > 0.95
+    again = fit_centroid_calibration(np.vstack([z, [a] * 5]), np.concatenate([labels, [-1] * 5]), np.eye(2))
+    np.testing.assert_allclose(again, calibration, atol=1e-6)
+    with pytest.raises(ProfilingError, match="no frame"):
+        fit_centroid_calibration(z, np.full(len(z), -1), np.eye(2))

@@ -11,8 +11,8 @@ Pure functions over L2-normalised embeddings ``z`` (N, D) and DS histograms (``d
 * ``knn_window_labels``: a simpler labeller on the same embeddings, for comparison: vote of the
   k most similar frames in the anchor windows [k_i, k_i + delta].
 * Beyond the paper: ``class_centroids`` / ``centroid_distances`` (the nearest class-mean rule),
-  ``frame_scores`` for either rule, ``smooth_over_time`` and its one-frame-at-a-time twin
-  ``StreamSmoother``.
+  ``fit_centroid_calibration`` / ``calibrated_scores`` (the calibrated rule), ``frame_scores`` for
+  every rule, ``smooth_over_time`` and its one-frame-at-a-time twin ``StreamSmoother``.
 """
 
 from __future__ import annotations
@@ -43,9 +43,10 @@ DEFAULT_JS_EPS = 1e-10
 _JS_CHUNK_ELEMENTS = 2**22  # N x C x bins terms per js_divergence_matrix chunk
 
 # How frames get their label: "ds_scp" is the paper's argmin_c JS(ds(q), scp(c)); "centroid"
-# (beyond the paper) is the nearest reference-class mean embedding. Both give per-category
-# scores where lower is closer, optionally smoothed over time before the argmin.
-RULES = ("ds_scp", "centroid")
+# (beyond the paper) is the nearest reference-class mean embedding; "calibrated" the same
+# centroids' cosines through a softmax fitted on the training frames (docs/method.md section 8).
+# All give per-category scores where lower is closer, optionally smoothed over time before the argmin.
+RULES = ("ds_scp", "centroid", "calibrated")
 
 def _as_histograms(h: np.ndarray, name: str) -> np.ndarray:
     """Float64 copy of ``h`` (histograms along the last axis) with each normalised to sum 1."""
@@ -519,6 +520,56 @@ def centroid_distances(z: np.ndarray | torch.Tensor, centroids: np.ndarray) -> n
     return np.clip((1.0 - e @ m.T) / 2.0, 0.0, 1.0)
 
 
+def fit_centroid_calibration(z: np.ndarray | torch.Tensor, labels: np.ndarray, centroids: np.ndarray) -> np.ndarray:
+    """The calibrated rule's (C + 1,) float64 ``[beta, b_0 .. b_{C-1}]``: p(c | z) =
+    softmax_c(beta * cos(z, centroid_c) + b_c), fitted by maximum likelihood on the frames whose
+    label is >= 0 (L-BFGS in float64 from beta = 10, b = 0; deterministic).
+
+    The biases learn how often each category wins where the cosines are close, which the nearest
+    centroid treats alike for every category.
+    """
+    e = as_embeddings(z, "z").numpy().astype(np.float64)
+    m = np.asarray(centroids, dtype=np.float64)
+    lab = np.asarray(labels)
+    if m.ndim != 2 or m.shape[1] != e.shape[1] or lab.shape != (e.shape[0],):
+        raise ProfilingError(f"calibration: expected (C, {e.shape[1]}) centroids and {e.shape[0]} labels, "
+                             f"got {m.shape} and {lab.shape}")
+    keep = (lab >= 0) & (lab < m.shape[0])
+    if not keep.any():
+        raise ProfilingError("calibration: no frame has a reference label to fit on")
+    x = torch.from_numpy(e[keep] @ m.T)
+    y = torch.from_numpy(lab[keep].astype(np.int64))
+    params = torch.zeros(m.shape[0] + 1, dtype=torch.float64)
+    params[0] = 10.0
+    params.requires_grad_(True)
+    opt = torch.optim.LBFGS([params], max_iter=500, tolerance_grad=1e-10, tolerance_change=1e-12,
+                            line_search_fn="strong_wolfe")
+
+    def loss() -> torch.Tensor:
+        opt.zero_grad()
+        value = torch.nn.functional.cross_entropy(params[0] * x + params[1:], y)
+        value.backward()
+        return value
+
+    opt.step(loss)
+    return params.detach().numpy().copy()
+
+
+def calibrated_scores(z: np.ndarray | torch.Tensor, centroids: np.ndarray, calibration: np.ndarray) -> np.ndarray:
+    """1 - p(c | z) for every query and category: (N, C) float64 in [0, 1], with ``calibration``
+    from ``fit_centroid_calibration`` (lower = closer, as the other rules' scores)."""
+    e = as_embeddings(z, "z").numpy().astype(np.float64)
+    m = np.asarray(centroids, dtype=np.float64)
+    params = np.asarray(calibration, dtype=np.float64)
+    if m.ndim != 2 or m.shape[1] != e.shape[1] or params.shape != (m.shape[0] + 1,):
+        raise ProfilingError(f"calibrated rule: expected (C, {e.shape[1]}) centroids and C + 1 calibration numbers, "
+                             f"got {m.shape} and {params.shape}")
+    logits = params[0] * (e @ m.T) + params[1:]
+    logits -= logits.max(axis=1, keepdims=True)
+    p = np.exp(logits)
+    return 1.0 - p / p.sum(axis=1, keepdims=True)
+
+
 def frame_scores(
     rule: str,
     z: np.ndarray | torch.Tensor,
@@ -527,16 +578,22 @@ def frame_scores(
     profiles: np.ndarray | None = None,
     bins: int = DEFAULT_BINS,
     centroids: np.ndarray | None = None,
+    calibration: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per-frame, per-category scores (N, C), lower = closer, under ``rule`` (see RULES).
 
     ``ds_scp`` needs ``train_z``, ``profiles`` (the SCPs) and ``bins``: JS(ds(q), scp(c)).
     ``centroid`` needs ``centroids``: (1 - cos(z_q, centroid_c)) / 2.
+    ``calibrated`` needs ``centroids`` and ``calibration``: 1 - p(c | z) (``calibrated_scores``).
     """
     if rule == "centroid":
         if centroids is None:
             raise ProfilingError("the centroid rule needs the run's class centroids")
         return centroid_distances(z, centroids)
+    if rule == "calibrated":
+        if centroids is None or calibration is None:
+            raise ProfilingError("the calibrated rule needs the run's class centroids and their calibration")
+        return calibrated_scores(z, centroids, calibration)
     if rule == "ds_scp":
         if train_z is None or profiles is None:
             raise ProfilingError("the ds_scp rule needs the training embeddings and the SCPs")

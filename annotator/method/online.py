@@ -60,7 +60,8 @@ class OnlineLabel:
 @dataclass
 class OnlineLabeler:
     """Labels single frames with a trained encoder, the training video's embeddings and its SCPs
-    (rule "ds_scp"), or its class centroids (rule "centroid")."""
+    (rule "ds_scp"), or its class centroids (rule "centroid"; rule "calibrated" with their
+    ``calibration`` too)."""
 
     model: FrameEncoder
     train_z: np.ndarray
@@ -70,14 +71,17 @@ class OnlineLabeler:
     precision: str = "auto"
     rule: str = "ds_scp"
     centroids: np.ndarray | None = None
+    calibration: np.ndarray | None = None  # the calibrated rule's (labelling.fit_centroid_calibration)
     mirror_average: bool = False  # embed as embed_frames(..., mirror_average=True) did offline
     needs_motion = False  # takes model frames alone (a transfer run's labeler takes odometry frames too)
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
             raise OnlineError(f"rule {self.rule!r}: expected one of {', '.join(RULES)}")
-        if self.rule == "centroid" and (self.centroids is None or np.ndim(self.centroids) != 2):
-            raise OnlineError("the centroid rule needs the run's (C, D) class centroids")
+        if self.rule in ("centroid", "calibrated") and (self.centroids is None or np.ndim(self.centroids) != 2):
+            raise OnlineError(f"the {self.rule} rule needs the run's (C, D) class centroids")
+        if self.rule == "calibrated" and (self.calibration is None or np.shape(self.calibration) != (len(self.centroids) + 1,)):
+            raise OnlineError("the calibrated rule needs the run's calibration, one number more than it has categories")
         self.train_z = np.ascontiguousarray(self.train_z, dtype=np.float32)
         self.profiles = np.asarray(self.profiles, dtype=np.float64)
         if self.train_z.ndim != 2 or self.train_z.shape[0] == 0:
@@ -109,7 +113,8 @@ class OnlineLabeler:
                 z = mirror_averaged(z, self.model(x.flip(-1)))
             z = z.float().cpu()
         scores = frame_scores(
-            self.rule, z, train_z=self._train, profiles=self.profiles, bins=self.bins, centroids=self.centroids
+            self.rule, z, train_z=self._train, profiles=self.profiles, bins=self.bins, centroids=self.centroids,
+            calibration=self.calibration,
         )
         return np.argmin(scores, axis=1).astype(np.int64), scores
 

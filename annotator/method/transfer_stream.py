@@ -36,7 +36,7 @@ from ..core.errors import UserError
 from ..odometry.visual import SPEED_MEDIAN_STEPS, OdometryStep, OdometryStream, track_from_steps
 from .backbone import EfficientNetLite0, backbone_features, load_backbone
 from .features import MOTION_WINDOW_SECONDS, TURN_RATE_SCALE, feature_stride, motion_features
-from .labelling import StreamSmoother, centroid_distances
+from .labelling import StreamSmoother, calibrated_scores, centroid_distances
 from .train import autocast_for, resolve_device, resolve_precision
 from .transfer import RawFeatures, TransferModel, gated_scores, unit_rows
 
@@ -184,7 +184,8 @@ class TransferStream:
     size, the same for every frame; None where ``stride`` skips the frame, which saves decoding
     it), each call returning the ``(frame, scores)`` pairs that became final, in order;
     ``finish()`` the rest when the stream ends. ``scores`` (C,) are the smoothed and gated
-    centroid distances (lower = closer), as ``transfer.gated_labels`` gives offline."""
+    centroid distances (lower = closer), or with ``calibration`` the calibrated rule's scores
+    (``labelling.calibrated_scores``), as ``transfer.gated_labels`` gives offline."""
 
     model: TransferModel
     centroids: np.ndarray  # (C, dim) the run's class centroids
@@ -195,10 +196,13 @@ class TransferStream:
     lookahead: int | None = None  # frames; None: the motion window's second half + 2 backbone strides
     statistics: VideoStatistics | None = None  # None: running statistics of the frames so far
     backbone: EfficientNetLite0 | None = None  # a loaded one to share (load_backbone); None: load it
+    calibration: np.ndarray | None = None  # the calibrated rule's; None: the nearest centroid
     n_frames: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         self.centroids = np.asarray(self.centroids, dtype=np.float64)
+        if self.calibration is not None and np.shape(self.calibration) != (self.centroids.shape[0] + 1,):
+            raise StreamError(f"calibration: expected {self.centroids.shape[0] + 1} numbers, got shape {np.shape(self.calibration)}")
         if self.centroids.ndim != 2 or self.centroids.shape[1] != self.model.space.dim:
             raise StreamError(f"centroids: expected (C, {self.model.space.dim}), got shape {self.centroids.shape}")
         if len(self.codes) != self.centroids.shape[0]:
@@ -290,7 +294,9 @@ class TransferStream:
         v = np.concatenate([standard @ self.model.space.axes, self.model.space.motion_weight * moving]).astype(np.float32)
         z = unit_rows(v[None])[0]
         self._waiting.append((t, motion))
-        smoothed = self._smoother.push(centroid_distances(z[None], self.centroids)[0])
+        scores = (centroid_distances(z[None], self.centroids) if self.calibration is None
+                  else calibrated_scores(z[None], self.centroids, self.calibration))
+        smoothed = self._smoother.push(scores[0])
         return [] if smoothed is None else [self._gated(smoothed)]
 
     def _gated(self, smoothed: np.ndarray) -> tuple[int, np.ndarray]:
@@ -310,6 +316,7 @@ class TransferLabeler:
     centroids: np.ndarray
     codes: tuple[str, ...]
     device: str | torch.device | None = None
+    calibration: np.ndarray | None = None  # the calibrated rule's (TransferStream)
     needs_motion = True
     _backbone: EfficientNetLite0 | None = field(default=None, repr=False)  # loaded once, shared by its streams
 
@@ -319,4 +326,5 @@ class TransferLabeler:
         if self._backbone is None:
             self._backbone = load_backbone(resolve_device(self.device))
         return TransferStream(self.model, self.centroids, self.codes, fps, smooth_window, device=self.device,
-                              lookahead=lookahead, statistics=statistics, backbone=self._backbone)
+                              lookahead=lookahead, statistics=statistics, backbone=self._backbone,
+                              calibration=self.calibration)

@@ -48,6 +48,7 @@ from annotator.method.labelling import (
     build_profiles,
     category_similarity_matrix,
     class_centroids,
+    fit_centroid_calibration,
     frame_scores,
     js_divergence_matrix,
     smoothing_window,
@@ -103,7 +104,8 @@ class ProfileConfig:
     """How frames are labelled (paper §III-D, and the options beyond it); stored with every run.
 
     ``bins``, ``sigma``, ``min_members``: DS and Algorithm 1 (the SCPs are built for every run).
-    ``rule``: "ds_scp" (the paper's argmin JS) or "centroid" (nearest class-mean embedding).
+    ``rule``: "ds_scp" (the paper's argmin JS), "centroid" (nearest class-mean embedding) or
+    "calibrated" (the centroids' cosines through a softmax fitted on the training frames).
     ``smooth_seconds``: per-category scores are averaged over a centred window this long before
     the argmin (0 = per frame, the paper's); online labels then arrive half a window late.
     ``mirror_average``: every frame is embedded with its mirror image (annotator.method.embed), for
@@ -420,30 +422,36 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         typical = {i: pooled_typical.get(code) for i, code in enumerate(codes)}
         profiles = build_profiles(ds, typical, fit_ref, sigma=profile.sigma, min_members=profile.min_members)
         centroids = class_centroids(z, fit_ref, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
-        save_profiles(profiles_path(data, run.id), profiles, centroids, codes, profile)
+
+        def calibration_of(fitted_centroids: np.ndarray, fit_labels: np.ndarray) -> np.ndarray | None:
+            return fit_centroid_calibration(z, fit_labels, fitted_centroids) if profile.rule == "calibrated" else None
+
+        calibration = calibration_of(centroids, fit_ref)
+        save_profiles(profiles_path(data, run.id), profiles, centroids, codes, profile, calibration)
         windows = [smoothing_window(profile.smooth_seconds, v.fps) for v in videos]
 
-        def scores_of(fitted_profiles: Profiles, fitted_centroids: np.ndarray) -> np.ndarray:
+        def scores_of(fitted_profiles: Profiles, fitted_centroids: np.ndarray,
+                      fitted_calibration: np.ndarray | None) -> np.ndarray:
             if profile.rule == "ds_scp":
                 return js_divergence_matrix(ds, fitted_profiles.profiles)  # the DS above, not a second one
-            return frame_scores(profile.rule, z, centroids=fitted_centroids)
+            return frame_scores(profile.rule, z, centroids=fitted_centroids, calibration=fitted_calibration)
 
         def labels_of(pooled_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # Each video labelled on its own: the smoothing window never spans two videos.
             parts = [gated_labels(sc, w, codes, m, gate) for sc, w, m in zip(training.split(pooled_scores), windows, motions)]
             return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
-        scores = scores_of(profiles, centroids)
+        scores = scores_of(profiles, centroids, calibration)
         labels, divergences = labels_of(scores)
 
         def fold_labels(fit_labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             # The same rule fitted on a fold's reference alone (its held-out segments are -1).
             if profile.rule == "ds_scp":
                 fold_scores = scores_of(build_profiles(ds, typical, fit_labels, sigma=profile.sigma,
-                                                       min_members=profile.min_members), centroids)
+                                                       min_members=profile.min_members), centroids, None)
             else:
-                fold_scores = scores_of(profiles, class_centroids(z, fit_labels, len(codes),
-                                                                  fallback_frames=dict(enumerate(profiles.typical_frames))))
+                fold_centroids = class_centroids(z, fit_labels, len(codes), fallback_frames=dict(enumerate(profiles.typical_frames)))
+                fold_scores = scores_of(profiles, fold_centroids, calibration_of(fold_centroids, fit_labels))
             return fold_scores, labels_of(fold_scores)[0]
 
         # Leave one clip out of a joined video, or one video out of several: the held-out part is
@@ -531,8 +539,10 @@ def _fit_transfer_run(data: DataDir, training: TrainingSet, config: TransferConf
             [raw.motion for raw in raws])
 
 
-def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig) -> None:
-    """profiles.npz, written through a temp file so a reader never sees half of it."""
+def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: list[str], config: ProfileConfig,
+                  calibration: np.ndarray | None = None) -> None:
+    """profiles.npz, written through a temp file so a reader never sees half of it (``calibration``:
+    the calibrated rule's, stored empty for the other rules)."""
     write_atomically(
         path,
         lambda f: np.savez(
@@ -547,6 +557,7 @@ def save_profiles(path: Path, profiles: Profiles, centroids: np.ndarray, codes: 
             rule=config.rule,
             smooth_seconds=config.smooth_seconds,
             mirror_average=config.mirror_average,
+            calibration=np.zeros(0) if calibration is None else np.asarray(calibration, dtype=np.float64),
         ),
     )
 
@@ -562,10 +573,12 @@ class StoredProfiles:
     rule: str = "ds_scp"
     smooth_seconds: float = 0.0
     mirror_average: bool = False  # how this run embeds every video (annotator.method.embed)
+    calibration: np.ndarray | None = None  # the calibrated rule's [beta, b_c ...]; None for the other rules
 
     def scores(self, z: np.ndarray, z_train: np.ndarray) -> np.ndarray:
         """Per-frame scores (N, C) of embeddings ``z`` under this run's rule, before smoothing."""
-        return frame_scores(self.rule, z, train_z=z_train, profiles=self.profiles, bins=self.bins, centroids=self.centroids)
+        return frame_scores(self.rule, z, train_z=z_train, profiles=self.profiles, bins=self.bins, centroids=self.centroids,
+                            calibration=self.calibration)
 
 
 def load_profiles(path: Path) -> StoredProfiles:
@@ -580,6 +593,8 @@ def load_profiles(path: Path) -> StoredProfiles:
         if "rule" in f:
             extra = {"centroids": f["centroids"], "rule": str(f["rule"]), "smooth_seconds": float(f["smooth_seconds"]),
                      "mirror_average": bool(f["mirror_average"])}
+            if "calibration" in f and f["calibration"].size:
+                extra["calibration"] = np.asarray(f["calibration"], dtype=np.float64)
         return StoredProfiles(f["profiles"], [str(c) for c in f["codes"]], int(f["bins"]), **extra)
 
 
@@ -823,12 +838,12 @@ def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None 
     stored = load_profiles(profiles_path(data, run.id))
     if run.preset == TRANSFER_PRESET:
         labeler = TransferLabeler(load_transfer_checkpoint(run.checkpoint_path), stored.centroids, tuple(stored.codes),
-                                  device=device)
+                                  device=device, calibration=stored.calibration)
         return labeler, stored.codes, stored.smooth_seconds
     z_train = training_embeddings(data, run)
     model = load_model(run.checkpoint_path, device=device)
     labeler = OnlineLabeler(
         model, z_train, stored.profiles, stored.bins, device=device, rule=stored.rule, centroids=stored.centroids,
-        mirror_average=stored.mirror_average,
+        calibration=stored.calibration, mirror_average=stored.mirror_average,
     )
     return labeler, stored.codes, stored.smooth_seconds

@@ -135,7 +135,8 @@ class LiveView:
                     f"label comes {due} frames on. Play on.")
         index, scores = self._stream_last
         labelled = self.stream_start + index
-        text = live_markdown(labelled, list(self.codes), int(np.argmin(scores)), scores, self.last_ms, "centroid distance")
+        score = "centroid distance" if getattr(self.labeler, "calibration", None) is None else "1 - probability"
+        text = live_markdown(labelled, list(self.codes), int(np.argmin(scores)), scores, self.last_ms, score)
         return f"{text} · {frame - labelled} frames behind the one shown (the motion around it had to arrive)"
 
     def on_frame(self, frame: int) -> None:
@@ -153,7 +154,7 @@ class LiveView:
                 t = time.perf_counter()
                 labels, divergences = self.labeler.label(pixels)
                 self.last_ms = (time.perf_counter() - t) * 1e3
-                score = "JS-D" if self.labeler.rule == "ds_scp" else "centroid distance"
+                score = {"ds_scp": "JS-D", "calibrated": "1 - probability"}.get(self.labeler.rule, "centroid distance")
                 self.handles.status.content = live_markdown(
                     frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms, score
                 )

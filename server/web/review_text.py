@@ -215,7 +215,7 @@ def ds_plot_data(ds: np.ndarray, profiles: np.ndarray) -> tuple[np.ndarray, ...]
 
 def score_heading(rule: str, smooth_seconds: float) -> tuple[str, str]:
     """Column headings of the current frame's scores under a run's labelling rule."""
-    what = ("SCP", "JS-D") if rule == "ds_scp" else ("centroid", "distance")
+    what = {"ds_scp": ("SCP", "JS-D"), "calibrated": ("category", "1 - probability")}.get(rule, ("centroid", "distance"))
     return what if smooth_seconds <= 0 else (what[0], f"{what[1]}, mean over {smooth_seconds:g} s")
 
 
