@@ -301,9 +301,7 @@ def relabelled(drive: "Drive", truth_csv: Path, anchors_json: Path, rule: str) -
     """``drive`` with its truth and anchors derived again by ``rule`` (see AT_RULES)."""
     if rule == "recorder":
         return drive
-    with open(truth_csv, newline="") as f:
-        rows = list(csv.DictReader(f))
-    truth = recorder_labels(rows, beside=False)
+    truth = in_view_labels(truth_csv)
     seed = int(json.loads(anchors_json.read_text())["seed"])
     return Drive(drive.name, drive.path, truth, simulated_anchors(truth, seed), at_ahead=drive.at_ahead)
 

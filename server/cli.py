@@ -1088,6 +1088,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="any other field of the preset's config, e.g. --set motion_gate=2 (transfer: no gate) or "
                         "--set lr=0.0005; an unknown field lists the preset's")
+    # labelling.RULES, written out so that building the parser does not import torch (tested equal)
     p.add_argument("--rule", choices=["ds_scp", "centroid", "calibrated"],
                    help="labelling rule: the paper's DS/SCP JS-D, the nearest class centroid, or the centroids' cosines "
                         "through a softmax fitted on the training frames (default: the preset's)")

@@ -11,7 +11,7 @@ import pytest
 
 from annotator.core.anchors import Anchor
 from annotator.media.videowrite import write_h264
-from server.cli import main
+from server.cli import build_parser, main
 from store import open_store
 
 
@@ -539,3 +539,10 @@ def test_suggest_dismisses_a_suggestion_for_the_run_and_restores_them(env, capsy
     assert "--dismiss 7: run 1 suggests no anchor at frame 7 of video 1 (expected one of: 25, 33)" in capsys.readouterr().err
     assert run("suggest", str(run_id), "1", "--restore", "--json", *short, "--db", str(db)) == 0
     assert len(json.loads(capsys.readouterr().out)) == 2
+
+
+def test_the_train_commands_rules_are_the_labelling_rules() -> None:
+    from annotator.method.labelling import RULES
+
+    train = next(a for a in build_parser()._subparsers._group_actions[0].choices["train"]._actions if a.dest == "rule")
+    assert tuple(train.choices) == RULES

@@ -82,3 +82,14 @@ def test_a_transfer_run_labels_playback_as_a_stream_a_little_behind(tmp_path) ->
     finally:
         app.close()
         store.close()
+
+
+def test_every_labelling_rule_has_a_score_name_and_a_transfer_labeler_says_its_rule() -> None:
+    from annotator.method.labelling import RULES
+    from annotator.method.transfer_stream import TransferLabeler
+    from server.web.live_view import SCORE_NAMES
+
+    assert set(SCORE_NAMES) == set(RULES)
+    centroids = np.eye(3)
+    assert TransferLabeler(None, centroids, ("SR", "TR", "AT")).rule == "centroid"
+    assert TransferLabeler(None, centroids, ("SR", "TR", "AT"), calibration=np.zeros(4)).rule == "calibrated"

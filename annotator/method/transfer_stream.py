@@ -201,10 +201,10 @@ class TransferStream:
 
     def __post_init__(self) -> None:
         self.centroids = np.asarray(self.centroids, dtype=np.float64)
-        if self.calibration is not None and np.shape(self.calibration) != (self.centroids.shape[0] + 1,):
-            raise StreamError(f"calibration: expected {self.centroids.shape[0] + 1} numbers, got shape {np.shape(self.calibration)}")
         if self.centroids.ndim != 2 or self.centroids.shape[1] != self.model.space.dim:
             raise StreamError(f"centroids: expected (C, {self.model.space.dim}), got shape {self.centroids.shape}")
+        if self.calibration is not None and np.shape(self.calibration) != (self.centroids.shape[0] + 1,):
+            raise StreamError(f"calibration: expected {self.centroids.shape[0] + 1} numbers, got shape {np.shape(self.calibration)}")
         if len(self.codes) != self.centroids.shape[0]:
             raise StreamError(f"{len(self.codes)} codes for {self.centroids.shape[0]} centroids")
         self.stride = feature_stride(self.fps)
@@ -319,6 +319,11 @@ class TransferLabeler:
     calibration: np.ndarray | None = None  # the calibrated rule's (TransferStream)
     needs_motion = True
     _backbone: EfficientNetLite0 | None = field(default=None, repr=False)  # loaded once, shared by its streams
+
+    @property
+    def rule(self) -> str:
+        """The labelling rule its streams score by: "calibrated" with a calibration, else "centroid"."""
+        return "centroid" if self.calibration is None else "calibrated"
 
     def stream(self, fps: float, smooth_window: int = 1, statistics: VideoStatistics | None = None,
                lookahead: int | None = None) -> TransferStream:

@@ -31,6 +31,8 @@ from .session import ClientSession
 log = logging.getLogger(__name__)
 
 STREAM_CATCH_UP_SECONDS = 2.0  # a transfer stream pushes at most this much skipped video to catch up
+# What each labelling rule's per-category scores are called in the panel (labelling.RULES).
+SCORE_NAMES = {"ds_scp": "JS-D", "centroid": "centroid distance", "calibrated": "1 - probability"}
 
 
 def live_markdown(frame: int, codes: list[str], label: int, divergences: np.ndarray, ms: float, score: str = "JS-D") -> str:
@@ -135,8 +137,8 @@ class LiveView:
                     f"label comes {due} frames on. Play on.")
         index, scores = self._stream_last
         labelled = self.stream_start + index
-        score = "centroid distance" if getattr(self.labeler, "calibration", None) is None else "1 - probability"
-        text = live_markdown(labelled, list(self.codes), int(np.argmin(scores)), scores, self.last_ms, score)
+        text = live_markdown(labelled, list(self.codes), int(np.argmin(scores)), scores, self.last_ms,
+                             SCORE_NAMES[self.labeler.rule])
         return f"{text} · {frame - labelled} frames behind the one shown (the motion around it had to arrive)"
 
     def on_frame(self, frame: int) -> None:
@@ -154,9 +156,8 @@ class LiveView:
                 t = time.perf_counter()
                 labels, divergences = self.labeler.label(pixels)
                 self.last_ms = (time.perf_counter() - t) * 1e3
-                score = {"ds_scp": "JS-D", "calibrated": "1 - probability"}.get(self.labeler.rule, "centroid distance")
                 self.handles.status.content = live_markdown(
-                    frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms, score
+                    frame, list(self.codes), int(labels[0]), divergences[0], self.last_ms, SCORE_NAMES[self.labeler.rule]
                 )
             except Exception as exc:  # shown in the panel; playback goes on
                 log.exception("live labelling failed")
