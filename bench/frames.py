@@ -6,7 +6,9 @@ textured road, sensor noise and a 12-bit frame-index barcode in the top rows. Th
 - plain sequential decode (PyAV, same decoder threads as the cache build, frames not converted)
   and, for reference, OpenCV ``read()``;
 - cache build throughput, as a ratio to the plain decode (target >= 0.7); decode and build are
-  interleaved and repeated, and the ratio is the median of the per-pair ratios;
+  interleaved and repeated, and the ratio is the median of the per-pair ratios. The build is the
+  product's default (chunked where the file and the CPUs allow); the sequential build
+  (``workers=1``) runs beside it in the same rounds, for comparison;
 - random display-frame fetch from the cache, JPEG bytes and decoded RGB, with the file's pages
   evicted first (cold, via posix_fadvise on the cache's own file only) and again warm
   (target p95 <= 10 ms);
@@ -130,11 +132,14 @@ def opencv_read_fps(path: Path) -> float:
     return n / (time.perf_counter() - started)
 
 
-def build_fps(path: Path, root: Path) -> tuple[float, FrameCache, float]:
-    """A fresh cache build (reuse off): frames per second, the cache, CPU milliseconds a frame."""
+def build_fps(path: Path, root: Path, workers: int | None = None) -> tuple[float, FrameCache, float]:
+    """A fresh cache build (reuse off): frames per second, the cache, CPU milliseconds a frame.
+
+    ``workers`` as ``build_cache`` takes it: None is the product's default (chunked on every
+    CPU where the file allows), 1 the sequential decode."""
     source = open_source(path)
     started, cpu = time.perf_counter(), time.process_time()
-    cache = build_cache(source, root, reuse=False)
+    cache = build_cache(source, root, reuse=False, workers=workers)
     n = cache.n_frames
     return n / (time.perf_counter() - started), cache, (time.process_time() - cpu) * 1000 / n
 
@@ -202,18 +207,29 @@ def run(seconds: int, reps: int, fetches: int, seeks: int) -> dict:
     path, generated_s = bench_video(seconds, fps, gop)
     load_before = os.getloadavg()[0]
     decode, build, ratios, decode_cpu, build_cpu = [], [], [], [], []
+    seq_build, seq_ratios, seq_cpu = [], [], []
     with tempfile.TemporaryDirectory(prefix="scenemark-bench-") as tmp:
         root = Path(tmp)
         n = 0
-        for _ in range(reps):
+        for rep in range(reps):
             d, n, d_cpu = decode_fps(path)
-            b, cache, b_cpu = build_fps(path, root)
-            cache.close()
+            # The default build and the sequential one, in alternating order, each against the
+            # plain decode just before them.
+            for workers in (None, 1) if rep % 2 == 0 else (1, None):
+                b, cache, b_cpu = build_fps(path, root, workers)
+                if workers is None:
+                    meta = cache.meta
+                    build.append(b)
+                    build_cpu.append(b_cpu)
+                    ratios.append(b / d)
+                else:
+                    seq_build.append(b)
+                    seq_cpu.append(b_cpu)
+                    seq_ratios.append(b / d)
+                cache.close()
             decode.append(d)
-            build.append(b)
             decode_cpu.append(d_cpu)
-            build_cpu.append(b_cpu)
-            ratios.append(b / d)
+        cache = open_cache(root, meta.fingerprint)  # the default build's, as the fetches below use
         cv_read = opencv_read_fps(path)
         # No cache may be open during the fetch timing: mapped pages cannot be evicted.
         fingerprint, n_cached = cache.fingerprint, cache.n_frames
@@ -237,8 +253,14 @@ def run(seconds: int, reps: int, fetches: int, seeks: int) -> dict:
         },
         "load_average_1min": {"before": load_before, "after": os.getloadavg()[0]},
         "decode_fps": {"pyav_median": statistics.median(decode), "pyav_runs": decode, "opencv_read": cv_read},
-        "cpu_ms_per_frame": {"decode_median": statistics.median(decode_cpu), "build_median": statistics.median(build_cpu)},
+        "cpu_ms_per_frame": {
+            "decode_median": statistics.median(decode_cpu),
+            "build_median": statistics.median(build_cpu),
+            "build_sequential_median": statistics.median(seq_cpu),
+        },
         "build": {
+            "decode": meta.decode,
+            "decode_workers": meta.decode_workers,
             "fps_median": statistics.median(build),
             "fps_runs": build,
             "ratio_to_decode_median": statistics.median(ratios),
@@ -248,6 +270,12 @@ def run(seconds: int, reps: int, fetches: int, seeks: int) -> dict:
             "cache_mbytes": round(cache_bytes / 1e6, 1),
             "target_ratio": TARGET_BUILD_RATIO,
             "meets_target": statistics.median(ratios) >= TARGET_BUILD_RATIO,
+        },
+        "build_sequential": {
+            "fps_median": statistics.median(seq_build),
+            "fps_runs": seq_build,
+            "ratio_to_decode_median": statistics.median(seq_ratios),
+            "ratio_runs": seq_ratios,
         },
         "fetch": {
             **fetch,
@@ -282,15 +310,22 @@ def print_table(r: dict) -> None:
     print(f"{'plain decode, PyAV (fps, median)':44s} {r['decode_fps']['pyav_median']:22.0f}   runs {runs}")
     print(f"{'plain decode, OpenCV read() (fps)':44s} {r['decode_fps']['opencv_read']:22.0f}")
     runs = ", ".join(f"{x:.0f}" for x in b["fps_runs"])
-    print(f"{'cache build (fps, median)':44s} {b['fps_median']:22.0f}   runs {runs}")
+    how = f"{b['decode']}, {b['decode_workers']} thread{'s' if b['decode_workers'] > 1 else ''}"
+    print(f"{'cache build (fps, median)':44s} {b['fps_median']:22.0f}   {how}; runs {runs}")
     ratios = ", ".join(f"{x:.2f}" for x in b["ratio_runs"])
     print(
         f"{'cache build / plain decode (median)':44s} {b['ratio_to_decode_median']:22.2f}   "
         f">= {b['target_ratio']}: {yes[b['meets_target']]} (runs {ratios})"
     )
+    q = r["build_sequential"]
+    ratios = ", ".join(f"{x:.2f}" for x in q["ratio_runs"])
+    print(f"{'  the sequential build (workers=1) / decode':44s} {q['ratio_to_decode_median']:22.2f}   runs {ratios}")
     print(f"{'cache build / OpenCV read()':44s} {b['ratio_to_opencv_read']:22.2f}")
     cpu = r["cpu_ms_per_frame"]
-    print(f"{'CPU ms a frame, decode / build (median)':44s} {cpu['decode_median']:10.2f} / {cpu['build_median']:9.2f}   all threads")
+    print(
+        f"{'CPU ms a frame, decode / build / sequential':44s} {cpu['decode_median']:6.2f} / {cpu['build_median']:5.2f} / "
+        f"{cpu['build_sequential_median']:5.2f}   all threads (medians)"
+    )
     print(f"{'cache size (MB)':44s} {b['cache_mbytes']:22.1f}")
     for key, label in [
         ("jpeg_cold", "fetch JPEG bytes, cold"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fractions
 import io
 import json
 import os
@@ -11,16 +12,31 @@ import threading
 import tracemalloc
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 import pytest
 
 from annotator.media import framecache
 from annotator.media.framecache import CACHE_FORMAT_VERSION, FrameIndexError, TqdmProgress, build_cache, open_cache
-from annotator.media.video import I420, FrameSource, VideoError, downscale, fingerprint, open_source, rgb_from_i420
+from annotator.media.video import (
+    I420,
+    ChunkMismatch,
+    DecodeChunk,
+    FrameSource,
+    VideoError,
+    chunks_from_timestamps,
+    downscale,
+    fingerprint,
+    open_source,
+    plan_decode_chunks,
+    rgb_from_i420,
+)
 from tests.test_video import (
     H,
     W,
+    NoSeekContainer,
+    barcode_frame,
     forbid_seeking,
     opencv_seek_reads,
     read_barcode,
@@ -137,7 +153,7 @@ def test_the_worker_thread_runs_at_a_lower_priority(long_gop_video, tmp_path, mo
         return encode(image, quality)
 
     monkeypatch.setattr(framecache, "_encode_jpeg", recording)
-    build_cache(open_source(long_gop_video), tmp_path, model_size=16)
+    build_cache(open_source(long_gop_video), tmp_path, model_size=16, workers=1)
     mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     assert set(seen) == {min(19, mine + framecache._WORKER_NICE)} and len(seen) == N
     assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine  # this thread untouched
@@ -146,7 +162,7 @@ def test_the_worker_thread_runs_at_a_lower_priority(long_gop_video, tmp_path, mo
 def test_build_and_scrubbing_never_seek_and_scrubbing_never_touches_the_codec(tmp_path, monkeypatch):
     video = write_barcode_video(tmp_path / "drive.mp4", 260)  # past the first 250-frame GOP
     opened = forbid_seeking(monkeypatch)
-    cache = build_cache(open_source(video), tmp_path / "cache", model_size=32)
+    cache = build_cache(open_source(video), tmp_path / "cache", model_size=32, workers=1)
     assert opened, "the build should have decoded through the guarded av.open"
     video.unlink()  # the video is gone while we scrub
 
@@ -184,15 +200,26 @@ def test_build_memory_does_not_grow_with_the_video(long_gop_video, tmp_path):
 
 def test_progress_reports_every_frame_then_the_true_total(long_gop_video, tmp_path):
     calls = []
-    build_cache(open_source(long_gop_video), tmp_path, model_size=16, progress=lambda d, t: calls.append((d, t)))
+    build_cache(open_source(long_gop_video), tmp_path, model_size=16, progress=lambda d, t: calls.append((d, t)), workers=1)
     assert calls == [(k, N) for k in range(1, N + 1)] + [(N, N)]
+
+
+def test_chunked_progress_counts_up_to_the_planned_total(tmp_path, monkeypatch):
+    video = write_barcode_video(tmp_path / "drive.mp4", N, gop=30)
+    monkeypatch.setattr(framecache, "_CHUNK_PROGRESS_SECONDS", 0.001)  # so the waits report too
+    calls = []
+    cache = build_cache(open_source(video), tmp_path / "cache", model_size=16, progress=lambda d, t: calls.append((d, t)), workers=2)
+    assert cache.meta.decode == "chunked"
+    done = [d for d, _ in calls]
+    assert {t for _, t in calls} == {N} and done == sorted(done) and calls[-1] == (N, N)
+    assert len(set(done)) > 3  # more than one report per chunk's end
 
 
 def test_progress_with_a_wrong_estimate_ends_on_the_true_count(long_gop_video, tmp_path):
     src = open_source(long_gop_video)
     src = FrameSource(**{**src.__dict__, "frame_count_hint": 100})  # a container that undercounts
     calls = []
-    build_cache(src, tmp_path, model_size=16, progress=lambda d, t: calls.append((d, t)))
+    build_cache(src, tmp_path, model_size=16, progress=lambda d, t: calls.append((d, t)), workers=1)
     assert calls[:2] == [(1, 100), (2, 100)]
     assert calls[150] == (151, 151)
     assert calls[-1] == (N, N) and len(calls) == N + 1
@@ -211,6 +238,7 @@ def test_complete_cache_is_reused_without_decoding(built, long_gop_video, monkey
         raise AssertionError("decoded again")
 
     monkeypatch.setattr(FrameSource, "iter_resized", no_decode)
+    monkeypatch.setattr(FrameSource, "iter_chunk", no_decode)
     again = build_cache(open_source(long_gop_video), built.path.parent, model_size=64)
     assert (again.path, again.n_frames) == (built.path, N)
 
@@ -304,15 +332,18 @@ def test_incomplete_cache_is_ignored_and_rebuilt(tmp_path, how):
     assert rebuilt.n_frames == 30 and read_barcode(rebuilt.display_frame(29)) == 29
 
 
-def test_interrupted_build_leaves_nothing_that_opens(long_gop_video, tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_interrupted_build_leaves_nothing_that_opens(short_gop_video, tmp_path, workers, monkeypatch):
+    monkeypatch.setattr(framecache, "_CHUNK_PROGRESS_SECONDS", 0.001)
+
     def interrupt(done, total):
-        if done == 120:
+        if 0 < done < N:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        build_cache(open_source(long_gop_video), tmp_path, model_size=16, progress=interrupt)
+        build_cache(open_source(short_gop_video), tmp_path, model_size=16, progress=interrupt, workers=workers)
     assert list(tmp_path.iterdir()) == []
-    assert open_cache(tmp_path, fingerprint(long_gop_video)) is None
+    assert open_cache(tmp_path, fingerprint(short_gop_video)) is None
 
 
 def test_partial_folders_of_dead_builds_are_removed(long_gop_video, tmp_path):
@@ -471,3 +502,169 @@ def test_write_behind_syncs_while_building_and_a_failed_sync_fails_the_build(lon
     with pytest.raises(OSError, match="No space left"):
         build_cache(open_source(long_gop_video), tmp_path / "full", model_size=64)
     assert not list((tmp_path / "full").iterdir())  # the partial folder is gone, nothing opens
+
+
+# ----------------------------------------------------------------------------- chunked decode
+
+
+def _cache_files(cache: framecache.FrameCache) -> dict[str, bytes]:
+    return {name: (cache.path / name).read_bytes() for name in ("display.bin", "display_index.npy", "model.npy", "times.npy")}
+
+
+@pytest.fixture(scope="module")
+def short_gop_video(tmp_path_factory) -> Path:
+    # Keyframes every 30 frames, B-frames (x264's default), so chunks start at 120, 240 and the
+    # decoder reorders across every cut.
+    return write_barcode_video(tmp_path_factory.mktemp("video") / "short_gop.mp4", N, gop=30)
+
+
+@pytest.mark.parametrize("model_size", [64, 224])  # from the display frame, and from the source
+def test_chunked_build_writes_the_same_bytes_as_the_sequential_one(short_gop_video, tmp_path, model_size):
+    source = open_source(short_gop_video)
+    chunks = plan_decode_chunks(source, framecache._CHUNK_FRAMES)
+    assert [(c.first_frame, c.n_frames) for c in chunks] == [(0, 120), (120, 120), (240, 60)]
+    sequential = build_cache(source, tmp_path / "seq", model_size=model_size, workers=1)
+    chunked = build_cache(source, tmp_path / "chunked", model_size=model_size, workers=2)
+    assert (sequential.meta.decode, sequential.meta.decode_workers) == ("sequential", 1)
+    assert (chunked.meta.decode, chunked.meta.decode_workers) == ("chunked", 2)
+    assert _cache_files(chunked) == _cache_files(sequential)
+    assert sorted(p.name for p in chunked.path.iterdir()) == sorted(p.name for p in sequential.path.iterdir())
+    assert [read_barcode(chunked.display_frame(k)) for k in range(N)] == list(range(N))
+
+
+def test_chunked_build_keeps_variable_frame_rate_times(tmp_path, monkeypatch):
+    path = write_vfr_barcode_video(tmp_path / "vfr.mp4", N)
+    source = open_source(path)
+    assert len(plan_decode_chunks(source, 30)) > 1  # x264's own keyframes (this writer sets no GOP)
+    sequential = build_cache(source, tmp_path / "seq", model_size=16, workers=1)
+    monkeypatch.setattr(framecache, "_CHUNK_FRAMES", 30)
+    chunked = build_cache(source, tmp_path / "chunked", model_size=16, workers=2)
+    assert chunked.meta.decode == "chunked"
+    np.testing.assert_array_equal(chunked.times, sequential.times)
+    assert _cache_files(chunked) == _cache_files(sequential)
+
+
+def test_chunked_times_count_from_the_first_frame_when_the_stream_starts_later(tmp_path, monkeypatch):
+    path = tmp_path / "offset.mp4"
+    with av.open(str(path), "w") as container:  # the first frame is shown at 1.5 s of stream time
+        stream = container.add_stream("libx264", rate=30)
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        stream.options = {"g": "30", "keyint_min": "30", "sc_threshold": "0"}
+        for k in range(100):
+            frame = av.VideoFrame.from_ndarray(barcode_frame(k), format="rgb24")
+            frame.pts, frame.time_base = 45 + k, fractions.Fraction(1, 30)
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    monkeypatch.setattr(framecache, "_CHUNK_FRAMES", 30)
+    source = open_source(path)
+    assert plan_decode_chunks(source, 30)[0].pts[0] > 0
+    sequential = build_cache(source, tmp_path / "seq", model_size=16, workers=1)
+    chunked = build_cache(source, tmp_path / "chunked", model_size=16, workers=2)
+    assert chunked.meta.decode == "chunked"
+    np.testing.assert_allclose(chunked.times, np.arange(100) / 30)
+    assert _cache_files(chunked) == _cache_files(sequential)
+
+
+def test_a_chunk_that_differs_from_its_plan_falls_back_to_the_sequential_decode(short_gop_video, tmp_path, monkeypatch):
+    sequential = build_cache(open_source(short_gop_video), tmp_path / "seq", model_size=32, workers=1)
+    real = FrameSource.iter_chunk
+
+    def second_chunk_drops_a_frame(self, chunk, sizes, formats=None):
+        for k, item in enumerate(real(self, chunk, sizes, formats)):
+            if chunk.first_frame == 120 and k == 5:
+                raise ChunkMismatch("a frame the plan expects did not come")
+            yield item
+
+    monkeypatch.setattr(FrameSource, "iter_chunk", second_chunk_drops_a_frame)
+    fallen_back = build_cache(open_source(short_gop_video), tmp_path / "chunked", model_size=32, workers=2)
+    assert (fallen_back.meta.decode, fallen_back.meta.decode_workers) == ("sequential", 1)
+    assert _cache_files(fallen_back) == _cache_files(sequential)
+    assert sorted(p.name for p in fallen_back.path.iterdir()) == sorted(p.name for p in sequential.path.iterdir())
+
+
+def test_a_failing_chunk_fails_the_build_and_leaves_nothing(short_gop_video, tmp_path, monkeypatch):
+    def broken_encoder(planes, quality):
+        raise VideoError("a 320x192 frame could not be JPEG-encoded (test)")
+
+    monkeypatch.setattr(framecache, "_encode_jpeg", broken_encoder)
+    with pytest.raises(VideoError, match="could not be JPEG-encoded"):
+        build_cache(open_source(short_gop_video), tmp_path / "cache", model_size=32, workers=2)
+    assert not list((tmp_path / "cache").iterdir())
+
+
+def test_chunked_build_seeks_only_to_its_keyframes(short_gop_video, tmp_path, monkeypatch):
+    real_open = av.open
+    seeks: list[int] = []
+
+    class Recording(NoSeekContainer):
+        def seek(self, offset, *args, **kwargs):
+            seeks.append(offset)
+            return self._container.seek(offset, *args, **kwargs)
+
+    monkeypatch.setattr(av, "open", lambda *a, **k: Recording(real_open(*a, **k)))
+    source = open_source(short_gop_video)
+    chunks = plan_decode_chunks(source, framecache._CHUNK_FRAMES)
+    build_cache(source, tmp_path, model_size=16, workers=2)
+    assert sorted(seeks) == [c.pts[0] for c in chunks]
+
+
+def test_iter_chunk_refuses_a_plan_the_decode_does_not_match(short_gop_video):
+    source = open_source(short_gop_video)
+    first, second, _ = plan_decode_chunks(source, framecache._CHUNK_FRAMES)
+    frames = list(source.iter_chunk(second, [(W, H)]))
+    assert len(frames) == 120 and [read_barcode(f) for _, (f,) in frames] == list(range(120, 240))
+    one_missing = DecodeChunk(second.first_frame, second.pts[:7] + second.pts[8:], second.next_pts)
+    with pytest.raises(ChunkMismatch, match=r"frame 127: pts"):
+        list(source.iter_chunk(one_missing, [(W, H)]))
+    one_too_many = DecodeChunk(second.first_frame, second.pts + (second.pts[-1] + 1,), second.next_pts)
+    with pytest.raises(ChunkMismatch):
+        list(source.iter_chunk(one_too_many, [(W, H)]))
+    early_end = DecodeChunk(first.first_frame, first.pts[:-1], first.next_pts)  # the last frame left out
+    with pytest.raises(ChunkMismatch, match="after the chunk's last"):
+        list(source.iter_chunk(early_end, [(W, H)]))
+    last = plan_decode_chunks(source, framecache._CHUNK_FRAMES)[-1]
+    with pytest.raises(ChunkMismatch, match="after the chunk's last"):  # the video goes on past the plan
+        list(source.iter_chunk(DecodeChunk(last.first_frame, last.pts[:-1], None), [(W, H)]))
+
+
+def test_chunks_from_timestamps_cuts_at_keyframes():
+    pts = [0, 3, 1, 2, 6, 4, 5, 9, 7, 8, 10, 11]  # decode order: B-frames come after their P-frame
+    keys = [0, 4, 8]
+    plan = chunks_from_timestamps(pts, keys, 3)
+    assert plan == [DecodeChunk(0, (0, 1, 2, 3), 4), DecodeChunk(4, (4, 5, 6, 7), 8), DecodeChunk(8, (8, 9, 10, 11), None)]
+    assert chunks_from_timestamps(pts, keys, 5) == [DecodeChunk(0, tuple(range(8)), 8), DecodeChunk(8, (8, 9, 10, 11))]
+    assert chunks_from_timestamps(pts, keys, 9) is None  # one chunk: nothing to run side by side
+    assert chunks_from_timestamps(pts, [4, 8], 3) is None  # the first frame is not a keyframe
+    assert chunks_from_timestamps(pts + [5], keys, 3) is None  # a timestamp twice
+    assert chunks_from_timestamps([], [], 3) is None
+
+
+def test_no_plan_for_images_a_single_gop_or_an_unindexed_container(tmp_path, long_gop_video):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(3):
+        write_image(folder / f"{k}.png", k)
+    assert plan_decode_chunks(open_source(folder), 1) is None
+    two = plan_decode_chunks(open_source(long_gop_video), framecache._CHUNK_FRAMES)  # keyframes at 0 and 250
+    assert [(c.first_frame, c.n_frames) for c in two] == [(0, 250), (250, 50)] and two[0].next_pts == two[1].pts[0]
+    single = write_barcode_video(tmp_path / "one_gop.mp4", 60, gop=250)
+    assert plan_decode_chunks(open_source(single), 1) is None
+    ts = tmp_path / "drive.ts"
+    with av.open(str(long_gop_video)) as src, av.open(str(ts), "w", format="mpegts") as dst:
+        out = dst.add_stream_from_template(src.streams.video[0])
+        for packet in src.demux(src.streams.video[0]):
+            if packet.size:
+                packet.stream = out
+                dst.mux(packet)
+    assert plan_decode_chunks(open_source(ts), 1) is None
+    cache = build_cache(open_source(ts), tmp_path / "cache", model_size=16, workers=2)
+    assert cache.meta.decode == "sequential" and cache.n_frames == N
+
+
+def test_workers_must_be_a_positive_integer(long_gop_video, tmp_path):
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="workers must be an integer >= 1 or None"):
+            build_cache(open_source(long_gop_video), tmp_path, workers=bad)
+    assert not list(tmp_path.iterdir())

@@ -21,11 +21,23 @@ streams: a fixed-size .npy header with a placeholder shape, then frames appended
 rewritten in place with the true count. No over-allocation to guess, no truncation, no second
 copy of the data.
 
-The decoding thread only scales the decoder's Y/U/V planes to display size. A worker thread
-JPEG-encodes those planes directly (no RGB round trip) and makes the model frame from them (one
-small resize and one colour conversion at model size) when the display frame covers the model
-size, as it does for the defaults (640x360 and 224); otherwise the decoder scales model frames
-from the source.
+Each frame's display JPEG is encoded from the decoder's Y/U/V planes scaled to display size (no
+RGB round trip), and its model frame is made from those planes (one small resize and one colour
+conversion at model size) when the display frame covers the model size, as it does for the
+defaults (640x360 and 224); otherwise the decoder scales model frames from the source.
+
+Two ways to run that decode, with the same bytes as the result (the tests compare them):
+
+- **chunked** (a video in MP4/MOV or Matroska with several keyframes, and more than one CPU):
+  ``plan_decode_chunks`` cuts the video at keyframes from its packet timestamps, and one thread
+  per CPU decodes a chunk at a time on one decoder thread of its own, encodes and writes it (model
+  frames straight to their place in ``model.npy``, JPEGs to a part file that is appended to
+  ``display.bin`` in frame order). A frame-threaded decoder spends a third more CPU a frame than
+  a single-threaded one (2-core AMD EPYC: 2.7-3.2 against 2.2 ms at 720p), and on two cores
+  the build is CPU-bound, so chunks are what make it keep up. Every chunk must give exactly the
+  timestamps its plan expects; if one does not, the build starts again sequentially.
+- **sequential** (anything else, or ``workers=1``): the decoding thread, with the decoder's own
+  frame threads, only scales; a worker thread at a lower priority encodes and writes.
 """
 
 from __future__ import annotations
@@ -40,7 +52,7 @@ import sys
 import threading
 import time
 from collections import deque
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -51,7 +63,19 @@ import simplejpeg
 
 from ..core.atomic import pid_alive
 from ..core.errors import ScenemarkError
-from .video import I420, DecodeStats, FrameSource, Size, VideoError, fingerprint, fit_within, rgb_from_i420
+from .video import (
+    I420,
+    ChunkMismatch,
+    DecodeChunk,
+    DecodeStats,
+    FrameSource,
+    Size,
+    VideoError,
+    fingerprint,
+    fit_within,
+    plan_decode_chunks,
+    rgb_from_i420,
+)
 
 CACHE_FORMAT_VERSION = 1
 DEFAULT_DISPLAY_BOX: Size = (640, 360)
@@ -80,6 +104,12 @@ _WORKER_NICE = 5
 # (at 720p that fsync took ~4 % of the build's wall time when it found all ~400 MB dirty).
 _WRITEBACK_BYTES = 32 << 20
 _datasync = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
+# A chunk is at least this many frames (and whole GOPs): enough that opening and seeking a
+# decoder per chunk costs nothing to speak of, few enough that the last chunks balance across
+# the threads.
+_CHUNK_FRAMES = 120
+# How often the main thread reports progress while it waits for the oldest chunk (seconds).
+_CHUNK_PROGRESS_SECONDS = 0.1
 _FINGERPRINT_RE = re.compile(r"[0-9a-f]{32}")
 # JFIF's YCbCr is full range (0-255); video's and I420's is limited (Y 16-235, Cb/Cr 16-240).
 # Decoded planes are expanded to full range so they go into the JPEG as they are, with no detour
@@ -122,6 +152,10 @@ class CacheMeta:
     display_bytes: int
     skipped_packets: int
     build_seconds: float
+    # How the frames were decoded: "chunked" by several threads from keyframes, or "sequential"
+    # (also what a cache written before chunking existed reads as).
+    decode: str = "sequential"
+    decode_workers: int = 1
 
 
 class FrameCache:
@@ -322,18 +356,23 @@ def build_cache(
     *,
     jpeg_quality: int = DEFAULT_JPEG_QUALITY,
     reuse: bool = True,
+    workers: int | None = None,
 ) -> FrameCache:
     """Decode ``source`` once into ``cache_root/<fingerprint>/`` and open the result.
 
     ``display_size`` is a box: display frames keep the source's aspect ratio, fit inside it and
     are never upscaled. Model frames are ``model_size`` square (aspect squashed, as the encoder
     wants). With ``reuse``, a complete cache of the same fingerprint and sizes is returned
-    without decoding. ``progress(done, estimate)`` is called after every frame (see
-    ProgressCallback). Raises VideoError for an undecodable source or one that changed while
-    it was read, ValueError for bad sizes.
+    without decoding. ``progress(done, estimate)`` is called as frames are done: after every
+    frame when decoding sequentially, a few times a second when chunked (see ProgressCallback).
+    ``workers`` is how many threads decode chunks side by side (default: the CPUs this process
+    may use); 1 decodes sequentially. The cache is the same either way. Raises VideoError for an
+    undecodable source or one that changed while it was read, ValueError for bad sizes.
     """
     if not isinstance(model_size, int) or isinstance(model_size, bool) or model_size < 2:
         raise ValueError(f"model_size must be an integer >= 2, got {model_size!r}")
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+        raise ValueError(f"workers must be an integer >= 1 or None, got {workers!r}")
     if not 1 <= int(jpeg_quality) <= 100:
         raise ValueError(f"jpeg_quality must be 1..100, got {jpeg_quality!r}")
     display = fit_within((source.width, source.height), display_size)
@@ -352,7 +391,9 @@ def build_cache(
     partial = root / f".{fp}.partial-{os.getpid()}-{secrets.token_hex(4)}"
     partial.mkdir()
     try:
-        meta = _write_cache_files(source, partial, fp, display, model_size, jpeg_quality, progress)
+        meta = _write_cache_files(
+            source, partial, fp, display, model_size, jpeg_quality, progress, usable_cpus() if workers is None else workers
+        )
         if fingerprint(source.path) != fp:
             # Changed since open_source (or during the decode): these frames may be of either.
             raise VideoError(f"{source.path}: changed since it was opened; open it again and rebuild the cache")
@@ -392,6 +433,14 @@ def _write_meta(directory: Path, meta: CacheMeta) -> None:
     tmp.write_text(json.dumps(asdict(meta), indent=2) + "\n")
     _fsync_file(tmp)
     os.rename(tmp, directory / META_FILE)
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return max(1, os.cpu_count() or 1)
 
 
 def _full_range_planes(planes: I420) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -493,17 +542,183 @@ def _write_cache_files(
     model_size: int,
     jpeg_quality: int,
     progress: ProgressCallback | None,
+    workers: int,
 ) -> CacheMeta:
     started = time.perf_counter()
-    total_hint = source.frame_count_hint
-    offsets = [0]
-    stats = DecodeStats()
     quality = int(jpeg_quality)
-    display_path, model_path = directory / DISPLAY_FILE, directory / MODEL_FILE
+    chunks = plan_decode_chunks(source, _CHUNK_FRAMES) if workers > 1 else None
+    offsets: list[int] | None = None
+    decode, decode_workers = "sequential", 1
+    if chunks is not None:
+        decode, decode_workers = "chunked", min(workers, len(chunks))
+        stats = DecodeStats()
+        try:
+            offsets = _write_frames_chunked(
+                source, chunks, directory, display, model_size, quality, progress, stats, decode_workers
+            )
+        except ChunkMismatch:
+            # The sequential decode below rewrites every file from the start; parts go now.
+            for part in directory.glob(f".{DISPLAY_FILE}.part*"):
+                part.unlink()
+            offsets = None
+            decode, decode_workers = "sequential", 1
+    if offsets is None:
+        stats = DecodeStats()
+        offsets = _write_frames_sequential(source, directory, display, model_size, quality, progress, stats)
+    n = stats.frames
+    np.save(directory / INDEX_FILE, np.asarray(offsets, dtype=np.int64))
+    _fsync_file(directory / INDEX_FILE)
+    times = np.asarray(stats.times[:n], dtype=np.float64)
+    if len(times) == n:
+        np.save(directory / TIMES_FILE, times)
+        _fsync_file(directory / TIMES_FILE)
+    meta = CacheMeta(
+        version=CACHE_FORMAT_VERSION,
+        fingerprint=fp,
+        source_name=source.name,
+        source_path=str(source.path),
+        source_kind=source.kind,
+        n_frames=n,
+        fps=source.fps,
+        fps_origin=source.fps_origin,
+        source_width=source.width,
+        source_height=source.height,
+        display_width=display[0],
+        display_height=display[1],
+        model_size=model_size,
+        jpeg_quality=int(jpeg_quality),
+        display_bytes=offsets[-1],
+        skipped_packets=stats.skipped_packets,
+        build_seconds=round(time.perf_counter() - started, 3),
+        decode=decode,
+        decode_workers=decode_workers,
+    )
+    _write_meta(directory, meta)  # last: its presence means complete
+    if progress is not None:
+        progress(n, n)
+    return meta
+
+
+def _sizes_and_formats(display: Size, model_size: int) -> tuple[bool, list[Size], list[str]]:
+    """Whether the model frame comes from the display frame, and what the decoder must give."""
     from_display = _model_from_display(display, model_size)
     sizes = [display] if from_display else [display, (model_size, model_size)]
     # Display frames come as the decoder's planes (fit_within keeps display sides even).
     formats = ["i420"] if from_display else ["i420", "rgb"]
+    return from_display, sizes, formats
+
+
+def _write_frames_chunked(
+    source: FrameSource,
+    chunks: list[DecodeChunk],
+    directory: Path,
+    display: Size,
+    model_size: int,
+    quality: int,
+    progress: ProgressCallback | None,
+    stats: DecodeStats,
+    workers: int,
+) -> list[int]:
+    """Write ``display.bin`` and ``model.npy`` from ``chunks`` decoded by ``workers`` threads;
+    fill ``stats`` and return the display offsets. Raises ChunkMismatch (files half-written)
+    when a chunk's decode differs from its plan."""
+    from_display, sizes, formats = _sizes_and_formats(display, model_size)
+    n = sum(c.n_frames for c in chunks)
+    frame_bytes = model_size * model_size * 3
+    done = [0] * len(chunks)  # frames finished in each chunk, for progress
+    stop = threading.Event()  # set when the build fails, so running chunks end early
+    offsets = [0]
+    first_time: float | None = None  # times count from the first frame's, as sequentially
+    unsynced = 0
+    syncing: list[Future[None]] = []
+
+    def decode_chunk(i: int) -> tuple[Path, list[int], list[float]]:
+        """One chunk: JPEGs into a part file of its own, model frames into their rows."""
+        chunk = chunks[i]
+        part = directory / f".{DISPLAY_FILE}.part{i}"
+        lengths: list[int] = []
+        seconds: list[float] = []
+        with open(part, "wb") as out:
+            for k, (t, scaled) in enumerate(source.iter_chunk(chunk, sizes, formats)):
+                if stop.is_set():
+                    raise ChunkMismatch("stopped: another chunk failed")
+                jpeg, model_rgb = _frame_job(scaled[0], None if from_display else scaled[1], model_size, quality)
+                out.write(jpeg)
+                os.pwrite(model_fd, model_rgb.data, _NPY_HEADER_BYTES + (chunk.first_frame + k) * frame_bytes)
+                lengths.append(len(jpeg))
+                seconds.append(t)
+                done[i] = k + 1
+        return part, lengths, seconds
+
+    def sync_both() -> None:
+        for fd in (display_out.fileno(), model_fd):
+            _datasync(fd)
+
+    with (
+        open(directory / DISPLAY_FILE, "wb", buffering=0) as display_out,
+        open(directory / MODEL_FILE, "wb") as model_out,
+        ThreadPoolExecutor(max_workers=1, thread_name_prefix="cache-sync") as flusher,
+        ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cache-chunk") as pool,
+    ):
+        model_out.write(_npy_header(n, model_size))
+        model_out.truncate(_NPY_HEADER_BYTES + n * frame_bytes)  # rows are written in place
+        model_out.flush()
+        model_fd = model_out.fileno()
+        # At most two chunks a thread are in flight: parts on disk stay few, and the oldest is
+        # appended as soon as it is done, so display.bin grows in frame order.
+        pending: deque[Future[tuple[Path, list[int], list[float]]]] = deque()
+        submitted = 0
+        try:
+            while submitted < len(chunks) or pending:
+                while submitted < len(chunks) and len(pending) < 2 * workers:
+                    pending.append(pool.submit(decode_chunk, submitted))
+                    submitted += 1
+                while not wait([pending[0]], timeout=_CHUNK_PROGRESS_SECONDS).done:
+                    if progress is not None:
+                        progress(sum(done), n)
+                part, lengths, seconds = pending.popleft().result()  # re-raises the chunk's error
+                with open(part, "rb") as src:
+                    shutil.copyfileobj(src, display_out, 1 << 20)
+                part.unlink()
+                for length in lengths:
+                    offsets.append(offsets[-1] + length)
+                if first_time is None:
+                    first_time = seconds[0]
+                stats.times.extend(t - first_time for t in seconds)
+                stats.frames += len(lengths)
+                unsynced += sum(lengths) + len(lengths) * frame_bytes
+                if unsynced >= _WRITEBACK_BYTES and (not syncing or syncing[-1].done()):
+                    syncing.append(flusher.submit(sync_both))
+                    unsynced = 0
+                if progress is not None:
+                    progress(sum(done), n)
+            for synced in syncing:
+                synced.result()  # a failed write-behind (e.g. a full disk) fails the build here
+        except BaseException:
+            stop.set()
+            for future in pending:
+                future.cancel()
+            raise
+        for fd in (display_out.fileno(), model_fd):
+            os.fsync(fd)
+    return offsets
+
+
+def _write_frames_sequential(
+    source: FrameSource,
+    directory: Path,
+    display: Size,
+    model_size: int,
+    quality: int,
+    progress: ProgressCallback | None,
+    stats: DecodeStats,
+) -> list[int]:
+    """Write ``display.bin`` and ``model.npy`` from one sequential decode; fill ``stats`` and
+    return the display offsets."""
+    total_hint = source.frame_count_hint
+    offsets = [0]
+    display_path, model_path = directory / DISPLAY_FILE, directory / MODEL_FILE
+    from_display, sizes, formats = _sizes_and_formats(display, model_size)
     # This thread only decodes and scales to display size; it is the pace-setting chain with the
     # decoder's frame threads, so it does nothing else. A worker thread (OpenCV and simplejpeg
     # release the GIL), at a lower priority, makes the model frame and the JPEG and writes both.
@@ -547,41 +762,12 @@ def _write_cache_files(
             pending.popleft().result()
         for done in syncing:
             done.result()  # a failed write-behind (e.g. a full disk) fails the build here
-        n = stats.frames
         model_out.seek(0)
-        model_out.write(_npy_header(n, model_size))
+        model_out.write(_npy_header(stats.frames, model_size))
         for f in (display_out, model_out):
             f.flush()
             os.fsync(f.fileno())
-    np.save(directory / INDEX_FILE, np.asarray(offsets, dtype=np.int64))
-    _fsync_file(directory / INDEX_FILE)
-    times = np.asarray(stats.times[:n], dtype=np.float64)
-    if len(times) == n:
-        np.save(directory / TIMES_FILE, times)
-        _fsync_file(directory / TIMES_FILE)
-    meta = CacheMeta(
-        version=CACHE_FORMAT_VERSION,
-        fingerprint=fp,
-        source_name=source.name,
-        source_path=str(source.path),
-        source_kind=source.kind,
-        n_frames=n,
-        fps=source.fps,
-        fps_origin=source.fps_origin,
-        source_width=source.width,
-        source_height=source.height,
-        display_width=display[0],
-        display_height=display[1],
-        model_size=model_size,
-        jpeg_quality=int(jpeg_quality),
-        display_bytes=offsets[-1],
-        skipped_packets=stats.skipped_packets,
-        build_seconds=round(time.perf_counter() - started, 3),
-    )
-    _write_meta(directory, meta)  # last: its presence means complete
-    if progress is not None:
-        progress(n, n)
-    return meta
+    return offsets
 
 
 class TqdmProgress:

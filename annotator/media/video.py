@@ -1,10 +1,19 @@
 """Frame sources: video files and folders of images, read strictly sequentially.
 
-Frame k of a source is the k-th frame of a sequential decode from the start. Nothing here seeks,
-and nothing trusts a container's frame count: long-GOP H.264 makes codec seeking slow, and
-container counts and seek targets disagree with a sequential decode often enough (edit lists,
+Frame k of a source is the k-th frame of a sequential decode from the start. Nothing trusts a
+container's frame count or lands on a frame by seeking: long-GOP H.264 makes codec seeking slow,
+and container counts and seek targets disagree with a sequential decode often enough (edit lists,
 variable frame rate, broken indexes) that the only count worth keeping is the one a decode
-learns. ``annotator.media.framecache`` runs that one decode and keeps what it saw.
+learns. ``annotator.media.framecache`` runs that decode and keeps what it saw.
+
+The one exception is checked, not trusted: :func:`plan_decode_chunks` cuts an MP4/MOV or
+Matroska file at keyframes, from the demuxer's packet timestamps alone, so that several
+single-threaded decoders can each start at a keyframe and run to the next cut
+(:meth:`FrameSource.iter_chunk`). Each chunk must yield exactly the timestamps its plan gives,
+in order, or it raises :class:`ChunkMismatch` and the caller decodes sequentially. A decoder
+that starts at a keyframe produces the same frames from there as one that ran from the start
+(that is what a keyframe, an MP4 sync sample, is); the tests check the cache byte for byte
+against the sequential one.
 
 Video files are decoded with PyAV (FFmpeg). Scaled frames are made from the decoder's YUV
 planes with OpenCV (area-style downscaling, then one colour conversion at the small size):
@@ -29,7 +38,7 @@ import cv2
 import numpy as np
 from av.video.reformatter import Interpolation, VideoReformatter
 
-from ..core.errors import UserError
+from ..core.errors import ScenemarkError, UserError
 
 Size = tuple[int, int]
 """(width, height) in pixels."""
@@ -90,6 +99,58 @@ class DecodeStats:
     # Presentation time of each delivered frame in seconds from the first (video files: the
     # stream's timestamps, so variable frame rate is honoured; image folders: k / fps).
     times: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class DecodeChunk:
+    """Consecutive frames of a video that a decoder can produce on its own: ``first_frame`` is
+    their index in the sequential decode, ``pts`` their presentation timestamps in the stream's
+    time base, in order; ``pts[0]`` is a keyframe's. ``next_pts`` is the first timestamp of the
+    next chunk, or None for the last chunk (it runs to the end of the video)."""
+
+    first_frame: int
+    pts: tuple[int, ...]
+    next_pts: int | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.pts)
+
+
+class ChunkMismatch(ScenemarkError):
+    """A chunk's decode did not give exactly the frames its plan expects (a skipped packet, a
+    frame the decoder dropped or reordered, an inexact seek): decode the video sequentially."""
+
+
+# Containers whose demuxer seeks to a keyframe by its timestamp from an index, so a chunk can
+# start where it was cut; others (MPEG-TS, AVI, ...) are decoded sequentially.
+_CHUNKABLE_FORMATS = frozenset({"mov", "mp4", "m4a", "3gp", "3g2", "mj2", "matroska", "webm"})
+
+
+def chunks_from_timestamps(packet_pts: Sequence[int], keyframe_pts: Sequence[int], frames_per_chunk: int) -> list[DecodeChunk] | None:
+    """Cut a video's frames, in presentation order, into chunks of about ``frames_per_chunk``
+    frames that each start at a keyframe (pure: timestamps in, plan out).
+
+    ``packet_pts`` are the presentation timestamps of all the video's frames in any order,
+    ``keyframe_pts`` those of its keyframes. Each cut is the first keyframe at or after the
+    previous cut plus ``frames_per_chunk``. None where no plan can be trusted or none helps:
+    duplicate timestamps, a first frame that is not a keyframe, or a single chunk.
+    """
+    order = sorted(packet_pts)
+    keys = set(keyframe_pts)
+    if not order or len(set(order)) != len(order) or order[0] not in keys or frames_per_chunk < 1:
+        return None
+    starts = [i for i, p in enumerate(order) if p in keys]
+    bounds = [0]
+    for s in starts[1:]:
+        if s - bounds[-1] >= frames_per_chunk:
+            bounds.append(s)
+    if len(bounds) < 2:
+        return None
+    bounds.append(len(order))
+    return [
+        DecodeChunk(a, tuple(order[a:b]), order[b] if b < len(order) else None) for a, b in zip(bounds, bounds[1:])
+    ]
 
 
 def _expected_input() -> str:
@@ -320,11 +381,63 @@ class FrameSource:
         if stats.frames == 0:
             raise VideoError(f"{self.path}: no decodable frames; {_expected_input()}")
 
-    def _iter_video(self, sizes: list[Size], formats: list[str], stats: DecodeStats) -> Iterator[tuple[np.ndarray | I420, ...]]:
+    def iter_chunk(
+        self, chunk: DecodeChunk, sizes: Sequence[Size], formats: Sequence[FrameFormat] | None = None
+    ) -> Iterator[tuple[float, tuple[np.ndarray | I420, ...]]]:
+        """The frames of ``chunk`` (from :func:`plan_decode_chunks`), each as ``(seconds, scaled)``:
+        its presentation time in stream seconds (not yet counted from the video's first frame)
+        and what :meth:`iter_resized` gives for it.
+
+        Decodes on the calling thread alone, from the chunk's keyframe, so several chunks can
+        run side by side. Raises :class:`ChunkMismatch` unless the frames' timestamps are
+        exactly ``chunk.pts``, in order, with no packet skipped.
+        """
+        sizes = _check_sizes(sizes)
+        formats = _check_formats(formats, sizes)
+        turns, scaler = self._scaler(sizes, formats)
+        first, expected = chunk.pts[0], chunk.pts
+        try:
+            container = av.open(str(self.path))
+        except (av.error.FFmpegError, OSError) as e:
+            raise VideoError(f"{self.path}: cannot be opened as a video ({e}); {_expected_input()}") from e
+        with container:
+            stream = container.streams.video[0]
+            stream.thread_count = 1  # the chunks are the parallelism; frame threads would cost CPU
+            done = 0
+            try:
+                container.seek(first, stream=stream, backward=True, any_frame=False)
+                packets = container.demux(stream)
+                while True:
+                    packet = next(packets, None)
+                    if packet is not None and not packet.size:
+                        continue  # the demuxer's end-of-stream marker; flushed below, once
+                    for frame in stream.decode(packet):
+                        if frame.pts is not None and frame.pts < first:
+                            continue  # an open GOP's leading frames: the previous chunk has them
+                        if done == len(expected):
+                            if frame.pts != chunk.next_pts:  # also: frames after what was planned as the end
+                                raise ChunkMismatch(f"frame pts {frame.pts} after the chunk's last, not {chunk.next_pts}")
+                            return
+                        if frame.pts != expected[done]:
+                            raise ChunkMismatch(f"frame {chunk.first_frame + done}: pts {frame.pts}, expected {expected[done]}")
+                        scaled = scaler(frame)
+                        done += 1
+                        yield float(frame.time), tuple(_rotate(f, turns) for f in scaled) if turns else scaled
+                    if packet is None:
+                        break
+            except av.error.FFmpegError as e:  # a rejected packet or a demuxer error: the sequential decode copes
+                raise ChunkMismatch(f"decoding from pts {first}: {e}") from e
+            if done != len(expected):
+                raise ChunkMismatch(f"{done} frames from pts {first}, expected {len(expected)}")
+
+    def _scaler(self, sizes: list[Size], formats: list[str]) -> tuple[int, _FrameScaler]:
         # A rotated stream (phones record portrait as landscape plus a display matrix) is scaled in
         # its stored orientation, then turned as a player shows it: width and height swap at 90/270.
         turns = (self.rotation // 90) % 4
-        scaler = _FrameScaler([(h, w) for w, h in sizes] if turns % 2 else sizes, formats)
+        return turns, _FrameScaler([(h, w) for w, h in sizes] if turns % 2 else sizes, formats)
+
+    def _iter_video(self, sizes: list[Size], formats: list[str], stats: DecodeStats) -> Iterator[tuple[np.ndarray | I420, ...]]:
+        turns, scaler = self._scaler(sizes, formats)
         try:
             container = av.open(str(self.path))
         except (av.error.FFmpegError, OSError) as e:
@@ -375,6 +488,33 @@ class FrameSource:
             stats.times.append(index / self.fps)
             scaled = (downscale(rgb, size) for size in sizes)
             yield tuple(i420_from_rgb(f) if fmt == "i420" else f for f, fmt in zip(scaled, formats))
+
+
+def plan_decode_chunks(source: FrameSource, frames_per_chunk: int) -> list[DecodeChunk] | None:
+    """``source``'s frames cut at keyframes into chunks of about ``frames_per_chunk``, from the
+    demuxer's packets alone (no decoding), or None where chunks cannot be planned: an image
+    folder, a container not known to seek by index (see ``_CHUNKABLE_FORMATS``), a packet
+    without a timestamp, a corrupt or discarded packet (an edit list's), or too few keyframes."""
+    if source.kind != "video":
+        return None
+    try:
+        with av.open(str(source.path)) as container:
+            if not set(container.format.name.split(",")) & _CHUNKABLE_FORMATS or not container.streams.video:
+                return None
+            stream = container.streams.video[0]
+            pts: list[int] = []
+            keys: list[int] = []
+            for packet in container.demux(stream):
+                if not packet.size:
+                    continue
+                if packet.pts is None or packet.is_corrupt or packet.is_discard:
+                    return None
+                pts.append(packet.pts)
+                if packet.is_keyframe:
+                    keys.append(packet.pts)
+    except (av.error.FFmpegError, OSError):
+        return None
+    return chunks_from_timestamps(pts, keys, frames_per_chunk)
 
 
 def _read_image(path: Path) -> np.ndarray:
