@@ -400,20 +400,24 @@ def test_a_run_on_two_videos_labels_both_and_predict_gives_the_labels_it_stored(
 
 
 @pytest.mark.slow
-def test_a_calibrated_run_stores_its_calibration_and_labels_a_stream_as_predict_does(transfer_run) -> None:
+@pytest.mark.parametrize("rule", ["calibrated", "ds_scp"])
+def test_a_run_of_another_rule_labels_a_stream_as_predict_does(transfer_run, rule) -> None:
     store, data, part1, part2, outcome = transfer_run
     config = pipeline.train_config_for("transfer", part1.video.fps)
     run = pipeline.create_training_run(store, part1.video, "transfer", config,
-                                       pipeline.profile_config_for("transfer", rule="calibrated"))
+                                       pipeline.profile_config_for("transfer", rule=rule))
     done = pipeline.execute_run(store, data, run.id)
     assert done.run.status == "done"
     stored = pipeline.load_profiles(pipeline.profiles_path(data, run.id))
     kept = pipeline.load_profiles(pipeline.profiles_path(data, outcome.run.id))
-    assert stored.rule == "calibrated" and stored.calibration.shape == (len(stored.codes) + 1,)
-    assert kept.calibration is None  # the other rules store none
+    assert stored.rule == rule and kept.rule == "centroid"
+    if rule == "calibrated":
+        assert stored.calibration.shape == (len(stored.codes) + 1,)
+        assert kept.calibration is None  # the other rules store none
     np.testing.assert_allclose(stored.centroids, kept.centroids)  # the same centroids, scored otherwise
     offline = pipeline.predict_video(store, data, run.id, part2.video.id)
     labeler, _, smooth_seconds = pipeline.online_labeler(store, data, run.id)
+    assert labeler.rule == rule
     raw = pipeline.video_features(data, part2.video)
     cache = pipeline.video_cache(data, part2.video)
     stream = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps), statistics=VideoStatistics.of(raw),

@@ -36,7 +36,8 @@ from ..core.errors import UserError
 from ..odometry.visual import SPEED_MEDIAN_STEPS, OdometryStep, OdometryStream, track_from_steps
 from .backbone import EfficientNetLite0, backbone_features, load_backbone
 from .features import MOTION_WINDOW_SECONDS, TURN_RATE_SCALE, feature_stride, motion_features
-from .labelling import StreamSmoother, calibrated_scores, centroid_distances
+from .ds import DEFAULT_BINS, UnitEmbeddings, unit_embeddings
+from .labelling import RULES, StreamSmoother, frame_scores
 from .train import autocast_for, resolve_device, resolve_precision
 from .transfer import RawFeatures, TransferModel, gated_scores, unit_rows
 
@@ -177,15 +178,44 @@ class _RunningStatistics:
         return s[n // 2] if n % 2 else 0.5 * (s[n // 2 - 1] + s[n // 2])
 
 
+def default_rule(rule: str | None, calibration: np.ndarray | None) -> str:
+    """A transfer stream's rule: as given, else "calibrated" where a calibration is given and
+    "centroid" where not (what a run stored before its rule travelled with it meant)."""
+    return rule if rule is not None else ("centroid" if calibration is None else "calibrated")
+
+
+def checked_rule(rule: str | None, centroids: np.ndarray, calibration: np.ndarray | None,
+                 train_z: np.ndarray | UnitEmbeddings | None, profiles: np.ndarray | None, bins: int,
+                 dim: int) -> tuple[str, UnitEmbeddings | None]:
+    """The stream's rule and its training vectors (unit rows, for ds_scp), after checking that
+    what the rule needs is there and fits: raises StreamError otherwise."""
+    rule = default_rule(rule, calibration)
+    if rule not in RULES:
+        raise StreamError(f"rule {rule!r}: expected one of {', '.join(RULES)}")
+    if rule == "calibrated" and np.shape(calibration) != (centroids.shape[0] + 1,):
+        raise StreamError(f"calibration: expected {centroids.shape[0] + 1} numbers, got shape {np.shape(calibration)}")
+    if rule != "ds_scp":
+        return rule, None
+    if train_z is None or profiles is None:
+        raise StreamError("the ds_scp rule needs the run's training vectors and its SCPs")
+    train = unit_embeddings(train_z)
+    if train.tensor.shape[1] != dim:
+        raise StreamError(f"train_z: expected vectors of {dim} numbers, got shape {tuple(train.tensor.shape)}")
+    if np.shape(profiles) != (centroids.shape[0], bins):
+        raise StreamError(f"profiles: expected ({centroids.shape[0]}, {bins}) SCPs, got shape {np.shape(profiles)}")
+    return rule, train
+
+
 @dataclass
 class TransferStream:
     """Labels a stream of frames with a finished transfer run: ``push(model_frame, odometry_frame)``
     per frame (the 224 px RGB model frame, and the frame the odometry tracks: RGB or grey, any
     size, the same for every frame; None where ``stride`` skips the frame, which saves decoding
     it), each call returning the ``(frame, scores)`` pairs that became final, in order;
-    ``finish()`` the rest when the stream ends. ``scores`` (C,) are the smoothed and gated
-    centroid distances (lower = closer), or with ``calibration`` the calibrated rule's scores
-    (``labelling.calibrated_scores``), as ``transfer.gated_labels`` gives offline."""
+    ``finish()`` the rest when the stream ends. ``scores`` (C,) are the run's rule's scores
+    (lower = closer), smoothed and gated as ``transfer.gated_labels`` gives them offline:
+    ``rule`` "centroid" (the default without a calibration), "calibrated" (the default with one)
+    or "ds_scp" (needs ``train_z``, the training frames' vectors, and ``profiles``, the SCPs)."""
 
     model: TransferModel
     centroids: np.ndarray  # (C, dim) the run's class centroids
@@ -197,16 +227,21 @@ class TransferStream:
     statistics: VideoStatistics | None = None  # None: running statistics of the frames so far
     backbone: EfficientNetLite0 | None = None  # a loaded one to share (load_backbone); None: load it
     calibration: np.ndarray | None = None  # the calibrated rule's; None: the nearest centroid
+    rule: str | None = None  # labelling.RULES; None: "calibrated" with a calibration, else "centroid"
+    train_z: np.ndarray | UnitEmbeddings | None = None  # the ds_scp rule's training vectors
+    profiles: np.ndarray | None = None  # the ds_scp rule's SCPs (C, bins)
+    bins: int = DEFAULT_BINS
     n_frames: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         self.centroids = np.asarray(self.centroids, dtype=np.float64)
         if self.centroids.ndim != 2 or self.centroids.shape[1] != self.model.space.dim:
             raise StreamError(f"centroids: expected (C, {self.model.space.dim}), got shape {self.centroids.shape}")
-        if self.calibration is not None and np.shape(self.calibration) != (self.centroids.shape[0] + 1,):
-            raise StreamError(f"calibration: expected {self.centroids.shape[0] + 1} numbers, got shape {np.shape(self.calibration)}")
         if len(self.codes) != self.centroids.shape[0]:
             raise StreamError(f"{len(self.codes)} codes for {self.centroids.shape[0]} centroids")
+        self.rule, self.train_z = checked_rule(
+            self.rule, self.centroids, self.calibration, self.train_z, self.profiles, self.bins, self.model.space.dim
+        )
         self.stride = feature_stride(self.fps)
         self._motion = StreamingMotion(self.fps)
         if self.lookahead is None:
@@ -294,8 +329,8 @@ class TransferStream:
         v = np.concatenate([standard @ self.model.space.axes, self.model.space.motion_weight * moving]).astype(np.float32)
         z = unit_rows(v[None])[0]
         self._waiting.append((t, motion))
-        scores = (centroid_distances(z[None], self.centroids) if self.calibration is None
-                  else calibrated_scores(z[None], self.centroids, self.calibration))
+        scores = frame_scores(self.rule, z[None], train_z=self.train_z, profiles=self.profiles, bins=self.bins,
+                              centroids=self.centroids, calibration=self.calibration)
         smoothed = self._smoother.push(scores[0])
         return [] if smoothed is None else [self._gated(smoothed)]
 
@@ -317,13 +352,17 @@ class TransferLabeler:
     codes: tuple[str, ...]
     device: str | torch.device | None = None
     calibration: np.ndarray | None = None  # the calibrated rule's (TransferStream)
+    rule: str | None = None  # the rule its streams score by; None: "calibrated" with a calibration, else "centroid"
+    train_z: np.ndarray | UnitEmbeddings | None = None  # the ds_scp rule's training vectors and SCPs
+    profiles: np.ndarray | None = None
+    bins: int = DEFAULT_BINS
     needs_motion = True
     _backbone: EfficientNetLite0 | None = field(default=None, repr=False)  # loaded once, shared by its streams
 
-    @property
-    def rule(self) -> str:
-        """The labelling rule its streams score by: "calibrated" with a calibration, else "centroid"."""
-        return "centroid" if self.calibration is None else "calibrated"
+    def __post_init__(self) -> None:
+        self.rule = default_rule(self.rule, self.calibration)
+        if self.rule == "ds_scp" and self.train_z is not None:
+            self.train_z = unit_embeddings(self.train_z)  # checked and normalised once, for every stream
 
     def stream(self, fps: float, smooth_window: int = 1, statistics: VideoStatistics | None = None,
                lookahead: int | None = None) -> TransferStream:
@@ -332,4 +371,5 @@ class TransferLabeler:
             self._backbone = load_backbone(resolve_device(self.device))
         return TransferStream(self.model, self.centroids, self.codes, fps, smooth_window, device=self.device,
                               lookahead=lookahead, statistics=statistics, backbone=self._backbone,
-                              calibration=self.calibration)
+                              calibration=self.calibration, rule=self.rule, train_z=self.train_z,
+                              profiles=self.profiles, bins=self.bins)

@@ -838,7 +838,9 @@ def online_labeler(store: Store, data: DataDir, run_id: int, device: str | None 
     stored = load_profiles(profiles_path(data, run.id))
     if run.preset == TRANSFER_PRESET:
         labeler = TransferLabeler(load_transfer_checkpoint(run.checkpoint_path), stored.centroids, tuple(stored.codes),
-                                  device=device, calibration=stored.calibration)
+                                  device=device, calibration=stored.calibration, rule=stored.rule,
+                                  train_z=training_embeddings(data, run) if stored.rule == "ds_scp" else None,
+                                  profiles=stored.profiles, bins=stored.bins)
         return labeler, stored.codes, stored.smooth_seconds
     z_train = training_embeddings(data, run)
     model = load_model(run.checkpoint_path, device=device)
