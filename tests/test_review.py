@@ -21,6 +21,7 @@ from annotator.method.evaluation import TableOne, table_one
 from server.runs.ingest import ingest
 from server.runs.jobs import JobProgress, worker_alive
 from server.runs.paths import DataDir
+from server.runs import pipeline
 from server.runs.pipeline import embeddings_path, report
 from server.web import review as rv
 from server.web import review_text
@@ -413,11 +414,17 @@ def test_the_page_trains_one_run_on_every_video_with_anchors(env, tmp_path) -> N
         handles = page.panels["review"].handles
         handles.train_on.value = rv.TRAIN_ON[1]
         handles.preset.value = "transfer"
+        assert handles.rule.value == rv.PRESET_RULE and rv.RULE_OPTIONS[1:] == ("ds_scp", "centroid", "calibrated")
+        handles.rule.value = "calibrated"
         page.buttons["Train"].value = True
         run = store.list_runs()[0]
         assert run.training_videos == (video.id, other.id)
-        assert page.status == f"run {run.id} started (transfer on 2 videos); the page switches to it when it is done"
+        assert page.status == (f"run {run.id} started (transfer, rule calibrated on 2 videos); "
+                               "the page switches to it when it is done")
+        assert run.config["profile"]["rule"] == "calibrated"
+        assert run.config["profile"]["smooth_seconds"] == pipeline.profile_config_for("transfer").smooth_seconds
         wait_for(lambda: store.get_run(run.id).status == "done", what="the run on both videos")
+        assert pipeline.load_profiles(pipeline.profiles_path(data, run.id)).rule == "calibrated"
         assert sorted(store.predicted_videos(run.id)) == sorted([video.id, other.id])
         wait_for(lambda: page.review_run is not None and page.review_run.id == run.id, what="the switch to the new run")
     finally:

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Mapping
 import numpy as np
 import viser
 
+from annotator.method.labelling import RULES
 from annotator.method.review_queue import QueuedSpan
 from annotator.method.suggestions import Suggestion
 from store import Run
@@ -64,6 +65,8 @@ log = logging.getLogger(__name__)
 # ----------------------------------------------------------------------------- one browser's panels
 
 TRAIN_ON = ("this video", "all videos with anchors")  # the Train panel's "Train on" choices
+PRESET_RULE = "the preset's own"
+RULE_OPTIONS = (PRESET_RULE, *RULES)  # the Train folder's labelling rule: the preset's, or one of labelling.RULES
 NO_QUEUE_OPTION = "(no spans to review)"
 NO_FLIP_OPTION = "(no earlier run on this video)"
 QUEUE_SHOWN = 50  # the doubt queue's dropdown lists this many spans; N walks them
@@ -112,6 +115,7 @@ class ReviewHandles:
     """The Train, Review, Current-frame and Videos widgets (buttons are in ``session.buttons``)."""
 
     preset: viser.GuiDropdownHandle
+    rule: viser.GuiDropdownHandle
     train_on: viser.GuiDropdownHandle
     progress_text: viser.GuiMarkdownHandle
     progress_bar: GuiProgressBarHandle
@@ -169,10 +173,15 @@ class ReviewPanel:
             choice = choose_preset()  # the machine's default, as `scenemark train` takes it
             h["preset"] = gui.add_dropdown("Preset", PRESETS, initial_value=choice.preset,
                                            hint=f"{choice.preset} is this machine's default: {choice.reason}")
+            h["rule"] = gui.add_dropdown("Labelling rule", RULE_OPTIONS, initial_value=PRESET_RULE,
+                                         hint="how frames are labelled from the model: the preset's own rule, the paper's "
+                                              "DS/SCP JS-D, the nearest class centroid, or the centroids' cosines through a "
+                                              "softmax fitted on the training frames (docs/method.md)")
             h["train_on"] = gui.add_dropdown("Train on", TRAIN_ON, initial_value=TRAIN_ON[0],
                                              hint="this video's anchors, or one model from the anchors of every "
                                                   "video that has some")
-            s.add_button("Train", lambda: self.train(h["preset"].value, h["train_on"].value == TRAIN_ON[1]),
+            s.add_button("Train", lambda: self.train(h["preset"].value, h["train_on"].value == TRAIN_ON[1],
+                                                     None if h["rule"].value == PRESET_RULE else h["rule"].value),
                          icon=viser.Icon.PLAYER_PLAY, hint="train a new model on the anchors, in the background")
             s.add_button("Cancel training", self.cancel, icon=viser.Icon.PLAYER_STOP)
             h["progress_text"] = gui.add_markdown("No training job yet.")
@@ -282,12 +291,13 @@ class ReviewPanel:
 
     # ------------------------------------------------------------------ training
 
-    def train(self, preset: str, all_anchored: bool = False) -> None:
+    def train(self, preset: str, all_anchored: bool = False, rule: str | None = None) -> None:
         """Train button: a background run with ``preset`` on this video, or with ``all_anchored`` on
-        every video with anchors."""
-        run = self.hub.start_training(preset, all_anchored=all_anchored)
+        every video with anchors; ``rule`` (labelling.RULES) instead of the preset's own."""
+        run = self.hub.start_training(preset, all_anchored=all_anchored, rule=rule)
+        how = preset if rule is None else f"{preset}, rule {rule}"
         on = "" if len(run.training_videos) == 1 else f" on {len(run.training_videos)} videos"
-        self.session.set_status(f"run {run.id} started ({preset}{on}); the page switches to it when it is done")
+        self.session.set_status(f"run {run.id} started ({how}{on}); the page switches to it when it is done")
 
     def cancel(self) -> None:
         """Cancel training: ask the worker to stop after its current step."""

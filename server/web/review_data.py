@@ -39,6 +39,7 @@ from ..runs.pipeline import (
     StoredProfiles,
     embeddings_path,
     load_profiles,
+    profile_config_for,
     profiles_path,
     training_embeddings,
 )
@@ -444,9 +445,10 @@ class ReviewHub:
 
     # ------------------------------------------------------------------ jobs
 
-    def start_training(self, preset: str, all_anchored: bool = False) -> Run:
+    def start_training(self, preset: str, all_anchored: bool = False, rule: str | None = None) -> Run:
         """Start a background training run on the app's video (with ``all_anchored``, on every video
-        with anchors, the app's video first); ReviewError while a job runs there."""
+        with anchors, the app's video first), labelling by ``rule`` (labelling.RULES; None: the
+        preset's own); ReviewError while a job runs there."""
         video = self.app.video
         active = self.jobs.active_job(video.id)
         if active is not None:
@@ -454,7 +456,8 @@ class ReviewHub:
         more = []
         if all_anchored:
             more = [v.id for v in self.store.list_videos() if v.id != video.id and self.store.anchors(v.id)]
-        run = self.jobs.start(video.id, preset, more_videos=more, **self.train_overrides)
+        profile = None if rule is None else profile_config_for(preset, rule=rule)
+        run = self.jobs.start(video.id, preset, profile=profile, more_videos=more, **self.train_overrides)
         self._watch(self.jobs.progress(run.id))
         return run
 
