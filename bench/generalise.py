@@ -475,7 +475,7 @@ def run_group(store: Store, data: DataDir, name: str, train: Drive | list[Drive]
             f"{n} {c['at_frames']} AT, {100 * c['ahead']:.0f} / {100 * c['beside']:.0f} %" for n, c in causes.items()))
     for preset in presets:
         if len(trains) > 1 and preset != pipeline.TRANSFER_PRESET:
-            log(f"{name} · {preset}: skipped: only the {pipeline.TRANSFER_PRESET} preset trains on several drives")
+            log(f"{name} · {preset}: skipped: this bench trains only the {pipeline.TRANSFER_PRESET} preset on several drives")
             continue
         t0 = time.perf_counter()
         cls = pipeline.config_class_for(preset)
