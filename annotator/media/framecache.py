@@ -546,7 +546,8 @@ def _write_cache_files(
 ) -> CacheMeta:
     started = time.perf_counter()
     quality = int(jpeg_quality)
-    chunks = plan_decode_chunks(source, _CHUNK_FRAMES) if workers > 1 else None
+    # Chunks write model rows in place with os.pwrite, which Windows lacks.
+    chunks = plan_decode_chunks(source, _CHUNK_FRAMES) if workers > 1 and hasattr(os, "pwrite") else None
     offsets: list[int] | None = None
     decode, decode_workers = "sequential", 1
     if chunks is not None:
