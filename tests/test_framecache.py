@@ -567,7 +567,7 @@ def test_chunked_times_count_from_the_first_frame_when_the_stream_starts_later(t
     assert _cache_files(chunked) == _cache_files(sequential)
 
 
-def test_a_chunk_that_differs_from_its_plan_falls_back_to_the_sequential_decode(short_gop_video, tmp_path, monkeypatch):
+def test_a_chunk_that_differs_from_its_plan_falls_back_to_the_sequential_decode(short_gop_video, tmp_path, monkeypatch, caplog):
     sequential = build_cache(open_source(short_gop_video), tmp_path / "seq", model_size=32, workers=1)
     real = FrameSource.iter_chunk
 
@@ -578,7 +578,9 @@ def test_a_chunk_that_differs_from_its_plan_falls_back_to_the_sequential_decode(
             yield item
 
     monkeypatch.setattr(FrameSource, "iter_chunk", second_chunk_drops_a_frame)
-    fallen_back = build_cache(open_source(short_gop_video), tmp_path / "chunked", model_size=32, workers=2)
+    with caplog.at_level("INFO", logger="annotator.media.framecache"):
+        fallen_back = build_cache(open_source(short_gop_video), tmp_path / "chunked", model_size=32, workers=2)
+    assert "chunked decode gave up (a frame the plan expects did not come)" in caplog.text
     assert (fallen_back.meta.decode, fallen_back.meta.decode_workers) == ("sequential", 1)
     assert _cache_files(fallen_back) == _cache_files(sequential)
     assert sorted(p.name for p in fallen_back.path.iterdir()) == sorted(p.name for p in sequential.path.iterdir())
@@ -661,6 +663,12 @@ def test_no_plan_for_images_a_single_gop_or_an_unindexed_container(tmp_path, lon
     assert plan_decode_chunks(open_source(ts), 1) is None
     cache = build_cache(open_source(ts), tmp_path / "cache", model_size=16, workers=2)
     assert cache.meta.decode == "sequential" and cache.n_frames == N
+
+
+def test_without_pwrite_the_build_is_sequential(short_gop_video, tmp_path, monkeypatch):
+    monkeypatch.delattr(os, "pwrite")  # as on Windows
+    cache = build_cache(open_source(short_gop_video), tmp_path, model_size=16, workers=2)
+    assert (cache.meta.decode, cache.n_frames) == ("sequential", N)
 
 
 def test_workers_must_be_a_positive_integer(long_gop_video, tmp_path):

@@ -43,6 +43,7 @@ Two ways to run that decode, with the same bytes as the result (the tests compar
 from __future__ import annotations
 
 import json
+import logging
 import mmap
 import os
 import re
@@ -111,6 +112,7 @@ _CHUNK_FRAMES = 120
 # How often the main thread reports progress while it waits for the oldest chunk (seconds).
 _CHUNK_PROGRESS_SECONDS = 0.1
 _FINGERPRINT_RE = re.compile(r"[0-9a-f]{32}")
+_log = logging.getLogger(__name__)
 # JFIF's YCbCr is full range (0-255); video's and I420's is limited (Y 16-235, Cb/Cr 16-240).
 # Decoded planes are expanded to full range so they go into the JPEG as they are, with no detour
 # through RGB (BT.601 is JFIF's matrix too, so only the range differs). The expansion is
@@ -557,7 +559,10 @@ def _write_cache_files(
             offsets = _write_frames_chunked(
                 source, chunks, directory, display, model_size, quality, progress, stats, decode_workers
             )
-        except ChunkMismatch:
+        except ChunkMismatch as e:
+            # Not an error (the sequential decode copes with what a chunk cannot, e.g. a rejected
+            # packet), but said, so that a slow build can be told from a fast one.
+            _log.info("%s: chunked decode gave up (%s); decoding it sequentially", source.path, e)
             # The sequential decode below rewrites every file from the start; parts go now.
             for part in directory.glob(f".{DISPLAY_FILE}.part*"):
                 part.unlink()

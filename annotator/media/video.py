@@ -396,11 +396,7 @@ class FrameSource:
         formats = _check_formats(formats, sizes)
         turns, scaler = self._scaler(sizes, formats)
         first, expected = chunk.pts[0], chunk.pts
-        try:
-            container = av.open(str(self.path))
-        except (av.error.FFmpegError, OSError) as e:
-            raise VideoError(f"{self.path}: cannot be opened as a video ({e}); {_expected_input()}") from e
-        with container:
+        with self._open_container() as container:
             stream = container.streams.video[0]
             stream.thread_count = 1  # the chunks are the parallelism; frame threads would cost CPU
             done = 0
@@ -430,6 +426,13 @@ class FrameSource:
             if done != len(expected):
                 raise ChunkMismatch(f"{done} frames from pts {first}, expected {len(expected)}")
 
+    def _open_container(self):
+        """The video file opened with PyAV; VideoError naming it when FFmpeg cannot read it."""
+        try:
+            return av.open(str(self.path))
+        except (av.error.FFmpegError, OSError) as e:
+            raise VideoError(f"{self.path}: cannot be opened as a video ({e}); {_expected_input()}") from e
+
     def _scaler(self, sizes: list[Size], formats: list[str]) -> tuple[int, _FrameScaler]:
         # A rotated stream (phones record portrait as landscape plus a display matrix) is scaled in
         # its stored orientation, then turned as a player shows it: width and height swap at 90/270.
@@ -438,11 +441,7 @@ class FrameSource:
 
     def _iter_video(self, sizes: list[Size], formats: list[str], stats: DecodeStats) -> Iterator[tuple[np.ndarray | I420, ...]]:
         turns, scaler = self._scaler(sizes, formats)
-        try:
-            container = av.open(str(self.path))
-        except (av.error.FFmpegError, OSError) as e:
-            raise VideoError(f"{self.path}: cannot be opened as a video ({e}); {_expected_input()}") from e
-        with container:
+        with self._open_container() as container:
             if not container.streams.video:
                 raise VideoError(f"{self.path}: holds no video stream any more; {_expected_input()}")
             stream = container.streams.video[0]
