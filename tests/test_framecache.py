@@ -9,6 +9,7 @@ import os
 import re
 import sys
 import threading
+import time
 import tracemalloc
 from pathlib import Path
 
@@ -530,6 +531,62 @@ def test_chunked_build_writes_the_same_bytes_as_the_sequential_one(short_gop_vid
     assert _cache_files(chunked) == _cache_files(sequential)
     assert sorted(p.name for p in chunked.path.iterdir()) == sorted(p.name for p in sequential.path.iterdir())
     assert [read_barcode(chunked.display_frame(k)) for k in range(N)] == list(range(N))
+
+
+def test_the_last_chunk_is_encoded_by_the_thread_that_has_no_chunk_left(short_gop_video, tmp_path, monkeypatch):
+    # Chunks of 120, 120 and 60 frames on two threads: once the first two are done, the thread
+    # left without a chunk encodes the frames the last chunk decodes.
+    source = open_source(short_gop_video)
+    sequential = build_cache(source, tmp_path / "seq", model_size=32, workers=1)
+    real_iter, real_job = FrameSource.iter_chunk, framecache._frame_job
+    ended = {0: threading.Event(), 120: threading.Event()}
+
+    def last_chunk_after_the_others(self, chunk, sizes, formats=None):
+        if chunk.first_frame in ended:
+            yield from real_iter(self, chunk, sizes, formats)
+            ended[chunk.first_frame].set()
+            return
+        for event in ended.values():
+            event.wait(10)
+        for item in real_iter(self, chunk, sizes, formats):
+            time.sleep(0.005)  # a slow decode: the tail is what the helper is for
+            yield item
+
+    encoded_on: list[str] = []
+
+    def recording_job(*args):
+        encoded_on.append(threading.current_thread().name)
+        return real_job(*args)
+
+    monkeypatch.setattr(FrameSource, "iter_chunk", last_chunk_after_the_others)
+    monkeypatch.setattr(framecache, "_frame_job", recording_job)
+    chunked = build_cache(source, tmp_path / "chunked", model_size=32, workers=2)
+    assert chunked.meta.decode == "chunked"
+    assert _cache_files(chunked) == _cache_files(sequential)
+    helped = sum(name.startswith("cache-help") for name in encoded_on)
+    assert len(encoded_on) == N and 0 < helped <= 60
+
+
+def test_opencv_runs_on_one_thread_while_a_cache_builds_and_is_restored_after(short_gop_video, tmp_path, monkeypatch):
+    seen: set[int] = set()
+    real_job = framecache._frame_job
+    monkeypatch.setattr(framecache, "_frame_job", lambda *args: (seen.add(cv2.getNumThreads()), real_job(*args))[1])
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(3)
+    try:
+        build_cache(open_source(short_gop_video), tmp_path / "chunked", model_size=32, workers=2)
+        build_cache(open_source(short_gop_video), tmp_path / "seq", model_size=32, workers=1)
+        assert seen == {1} and cv2.getNumThreads() == 3
+        with framecache._opencv_single_threaded():  # builds that overlap: the last one out restores
+            with framecache._opencv_single_threaded():
+                assert cv2.getNumThreads() == 1
+            assert cv2.getNumThreads() == 1
+        assert cv2.getNumThreads() == 3
+        with pytest.raises(RuntimeError), framecache._opencv_single_threaded():
+            raise RuntimeError("a failed build")
+        assert cv2.getNumThreads() == 3
+    finally:
+        cv2.setNumThreads(before)
 
 
 def test_chunked_build_keeps_variable_frame_rate_times(tmp_path, monkeypatch):

@@ -32,8 +32,9 @@ Two ways to run that decode, with the same bytes as the result (the tests compar
   ``plan_decode_chunks`` cuts the video at keyframes from its packet timestamps, and one thread
   per CPU decodes a chunk at a time on one decoder thread of its own, encodes and writes it (model
   frames straight to their place in ``model.npy``, JPEGs to a part file that is appended to
-  ``display.bin`` in frame order). A frame-threaded decoder spends a third more CPU a frame than
-  a single-threaded one (2-core AMD EPYC: 2.7-3.2 against 2.2 ms at 720p), and on two cores
+  ``display.bin`` in frame order). Once fewer chunks are left than threads, the idle threads
+  encode the frames the last chunks decode. A frame-threaded decoder spends a third more CPU a
+  frame than a single-threaded one (2-core AMD EPYC: 2.7-3.2 against 2.2 ms at 720p), and on two cores
   the build is CPU-bound, so chunks are what make it keep up. Every chunk must give exactly the
   timestamps its plan expects; if one does not, the build starts again sequentially.
 - **sequential** (anything else, or ``workers=1``): the decoding thread, with the decoder's own
@@ -42,6 +43,7 @@ Two ways to run that decode, with the same bytes as the result (the tests compar
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import mmap
@@ -468,6 +470,36 @@ def _encode_jpeg(planes: I420, quality: int) -> bytes:
         raise VideoError(f"a {y.shape[1]}x{y.shape[0]} frame could not be JPEG-encoded ({e})") from e
 
 
+_opencv_lock = threading.Lock()
+_opencv_users = 0  # builds running in this process, each needing OpenCV on one thread
+_opencv_threads_before = 0
+
+
+@contextlib.contextmanager
+def _opencv_single_threaded():
+    """Run the block with OpenCV's own thread pool off (process-wide), then restore it.
+
+    The build already keeps every core busy with its own threads; OpenCV's pool would split
+    each small resize and colour conversion again and its threads spin while they wait for the
+    cores those threads hold. Measured on the 2-core AMD EPYC (AVX2 only, the 60 s bench file,
+    eight alternating pairs): 9.1 against 9.9 s of CPU a build, 2-3 % of its wall time. Builds
+    that overlap in one process share the setting; the last one out restores it.
+    """
+    global _opencv_users, _opencv_threads_before
+    with _opencv_lock:
+        if _opencv_users == 0:
+            _opencv_threads_before = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+        _opencv_users += 1
+    try:
+        yield
+    finally:
+        with _opencv_lock:
+            _opencv_users -= 1
+            if _opencv_users == 0:
+                cv2.setNumThreads(_opencv_threads_before)
+
+
 def _lower_worker_priority() -> None:
     """Raise the calling thread's niceness by _WORKER_NICE (Linux only, where it is per thread).
 
@@ -550,27 +582,10 @@ def _write_cache_files(
     quality = int(jpeg_quality)
     # Chunks write model rows in place with os.pwrite, which Windows lacks.
     chunks = plan_decode_chunks(source, _CHUNK_FRAMES) if workers > 1 and hasattr(os, "pwrite") else None
-    offsets: list[int] | None = None
-    decode, decode_workers = "sequential", 1
-    if chunks is not None:
-        decode, decode_workers = "chunked", min(workers, len(chunks))
-        stats = DecodeStats()
-        try:
-            offsets = _write_frames_chunked(
-                source, chunks, directory, display, model_size, quality, progress, stats, decode_workers
-            )
-        except ChunkMismatch as e:
-            # Not an error (the sequential decode copes with what a chunk cannot, e.g. a rejected
-            # packet), but said, so that a slow build can be told from a fast one.
-            _log.info("%s: chunked decode gave up (%s); decoding it sequentially", source.path, e)
-            # The sequential decode below rewrites every file from the start; parts go now.
-            for part in directory.glob(f".{DISPLAY_FILE}.part*"):
-                part.unlink()
-            offsets = None
-            decode, decode_workers = "sequential", 1
-    if offsets is None:
-        stats = DecodeStats()
-        offsets = _write_frames_sequential(source, directory, display, model_size, quality, progress, stats)
+    with _opencv_single_threaded():
+        offsets, decode, decode_workers, stats = _write_frames(
+            source, chunks, directory, display, model_size, quality, progress, workers
+        )
     n = stats.frames
     np.save(directory / INDEX_FILE, np.asarray(offsets, dtype=np.int64))
     _fsync_file(directory / INDEX_FILE)
@@ -603,6 +618,39 @@ def _write_cache_files(
     if progress is not None:
         progress(n, n)
     return meta
+
+
+def _write_frames(
+    source: FrameSource,
+    chunks: list[DecodeChunk] | None,
+    directory: Path,
+    display: Size,
+    model_size: int,
+    quality: int,
+    progress: ProgressCallback | None,
+    workers: int,
+) -> tuple[list[int], str, int, DecodeStats]:
+    """Write ``display.bin`` and ``model.npy``, chunked where ``chunks`` were planned, else (or
+    when a chunk breaks its plan) sequentially; return the display offsets, how the frames
+    were decoded, by how many threads, and the decode's stats."""
+    if chunks is not None:
+        stats = DecodeStats()
+        decode_workers = min(workers, len(chunks))
+        try:
+            offsets = _write_frames_chunked(
+                source, chunks, directory, display, model_size, quality, progress, stats, decode_workers
+            )
+            return offsets, "chunked", decode_workers, stats
+        except ChunkMismatch as e:
+            # Not an error (the sequential decode copes with what a chunk cannot, e.g. a rejected
+            # packet), but said, so that a slow build can be told from a fast one.
+            _log.info("%s: chunked decode gave up (%s); decoding it sequentially", source.path, e)
+            # The sequential decode below rewrites every file from the start; parts go now.
+            for part in directory.glob(f".{DISPLAY_FILE}.part*"):
+                part.unlink()
+    stats = DecodeStats()
+    offsets = _write_frames_sequential(source, directory, display, model_size, quality, progress, stats)
+    return offsets, "sequential", 1, stats
 
 
 def _sizes_and_formats(display: Size, model_size: int) -> tuple[bool, list[Size], list[str]]:
@@ -638,22 +686,68 @@ def _write_frames_chunked(
     unsynced = 0
     syncing: list[Future[None]] = []
 
+    # The tail: once fewer chunks are left than threads, the idle threads encode the frames the
+    # last chunks decode, so each of those runs at the pace of its decode alone (on the 60 s
+    # bench file, whole GOPs split 1,000 / 800 frames between two threads).
+    finished = [0]
+    tail = threading.Event()
+    idle_helpers = threading.Semaphore(max(1, workers - 1))
+    count_lock = threading.Lock()
+
+    def chunk_finished(_: Future) -> None:
+        with count_lock:
+            finished[0] += 1
+            if len(chunks) - finished[0] < workers:
+                tail.set()
+
+    def encode_frame(scaled: tuple, row: int) -> bytes:
+        """One frame's JPEG, returned, and its model frame, written to its row."""
+        jpeg, model_rgb = _frame_job(scaled[0], None if from_display else scaled[1], model_size, quality)
+        os.pwrite(model_fd, model_rgb.data, _NPY_HEADER_BYTES + row * frame_bytes)
+        return jpeg
+
+    def encode_on_helper(scaled: tuple, row: int) -> bytes:
+        try:
+            return encode_frame(scaled, row)
+        finally:
+            idle_helpers.release()
+
     def decode_chunk(i: int) -> tuple[Path, list[int], list[float]]:
         """One chunk: JPEGs into a part file of its own, model frames into their rows."""
         chunk = chunks[i]
         part = directory / f".{DISPLAY_FILE}.part{i}"
         lengths: list[int] = []
         seconds: list[float] = []
-        with open(part, "wb") as out:
-            for k, (t, scaled) in enumerate(source.iter_chunk(chunk, sizes, formats)):
-                if stop.is_set():
-                    raise ChunkMismatch("stopped: another chunk failed")
-                jpeg, model_rgb = _frame_job(scaled[0], None if from_display else scaled[1], model_size, quality)
+        # This chunk's JPEGs in frame order: bytes, or a helper's Future in the tail.
+        queued: deque[bytes | Future[bytes]] = deque()
+
+        def write_ready(keep: int) -> None:
+            # Writes the JPEGs that are ready, and waits for more while over ``keep`` queued.
+            while queued and (len(queued) > keep or not isinstance(queued[0], Future) or queued[0].done()):
+                item = queued.popleft()
+                jpeg = item.result() if isinstance(item, Future) else item
                 out.write(jpeg)
-                os.pwrite(model_fd, model_rgb.data, _NPY_HEADER_BYTES + (chunk.first_frame + k) * frame_bytes)
                 lengths.append(len(jpeg))
-                seconds.append(t)
-                done[i] = k + 1
+                done[i] = len(lengths)
+
+        with open(part, "wb") as out:
+            try:
+                for k, (t, scaled) in enumerate(source.iter_chunk(chunk, sizes, formats)):
+                    if stop.is_set():
+                        raise ChunkMismatch("stopped: another chunk failed")
+                    row = chunk.first_frame + k
+                    if tail.is_set() and idle_helpers.acquire(blocking=False):
+                        queued.append(helpers.submit(encode_on_helper, scaled, row))
+                    else:
+                        queued.append(encode_frame(scaled, row))
+                    seconds.append(t)
+                    write_ready(_WORKER_QUEUE)
+                write_ready(0)
+            finally:
+                outstanding = [item for item in queued if isinstance(item, Future)]
+                for future in outstanding:
+                    future.cancel()
+                wait(outstanding)  # no row is written after the chunk has ended
         return part, lengths, seconds
 
     def sync_both() -> None:
@@ -664,6 +758,7 @@ def _write_frames_chunked(
         open(directory / DISPLAY_FILE, "wb", buffering=0) as display_out,
         open(directory / MODEL_FILE, "wb") as model_out,
         ThreadPoolExecutor(max_workers=1, thread_name_prefix="cache-sync") as flusher,
+        ThreadPoolExecutor(max_workers=max(1, workers - 1), thread_name_prefix="cache-help") as helpers,
         ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cache-chunk") as pool,
     ):
         model_out.write(_npy_header(n, model_size))
@@ -678,6 +773,7 @@ def _write_frames_chunked(
             while submitted < len(chunks) or pending:
                 while submitted < len(chunks) and len(pending) < 2 * workers:
                     pending.append(pool.submit(decode_chunk, submitted))
+                    pending[-1].add_done_callback(chunk_finished)
                     submitted += 1
                 while not wait([pending[0]], timeout=_CHUNK_PROGRESS_SECONDS).done:
                     if progress is not None:
