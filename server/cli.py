@@ -656,8 +656,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         def on_frames(done: int, total: int) -> None:
             if bar.unit != "frame" or bar.total != total:  # a new pass over the frames: restart the bar once
+                bar.unit = "frame"  # before the reset, which redraws the bar
                 bar.reset(total=total)
-                bar.unit = "frame"
             bar.update(done - bar.n)
 
         try:
