@@ -44,6 +44,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
     ap.add_argument("--precision", choices=("auto", "bf16", "fp32"),
                     help="force one (fp32 on an AMX box stands in for a CPU without fast bf16)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="another field of the preset's config, as `scenemark train --set` (e.g. ahead_weight=1)")
     ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -51,10 +53,15 @@ def main() -> int:
     data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
     store = open_store(data.db)
     part1, _ = prepare_demo(store, data, minutes=args.minutes)
-    overrides = {k: v for k, v in (("steps", args.steps), ("precision", args.precision)) if v} or None
+    overrides = {k: v for k, v in (("steps", args.steps), ("precision", args.precision)) if v}
+    try:
+        overrides.update(pipeline.parse_settings(pipeline.resolve_preset(args.preset).preset, args.set))
+    except pipeline.PipelineError as exc:
+        raise SystemExit(f"--set: {exc}") from None
+    overrides = overrides or None
     app = AnnotatorApp.start(store, data, part1.video, part1.cache, port=0, per_client=False, train_overrides=overrides)
     asked = args.precision or "auto"
-    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "precision": asked,
+    out: dict = {"frames": part1.video.frame_count, "preset": args.preset, "settings": args.set, "precision": asked,
                  "precision_used": resolve_precision(resolve_device(None), asked),
                  "load_before": os.getloadavg()[0]}
     try:

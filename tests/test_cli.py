@@ -285,7 +285,7 @@ def test_train_sets_any_config_field_and_names_the_fields_of_a_wrong_one(env, ca
     capsys.readouterr()
     assert run("train", "1", "--preset", "transfer", "--set", "steps=5", "--db", str(db)) == 1
     err = capsys.readouterr().err
-    assert "--set 'steps=5': the transfer preset has no option 'steps'; it has components, gate_max_lag_s, motion_gate" in err
+    assert "--set 'steps=5': the transfer preset has no option 'steps'; it has ahead_weight, components, gate_max_lag_s, motion_gate" in err
     assert run("train", "1", "--set", "lr=fast", "--db", str(db)) == 1
     assert "--set 'lr=fast': lr expects a number" in capsys.readouterr().err
     assert run("train", "1", "--set", "lr", "--db", str(db)) == 1

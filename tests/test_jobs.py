@@ -140,7 +140,7 @@ def test_start_refuses_bad_requests_without_creating_a_run(env) -> None:
         manager.start(video.id, "huge")
     with pytest.raises(PipelineError, match="the fast preset has no option 'epochs'; it has batch_queries, blur"):
         manager.start(video.id, "fast", epochs=3)
-    with pytest.raises(PipelineError, match="the transfer preset has no option 'steps'; it has components, gate_max_lag_s, motion_gate, motion_weight"):
+    with pytest.raises(PipelineError, match="the transfer preset has no option 'steps'; it has ahead_weight, components, gate_max_lag_s, motion_gate, motion_weight"):
         manager.start(video.id, "transfer", steps=2)
     lone = store.add_video("/lone.mp4", "lone.mp4", "fp-lone", 10.0, 50, 64, 64)
     with pytest.raises(PipelineError, match="has 0 anchors; training needs at least 3"):

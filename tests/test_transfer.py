@@ -9,7 +9,16 @@ import pytest
 import torch
 
 from annotator.core.anchors import Anchor
-from annotator.method.backbone import FEATURE_DIM, INPUT_SIZE, backbone_features, load_backbone, to_input, weights_path
+from annotator.method.backbone import (
+    AHEAD_CROP,
+    FEATURE_DIM,
+    INPUT_SIZE,
+    backbone_features,
+    lane_ahead_view,
+    load_backbone,
+    to_input,
+    weights_path,
+)
 from annotator.method.features import feature_stride
 from annotator.method.labelling import labels_from_scores, smoothing_window
 from annotator.method.transfer import (
@@ -30,6 +39,7 @@ from annotator.method.transfer import (
     load_transfer_checkpoint,
     save_raw_features,
     save_transfer_checkpoint,
+    with_ahead,
 )
 from annotator.method.transfer_stream import VideoStatistics
 from server.runs import pipeline
@@ -219,7 +229,7 @@ def test_a_version_1_checkpoint_reads_as_a_run_without_a_gate(tmp_path) -> None:
     assert old.gate is None and old.config.motion_gate == float("inf")
     assert np.allclose(old.embed(raw), model.embed(raw), atol=1e-6)
     torch.save({**payload, "version": 7}, tmp_path / "v7.pt")
-    with pytest.raises(TransferError, match="transfer checkpoint version 7, expected 1 or 2"):
+    with pytest.raises(TransferError, match="transfer checkpoint version 7, expected 1, 2 or 3"):
         load_transfer_checkpoint(tmp_path / "v7.pt")
 
 
@@ -423,3 +433,79 @@ def test_a_run_of_another_rule_labels_a_stream_as_predict_does(transfer_run, rul
     stream = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps), statistics=VideoStatistics.of(raw),
                             lookahead=int(10 * cache.fps))
     assert np.array_equal(_stream_labels(stream, cache)[1], offline)
+
+
+# ----------------------------------------------------------------------------- the lane ahead
+
+
+def test_the_lane_ahead_view_is_the_lower_middle_of_the_frame_scaled_back() -> None:
+    frames = np.zeros((2, 10, 10, 3), np.uint8)
+    frames[:, 4:, 2:8] = 200  # exactly AHEAD_CROP of a 10 x 10 frame: columns 2..7, rows 4..9
+    frames[1, 4:, 2:8, 0] = 50
+    view = lane_ahead_view(frames)
+    assert view.shape == frames.shape and view.dtype == np.uint8
+    assert (view[0] == 200).all() and (view[1, ..., 0] == 50).all() and (view[1, ..., 1:] == 200).all()
+    assert AHEAD_CROP == (0.2, 0.8, 0.4, 1.0)
+    with pytest.raises(ValueError, match=r"expected uint8 \(N, H, W, 3\) RGB frames"):
+        lane_ahead_view(frames[0])
+
+
+def test_a_run_that_looks_ahead_projects_each_view_on_its_own_axes_with_the_weight() -> None:
+    raw, ahead = _raw(seed=0), _raw(seed=1).appearance
+    anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
+    frame_only = fit_transfer(raw, anchors, TransferConfig(components=4), fps=1.0)
+    lane_only = fit_transfer(RawFeatures(ahead, raw.motion, 1), anchors, TransferConfig(components=4), fps=1.0)
+    both = fit_transfer(with_ahead(raw, ahead), anchors, TransferConfig(components=4, ahead_weight=2.0), fps=1.0)
+    assert both.space.axes.shape == (24, 8) and both.space.dim == 10
+    assert np.allclose(both.space.axes[:12, :4], frame_only.space.axes) and not both.space.axes[:12, 4:].any()
+    assert np.allclose(both.space.axes[12:, 4:], 2.0 * lane_only.space.axes) and not both.space.axes[12:, :4].any()
+    v = both.space.vectors(with_ahead(raw, ahead).appearance, raw.motion)
+    expected = np.concatenate([frame_only.space.vectors(raw.appearance, raw.motion)[:, :4],
+                               2.0 * lane_only.space.vectors(ahead, raw.motion)[:, :4],
+                               frame_only.space.vectors(raw.appearance, raw.motion)[:, 4:]], axis=1)
+    assert np.allclose(v, expected, atol=1e-5)
+    assert both.gate == frame_only.gate  # the motion decides the gate either way
+
+
+def test_a_run_that_looks_ahead_needs_both_views_and_says_so() -> None:
+    raw = _raw()
+    anchors = [Anchor(0, "TR"), Anchor(5, "SR")]
+    with pytest.raises(TransferError, match="ahead_weight must be >= 0"):
+        TransferConfig(ahead_weight=-1.0)
+    with pytest.raises(TransferError, match=r"expected \(30, 12\) like the appearance, got \(29, 12\)"):
+        with_ahead(raw, raw.appearance[:29])
+    odd = RawFeatures(raw.appearance[:, :11], raw.motion, 1)
+    with pytest.raises(TransferError, match="needs the frame's and the lane ahead's appearance side by side"):
+        fit_transfer(odd, anchors, TransferConfig(components=4, ahead_weight=1.0), fps=1.0)
+    model = fit_transfer(with_ahead(raw, raw.appearance), anchors, TransferConfig(components=4, ahead_weight=1.0), fps=1.0)
+    with pytest.raises(TransferError, match=r"embeds 24 columns of appearance, the features have 12 \(it looks at the lane"):
+        model.embed(raw)
+
+
+def test_a_run_that_looks_ahead_round_trips_through_its_checkpoint(tmp_path) -> None:
+    raw = with_ahead(_raw(), _raw(seed=3).appearance)
+    anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
+    model = fit_transfer(raw, anchors, TransferConfig(components=4, ahead_weight=1.5), fps=1.0)
+    path = save_transfer_checkpoint(tmp_path / "checkpoint.pt", model, anchors, raw.n_frames)
+    loaded = load_transfer_checkpoint(path)
+    assert loaded.config.ahead_weight == 1.5 and np.array_equal(loaded.embed(raw), model.embed(raw))
+
+
+@pytest.mark.slow
+def test_a_run_that_looks_ahead_caches_both_views_and_its_stream_labels_as_predict_does(tmp_path) -> None:
+    with demo_run(tmp_path, "transfer", minutes=0.5, seed=4, ahead_weight=1.0) as (store, data, part1, part2, outcome):
+        run = outcome.run
+        assert run.status == "done" and load_transfer_checkpoint(run.checkpoint_path).config.ahead_weight == 1.0
+        stride = feature_stride(part1.video.fps)
+        plain = pipeline.features_path(data, part1.video, stride)
+        assert plain.exists() and plain.with_name(f"ahead-stride{stride}.npz").exists()
+        assert load_raw_features(plain).appearance.shape[1] == FEATURE_DIM  # runs without the view keep their cache
+        offline = pipeline.predict_video(store, data, run.id, part2.video.id)
+        raw = pipeline.video_features(data, part2.video, ahead=True)
+        assert raw.appearance.shape[1] == 2 * FEATURE_DIM
+        labeler, _, smooth_seconds = pipeline.online_labeler(store, data, run.id)
+        cache = pipeline.video_cache(data, part2.video)
+        stream = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps), statistics=VideoStatistics.of(raw),
+                                lookahead=int(10 * cache.fps))
+        _, labels = _stream_labels(stream, cache)
+        assert np.array_equal(labels, offline)

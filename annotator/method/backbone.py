@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -34,6 +35,10 @@ GRID = 2  # the last block's channels are also averaged over a GRID x GRID grid
 FEATURE_DIM = HEAD_CHANNELS + STAGES[-1][3] * GRID * GRID
 INPUT_SIZE = 224  # the side the weights were trained at; the frame cache's model frames have it
 BN_EPS = 1e-3  # TensorFlow's batch-norm epsilon, which the checkpoint was trained with
+# The lane ahead: the middle 60 % of a model frame's width and its lower 60 % (left, right, top,
+# bottom as fractions), where a vehicle close ahead is; chosen from the camera's geometry (a car
+# 6 m ahead spans about 17 degrees of a 60-degree view), not tuned (docs/method.md section 8).
+AHEAD_CROP = (0.2, 0.8, 0.4, 1.0)
 
 
 class BackboneError(UserError):
@@ -169,4 +174,19 @@ def backbone_features(
         out[start:stop] = model(to_input(frames[start:stop], device)).float().cpu().numpy()
         if progress is not None:
             progress(stop, n)
+    return out
+
+
+def lane_ahead_view(frames: np.ndarray) -> np.ndarray:
+    """uint8 (N, S, S, 3) frames -> their ``AHEAD_CROP`` part scaled back to S x S (bilinear): the
+    backbone's second look, at the lane ahead, for a transfer run with ``ahead_weight`` > 0."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"expected uint8 (N, H, W, 3) RGB frames, got {frames.dtype} {frames.shape}")
+    h, w = frames.shape[1:3]
+    left, right, top, bottom = AHEAD_CROP
+    x0, x1, y0, y1 = int(left * w), int(right * w), int(top * h), int(bottom * h)
+    out = np.empty_like(frames)
+    for i, frame in enumerate(frames):
+        out[i] = cv2.resize(np.ascontiguousarray(frame[y0:y1, x0:x1]), (w, h), interpolation=cv2.INTER_LINEAR)
     return out

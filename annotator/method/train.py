@@ -402,7 +402,8 @@ def read_versioned(path: str | os.PathLike, fmt: str, version: int | tuple[int, 
         raise error(f"{str(path)!r} is not a scenemark {what} checkpoint")
     versions = version if isinstance(version, tuple) else (version,)
     if ckpt.get("version") not in versions:
-        expected = " or ".join(str(v) for v in versions)
+        names = [str(v) for v in versions]
+        expected = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
         raise error(f"{str(path)!r} has {what} checkpoint version {ckpt.get('version')!r}, expected {expected}")
     return ckpt
 

@@ -18,6 +18,11 @@ the threshold decides that category alone and the centroids decide among the oth
 anchors, and its fit also finds how late the driver marked them (``lag_frames``), so the threshold
 sits where the turns are rather than on the slow tail each late anchor adds (docs/method.md 5d).
 
+With ``TransferConfig.ahead_weight`` > 0 the backbone also looks at the lane ahead
+(``backbone.lane_ahead_view``, ``ahead_appearance``): those columns follow the frame's
+(``with_ahead``), get principal axes of their own, and join the vector times the weight; the
+fitted axes are one block-diagonal matrix, so every reader of them takes both views at once.
+
 The checkpoint (``checkpoint.pt``, atomic) holds the config, the fitted axes and the anchors.
 Why not the paper's trained encoder: on a drive it never saw, the encoders trained from one drive's
 anchors label little better than a constant (issue 14), and they need ~20 minutes of training on
@@ -38,14 +43,14 @@ import torch
 from ..core.anchors import Anchor, reference_labels
 from ..core.atomic import write_atomically
 from ..core.errors import UserError
-from .backbone import FEATURE_DIM, backbone_features, load_backbone
+from .backbone import FEATURE_DIM, backbone_features, lane_ahead_view, load_backbone
 from .labelling import labels_from_scores, smooth_over_time
 from .features import FeatureError, FeatureSpace, interpolate_rows, motion_features, sample_frames, standardise
 from .train import PRECISIONS, autocast_for, read_versioned, save_checkpoint
 
 CHECKPOINT_FORMAT = "scenemark.transfer-checkpoint"
-CHECKPOINT_VERSION = 2  # 2: the motion gate (a version-1 checkpoint reads as one without a gate)
-READABLE_VERSIONS = (1, 2)
+CHECKPOINT_VERSION = 3  # 2: the motion gate (a version-1 checkpoint reads as one without a gate); 3: ahead_weight
+READABLE_VERSIONS = (1, 2, 3)
 FEATURES_VERSION = 1  # bump when raw_features changes, so stale caches are not reused
 
 Progress = Callable[[int, int], None]  # done, total
@@ -110,6 +115,43 @@ def raw_features(
     return RawFeatures(interpolate_rows(picked, appearance, n), motion, int(stride))
 
 
+def ahead_appearance(
+    model_frames: np.ndarray,
+    stride: int,
+    *,
+    progress: Progress | None = None,
+    device: str | torch.device = "cpu",
+    precision: str = "auto",
+) -> np.ndarray:
+    """float32 (N, FEATURE_DIM): the backbone's features of the lane ahead
+    (``backbone.lane_ahead_view``) at the frames ``raw_features`` looks at, filled in for every
+    frame as its appearance is. A run with ``ahead_weight`` > 0 takes them beside the appearance
+    (``with_ahead``)."""
+    n = int(model_frames.shape[0])
+    picked = sample_frames(n, stride)
+    backbone = load_backbone(device)
+    rows = np.empty((len(picked), FEATURE_DIM), np.float32)
+    batch = 32
+    for start in range(0, len(picked), batch):
+        chosen = picked[start:start + batch]
+        with autocast_for(torch.device(device), precision):
+            rows[start:start + len(chosen)] = backbone_features(backbone, lane_ahead_view(np.asarray(model_frames[chosen])),
+                                                                device=device)
+        if progress is not None:
+            progress(start + len(chosen), len(picked))
+    return interpolate_rows(picked, rows, n)
+
+
+def with_ahead(raw: RawFeatures, ahead: np.ndarray) -> RawFeatures:
+    """``raw`` with the lane-ahead features (``ahead_appearance``: one row per frame, as many
+    columns as its appearance) after its appearance columns: what a run with ``ahead_weight`` > 0
+    fits and embeds."""
+    ahead = np.asarray(ahead, dtype=np.float32)
+    if ahead.shape != raw.appearance.shape:
+        raise TransferError(f"lane-ahead features: expected {raw.appearance.shape} like the appearance, got {ahead.shape}")
+    return RawFeatures(np.concatenate([raw.appearance, ahead], axis=1), raw.motion, raw.stride)
+
+
 def save_raw_features(path: str | os.PathLike, raw: RawFeatures) -> Path:
     """The raw features as .npz, written atomically."""
     return write_atomically(Path(path), lambda f: np.savez(
@@ -127,6 +169,22 @@ def load_raw_features(path: str | os.PathLike) -> RawFeatures | None:
         return None
 
 
+def save_ahead_features(path: str | os.PathLike, rows: np.ndarray) -> Path:
+    """The lane-ahead features (``ahead_appearance``) as .npz, written atomically."""
+    return write_atomically(Path(path), lambda f: np.savez(f, version=FEATURES_VERSION, ahead=np.asarray(rows, np.float32)))
+
+
+def load_ahead_features(path: str | os.PathLike) -> np.ndarray | None:
+    """Features saved by ``save_ahead_features``; None when absent or of another version (recompute)."""
+    try:
+        with np.load(path) as f:
+            if int(f["version"]) != FEATURES_VERSION:
+                return None
+            return f["ahead"]
+    except (OSError, KeyError, ValueError):
+        return None
+
+
 @dataclass(frozen=True)
 class TransferConfig:
     """What a transfer run fits (stored in its checkpoint)."""
@@ -136,6 +194,7 @@ class TransferConfig:
     precision: str = "auto"  # the backbone's: bf16 where the CPU has it fast (train.resolve_precision), else fp32
     motion_gate: float = 0.9  # training balanced accuracy a |heading rate| threshold needs to decide a category; > 1: never
     gate_max_lag_s: float = 1.5  # the gate's fit tries the anchors moved up to this much earlier (a driver marks late); 0: as marked
+    ahead_weight: float = 0.0  # > 0: a second look at the lane ahead (backbone.lane_ahead_view), its own axes, this weight
 
     def __post_init__(self) -> None:
         if not 0 <= self.motion_gate:
@@ -147,6 +206,8 @@ class TransferConfig:
             raise TransferError(f"TransferConfig.gate_max_lag_s must be 0..10 seconds, got {self.gate_max_lag_s!r}")
         if not self.motion_weight >= 0:
             raise TransferError(f"TransferConfig.motion_weight must be >= 0, got {self.motion_weight!r}")
+        if not self.ahead_weight >= 0:
+            raise TransferError(f"TransferConfig.ahead_weight must be >= 0 (0: no look at the lane ahead), got {self.ahead_weight!r}")
         if self.precision not in PRECISIONS:
             raise TransferError(f"TransferConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
 
@@ -254,6 +315,10 @@ class TransferModel:
 
     def embed(self, raw: RawFeatures) -> np.ndarray:
         """Unit vectors (N, dim) float32 of a video, comparable with those of the training video."""
+        if raw.appearance.shape[1] != self.space.axes.shape[0]:
+            raise TransferError(f"the run embeds {self.space.axes.shape[0]} columns of appearance, the features have "
+                                f"{raw.appearance.shape[1]}" + (" (it looks at the lane ahead too: with_ahead)"
+                                                                if self.config.ahead_weight > 0 else ""))
         return unit_rows(self.space.vectors(raw.appearance, raw.motion))
 
 
@@ -294,10 +359,25 @@ def fit_transfer_on(videos: Sequence[tuple[RawFeatures, Sequence[Anchor], float]
         appearance = videos[0][0].appearance
     else:
         appearance = np.concatenate([standardise(raw.appearance) for raw, _, _ in videos])
-    components = min(config.components, appearance.shape[0] - 1, appearance.shape[1])
+    width = appearance.shape[1]
+    if config.ahead_weight > 0 and width % 2:
+        raise TransferError(f"a run with ahead_weight > 0 needs the frame's and the lane ahead's appearance side by side "
+                            f"(with_ahead), got {width} columns")
+    frame_width = width // 2 if config.ahead_weight > 0 else width
+    components = min(config.components, appearance.shape[0] - 1, frame_width)
     max_lag = int(round(config.gate_max_lag_s * videos[0][2]))
     gate = fit_motion_gate_on([(raw.motion, anchors, fps) for raw, anchors, fps in videos], config.motion_gate, max_lag)
-    return TransferModel(config, FeatureSpace.fit(appearance, components, config.motion_weight), gate)
+    space = FeatureSpace.fit(appearance[:, :frame_width], components, config.motion_weight)
+    if config.ahead_weight > 0:
+        # Its own principal axes, so the frame's larger variance does not decide what of the lane
+        # ahead is kept; one block-diagonal matrix, so every reader of `axes` (the stream too)
+        # projects both at once: [frame axes, weight x lane-ahead axes, motion].
+        ahead = FeatureSpace.fit(appearance[:, frame_width:], components, config.motion_weight).axes
+        axes = np.zeros((width, space.axes.shape[1] + ahead.shape[1]))
+        axes[:frame_width, :space.axes.shape[1]] = space.axes
+        axes[frame_width:, space.axes.shape[1]:] = config.ahead_weight * ahead
+        space = FeatureSpace(axes, space.motion_weight)
+    return TransferModel(config, space, gate)
 
 
 def save_transfer_checkpoint(path: str | os.PathLike, model: TransferModel, anchors: Sequence[Anchor],

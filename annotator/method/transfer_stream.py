@@ -34,7 +34,7 @@ import torch
 
 from ..core.errors import UserError
 from ..odometry.visual import SPEED_MEDIAN_STEPS, OdometryStep, OdometryStream, track_from_steps
-from .backbone import EfficientNetLite0, backbone_features, load_backbone
+from .backbone import EfficientNetLite0, backbone_features, lane_ahead_view, load_backbone
 from .features import MOTION_WINDOW_SECONDS, TURN_RATE_SCALE, feature_stride, motion_features
 from .ds import DEFAULT_BINS, UnitEmbeddings, unit_embeddings
 from .labelling import RULES, StreamSmoother, frame_scores
@@ -270,7 +270,10 @@ class TransferStream:
     def _backbone_row(self, frame: int, model_frame: np.ndarray) -> None:
         with torch.inference_mode(), autocast_for(self._device, self._precision):
             # A copy: cached model frames are read-only maps, which torch will not wrap.
-            row = backbone_features(self._backbone, np.array(model_frame[None]), device=self._device)[0]
+            pixels = np.array(model_frame[None])
+            row = backbone_features(self._backbone, pixels, device=self._device)[0]
+            if self.model.config.ahead_weight > 0:  # the run looks at the lane ahead too, as offline (with_ahead)
+                row = np.concatenate([row, backbone_features(self._backbone, lane_ahead_view(pixels), device=self._device)[0]])
         self._appearance.append((frame, row))
         self._running.add_row(row.astype(np.float64))
 

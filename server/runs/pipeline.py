@@ -7,6 +7,7 @@ odometry features (annotator.method.transfer) and embeds with that. Everything a
 prediction needs lives in the run folder:
 
     cache/<fingerprint>/features-strideS.npz  a video's transfer features (any run reuses them)
+    cache/<fingerprint>/ahead-strideS.npz     its lane-ahead features (runs with ahead_weight > 0)
     runs/run-NNNN/checkpoint.pt           encoder (atomic, written every epoch), or the fitted space
     runs/run-NNNN/embeddings-vVVV.npy     z of every frame of video VVV (training video first)
     runs/run-NNNN/profiles.npz            scp(c) rows, class centroids, typical frames, codes,
@@ -67,14 +68,18 @@ from annotator.method.transfer import (
     RawFeatures,
     TransferConfig,
     TransferModel,
+    ahead_appearance,
     anchors_moved_earlier,
     fit_transfer_on,
     gated_labels,
+    load_ahead_features,
     load_raw_features,
     load_transfer_checkpoint,
     raw_features,
+    save_ahead_features,
     save_raw_features,
     save_transfer_checkpoint,
+    with_ahead,
 )
 from store import Run, Store, Video
 
@@ -503,19 +508,28 @@ def features_path(data: DataDir, video: Video, stride: int) -> Path:
 
 def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
                    progress: FrameProgress | None = None, device: str | None = None,
-                   precision: str = "auto") -> RawFeatures:
+                   precision: str = "auto", ahead: bool = False) -> RawFeatures:
     """The backbone and odometry features of every frame of ``video``, computed once and cached
-    (whatever the precision asked later: bf16 and fp32 features agree to a cosine of 0.999)."""
+    (whatever the precision asked later: bf16 and fp32 features agree to a cosine of 0.999).
+    ``ahead``: with the lane-ahead features after the appearance (a run with ``ahead_weight`` > 0),
+    cached in a file of their own, so the runs without them keep theirs."""
     cache = cache or video_cache(data, video)
     stride = feature_stride(cache.fps)
     path = features_path(data, video, stride)
     raw = load_raw_features(path)
-    if raw is not None and raw.n_frames == cache.n_frames:
+    if raw is None or raw.n_frames != cache.n_frames:
+        raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress, device=resolve_device(device),
+                           precision=precision)
+        save_raw_features(path, raw)
+    if not ahead:
         return raw
-    raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress, device=resolve_device(device),
-                       precision=precision)
-    save_raw_features(path, raw)
-    return raw
+    ahead_path = path.with_name(f"ahead-stride{stride}.npz")
+    rows = load_ahead_features(ahead_path)
+    if rows is None or rows.shape[0] != cache.n_frames:
+        rows = ahead_appearance(cache.model_frames, stride, progress=progress, device=resolve_device(device),
+                                precision=precision)
+        save_ahead_features(ahead_path, rows)
+    return with_ahead(raw, rows)
 
 
 def _fit_transfer_run(data: DataDir, training: TrainingSet, config: TransferConfig, out_dir: Path, hooks: RunHooks,
@@ -526,7 +540,8 @@ def _fit_transfer_run(data: DataDir, training: TrainingSet, config: TransferConf
     hooks.say("features")
     raws = []
     for video, cache in zip(training.videos, training.caches):
-        raws.append(video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision))
+        raws.append(video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision,
+                                   ahead=config.ahead_weight > 0))
         if hooks.should_stop is not None and hooks.should_stop():
             return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), [], None, []
     hooks.say("fitting")
@@ -642,9 +657,15 @@ class RunModel:
         from the cache when None), an encoder run embeds the model frames; motion is None unless
         the run's gate needs it."""
         if self.transfer is not None:
-            raw = features if features is not None else raw_features(
-                cache.model_frames, cache, cache.fps, feature_stride(cache.fps), progress=progress,
-                device=resolve_device(device), precision=self.transfer.config.precision)
+            config = self.transfer.config
+            raw = features
+            if raw is None:
+                stride = feature_stride(cache.fps)
+                raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress,
+                                   device=resolve_device(device), precision=config.precision)
+                if config.ahead_weight > 0:
+                    raw = with_ahead(raw, ahead_appearance(cache.model_frames, stride, device=resolve_device(device),
+                                                           precision=config.precision))
             return self.transfer.embed(raw), (raw.motion if self.transfer.gate is not None else None)
         model = encoder_from_weights(self.encoder, device=device)
         return embed_frames(model, cache.model_frames, progress=progress, device=device,
@@ -764,7 +785,8 @@ def video_embeddings(
     cache = video_cache(data, video)
     if run.preset == TRANSFER_PRESET:  # as execute_run decides; the checkpoint's own format says the same
         model = load_transfer_checkpoint(run.checkpoint_path)
-        z = model.embed(video_features(data, video, cache, progress=progress, device=device, precision=model.config.precision))
+        z = model.embed(video_features(data, video, cache, progress=progress, device=device, precision=model.config.precision,
+                                       ahead=model.config.ahead_weight > 0))
     else:
         model = load_model(run.checkpoint_path, device=device)
         mirror = load_profiles(profiles_path(data, run.id)).mirror_average
