@@ -94,15 +94,8 @@ def raw_features(
 
     n = int(model_frames.shape[0])
     picked = sample_frames(n, stride)
-    backbone = load_backbone(device)
-    appearance = np.empty((len(picked), FEATURE_DIM), np.float32)
-    batch = 32
-    for start in range(0, len(picked), batch):
-        rows = picked[start:start + batch]
-        with autocast_for(torch.device(device), precision):
-            appearance[start:start + len(rows)] = backbone_features(backbone, np.asarray(model_frames[rows]), device=device)
-        if progress is not None:
-            progress(start + len(rows), len(picked) + n)
+    appearance = _backbone_rows(model_frames, picked, None, device, precision,
+                                None if progress is None else (lambda done: progress(done, len(picked) + n)))
 
     def odometry_progress(done: int, total: int | None) -> None:
         if progress is not None:
@@ -129,17 +122,25 @@ def ahead_appearance(
     (``with_ahead``)."""
     n = int(model_frames.shape[0])
     picked = sample_frames(n, stride)
+    rows = _backbone_rows(model_frames, picked, lane_ahead_view, device, precision,
+                          None if progress is None else (lambda done: progress(done, len(picked))))
+    return interpolate_rows(picked, rows, n)
+
+
+def _backbone_rows(model_frames: np.ndarray, picked: np.ndarray, view: Callable[[np.ndarray], np.ndarray] | None,
+                   device: str | torch.device, precision: str, done: Callable[[int], None] | None) -> np.ndarray:
+    """(len(picked), FEATURE_DIM) backbone features of the ``picked`` model frames (through ``view``
+    first, if given), 32 frames read at a time; ``done(frames so far)`` after each batch."""
     backbone = load_backbone(device)
-    rows = np.empty((len(picked), FEATURE_DIM), np.float32)
+    out = np.empty((len(picked), FEATURE_DIM), np.float32)
     batch = 32
     for start in range(0, len(picked), batch):
-        chosen = picked[start:start + batch]
+        frames = np.asarray(model_frames[picked[start:start + batch]])
         with autocast_for(torch.device(device), precision):
-            rows[start:start + len(chosen)] = backbone_features(backbone, lane_ahead_view(np.asarray(model_frames[chosen])),
-                                                                device=device)
-        if progress is not None:
-            progress(start + len(chosen), len(picked))
-    return interpolate_rows(picked, rows, n)
+            out[start:start + len(frames)] = backbone_features(backbone, frames if view is None else view(frames), device=device)
+        if done is not None:
+            done(start + len(frames))
+    return out
 
 
 def with_ahead(raw: RawFeatures, ahead: np.ndarray) -> RawFeatures:
