@@ -43,14 +43,17 @@ from annotator.core.machine import cpu_description, machine_line
 BINS, CATEGORIES = 50, 3
 
 
-def transfer_speed(video: Path, frames: int) -> dict:
-    """A transfer run's stream over ``frames`` frames of ``video``, fitted space and centroids random."""
+def transfer_speed(video: Path, frames: int, ahead_weight: float = 0.0) -> dict:
+    """A transfer run's stream over ``frames`` frames of ``video``, fitted space and centroids random;
+    ``ahead_weight`` > 0: one that also looks at the lane ahead (two backbone passes a looked-at frame)."""
     rng = np.random.default_rng(0)
-    components = TransferConfig().components
-    space = FeatureSpace(rng.normal(size=(FEATURE_DIM, components)) / np.sqrt(FEATURE_DIM), TransferConfig().motion_weight)
+    config = TransferConfig(ahead_weight=ahead_weight)
+    views = 2 if ahead_weight > 0 else 1
+    width, components = views * FEATURE_DIM, views * config.components
+    space = FeatureSpace(rng.normal(size=(width, components)) / np.sqrt(width), config.motion_weight)
     centroids = rng.normal(size=(CATEGORIES, space.dim))
     centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
-    labeler = TransferLabeler(TransferModel(TransferConfig(), space), centroids, ("SR", "TR", "AT"))
+    labeler = TransferLabeler(TransferModel(config, space), centroids, ("SR", "TR", "AT"))
     window = smoothing_window(profile_config_for("transfer").smooth_seconds, 30.0)
     list(label_stream(labeler.stream(30.0, window), itertools.islice(file_stream_frames(str(video)), 10)))  # warm-up
     stream = labeler.stream(30.0, window)
@@ -96,6 +99,7 @@ def main() -> int:
                                 "smoothing_frames": window, "late_frames": window // 2, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
                                 "label_ms_p95": round(s.label_ms_p95, 1), "decode_wait_ms_p50": round(s.wait_ms_p50, 2)}
     out["presets"]["transfer"] = transfer_speed(video, args.frames)
+    out["presets"]["transfer, ahead_weight=1"] = transfer_speed(video, args.frames, ahead_weight=1.0)
     out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
     if not args.json:
         print(machine_line(out["cpu"]))
