@@ -64,7 +64,7 @@ class TransferError(UserError):
 class RawFeatures:
     """A video's anchor-independent features, one row per frame."""
 
-    appearance: np.ndarray  # (N, FEATURE_DIM) float32
+    appearance: np.ndarray  # (N, FEATURE_DIM) float32; (N, 2 * FEATURE_DIM) with the lane ahead after it (with_ahead)
     motion: np.ndarray  # (N, 2) float32: heading rate (deg/s, left positive), speed (odometry units/s)
     stride: int  # the backbone and odometry looked at every stride-th frame
 
