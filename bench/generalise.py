@@ -12,6 +12,9 @@ Three groups of drives, each scored per preset and per new drive against its tru
 - ``held-out``: four more MetaDrive drives (``METADRIVE_HELD_OUT``), kept out of every choice
   made on the ``metadrive`` drives: one transfer run trained on all of those labels only these.
   A setting chosen on the ``metadrive`` group is checked here once, and not chosen here.
+- ``held-out-2``: three more (``METADRIVE_HELD_OUT_2``), recorded after the ``held-out`` four had
+  been looked at for the lane-ahead option, so that its default is decided on drives no choice
+  has seen; trained and labelled as ``held-out`` is.
 - ``synth``: the project's synthetic demo drives (part I trains, part II is new; both are the
   same generated world, so this group says less than the others).
 - ``real``: real dashcam clips from ../shared/data with anchors marked by eye
@@ -37,7 +40,7 @@ it, each MetaDrive drive's row also gives the "in-view labeller": the recorder's
 that clause (``in_view_labels``), scored as a run's labels are. It is what a labeller right
 about everything the camera shows, and calling AT for nothing else, would score on that drive.
 
-    python bench/generalise.py [--presets fast,paper] [--groups metadrive,held-out,synth,real] [--steps N]
+    python bench/generalise.py [--presets fast,paper] [--groups metadrive,held-out,held-out-2,synth,real] [--steps N]
                                [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
                                [--keep DIR] [--online] [--at-rule recorder|ahead] [--rule RULE] [--json]
 """
@@ -104,6 +107,14 @@ METADRIVE_HELD_OUT = (
     ("md_s114", "CSOSXTS", 114, 0.4, 1200),
     ("md_s115", "SXCSOSCS", 115, 0.8, 1200),
 )
+# Recorded 2026-12-24, after every choice above and after the held-out four had been looked at for
+# the lane-ahead option (method.md 8): ``--groups held-out-2`` labels these as ``held-out`` does.
+METADRIVE_HELD_OUT_2 = (
+    ("md_s116", "SXSTCOS", 116, 0.6, 1200),
+    ("md_s117", "CSCXSTS", 117, 0.7, 1200),
+    ("md_s118", "STXSCSO", 118, 0.5, 1200),
+)
+HELD_OUT_GROUPS = {"held-out": METADRIVE_HELD_OUT, "held-out-2": METADRIVE_HELD_OUT_2}
 REAL_TRAIN = ("dad/dad_000478.mp4", "dad/dad_000487.mp4", "dad/dad_000493.mp4")
 REAL_NEW = ("dad/dad_000512.mp4", "dad/dad_000528.mp4", "nuscenes/nuscenes_boston_a", "udacity/solidWhiteRight.mp4",
             "udacity/test_video.mp4")
@@ -680,9 +691,9 @@ def main() -> int:
                                                      args.rule))
                     continue
                 train, new = split_training_drive(drives, args.train)
-            elif group == "held-out":
+            elif group in HELD_OUT_GROUPS:
                 drives = metadrive_drives(log, args.at_rule)
-                held = None if drives is None else metadrive_drives(log, args.at_rule, METADRIVE_HELD_OUT, with_dev=False)
+                held = None if drives is None else metadrive_drives(log, args.at_rule, HELD_OUT_GROUPS[group], with_dev=False)
                 if held is None:
                     report["groups"][group] = {"skipped": True}
                     continue
@@ -696,7 +707,7 @@ def main() -> int:
                     continue
                 train, new = found
             else:
-                raise SystemExit(f"--groups: {group!r}: expected some of metadrive, held-out, synth, real")
+                raise SystemExit(f"--groups: {group!r}: expected some of metadrive, held-out, held-out-2, synth, real")
             report["groups"][group] = run_group(store, data, group, train, new, presets, args.steps, overrides, log, args.online,
                                                 args.rule)
     if args.json:

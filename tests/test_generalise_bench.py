@@ -72,7 +72,7 @@ def test_held_out_clips_are_never_named() -> None:
         assert clip not in text.replace("000540-000617", "")
 
 
-@pytest.mark.parametrize("name", [d[0] for d in (*generalise.METADRIVE_DRIVES, *generalise.METADRIVE_HELD_OUT)])
+@pytest.mark.parametrize("name", [d[0] for d in (*generalise.METADRIVE_DRIVES, *generalise.METADRIVE_HELD_OUT, *generalise.METADRIVE_HELD_OUT_2)])
 def test_the_metadrive_drives_are_committed_with_truth_and_anchors(name: str) -> None:
     video, truth, anchors = generalise.metadrive_drive_files(name)
     assert video.parent == generalise.DRIVES  # committed, so every session scores the same drives
@@ -132,7 +132,7 @@ def test_simulated_anchors_come_3_to_6_frames_after_each_change() -> None:
     assert generalise.simulated_anchors(labels, seed=0) == anchors  # seeded
 
 
-@pytest.mark.parametrize("name", [d[0] for d in (*generalise.METADRIVE_DRIVES, *generalise.METADRIVE_HELD_OUT)])
+@pytest.mark.parametrize("name", [d[0] for d in (*generalise.METADRIVE_DRIVES, *generalise.METADRIVE_HELD_OUT, *generalise.METADRIVE_HELD_OUT_2)])
 def test_recorder_labels_reproduce_each_committed_drive(name: str) -> None:
     import csv
 
@@ -143,8 +143,8 @@ def test_recorder_labels_reproduce_each_committed_drive(name: str) -> None:
     committed = generalise.read_truth_csv(truth)
     differ = sum(a != b for a, b in zip(labels, committed))
     # the recorder breaks the filter's ties in Python's set order: 2 frames of md_s102, 4 of
-    # md_s108, 2 of md_s112 and 1 of md_s115 differ
-    assert differ == {"md_s102": 2, "md_s108": 4, "md_s112": 2, "md_s115": 1}.get(name, 0)
+    # md_s108, 2 of md_s112, 1 of md_s115, 2 of md_s116 and 4 of md_s117 differ
+    assert differ == {"md_s102": 2, "md_s108": 4, "md_s112": 2, "md_s115": 1, "md_s116": 2, "md_s117": 4}.get(name, 0)
     if differ == 0:
         seed = json.loads(anchors.read_text())["seed"]
         assert generalise.simulated_anchors(labels, seed) == generalise.read_drive_anchors(anchors)
@@ -261,12 +261,15 @@ def test_a_drives_row_shows_its_in_view_labeller() -> None:
     assert "in-view labeller  88.2 /  93.7, run wrong in / out of view 15.3 / 11.8 % (0 of 141 out of view right)" in text
 
 
-def test_the_held_out_drives_are_apart_from_every_drive_that_trains() -> None:
-    held = generalise.metadrive_drives(lambda _: None, table=generalise.METADRIVE_HELD_OUT, with_dev=False)
+@pytest.mark.parametrize("group", sorted(generalise.HELD_OUT_GROUPS))
+def test_the_held_out_drives_are_apart_from_every_drive_that_trains(group: str) -> None:
+    table = generalise.HELD_OUT_GROUPS[group]
+    held = generalise.metadrive_drives(lambda _: None, table=table, with_dev=False)
     trains = generalise.metadrive_drives(lambda _: None)
-    assert [d.name for d in held] == [d[0] for d in generalise.METADRIVE_HELD_OUT]
+    assert [d.name for d in held] == [d[0] for d in table]
     assert not {d.name for d in held} & {d.name for d in trains}
-    assert not {d[2] for d in generalise.METADRIVE_HELD_OUT} & {d[2] for d in generalise.METADRIVE_DRIVES}  # seeds
+    others = [t for g, t in generalise.HELD_OUT_GROUPS.items() if g != group]
+    assert not {d[2] for d in table} & {d[2] for t in (generalise.METADRIVE_DRIVES, *others) for d in t}  # seeds
     assert all(d.in_view is not None and d.at_ahead is not None for d in held)
 
 
