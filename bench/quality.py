@@ -92,7 +92,10 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--preset", default="fast", choices=pipeline.PRESETS)
+    # The transfer preset trains no encoder, so the rules compared here on one encoder's embeddings do
+    # not apply: `bench/generalise.py --presets transfer --groups synth` scores it on the same drives.
+    ap.add_argument("--preset", default="fast", choices=[p for p in pipeline.PRESETS if p != pipeline.TRANSFER_PRESET],
+                    help="an encoder preset (for transfer: bench/generalise.py --presets transfer --groups synth)")
     ap.add_argument("--steps", type=int, help="override the preset's training steps")
     ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
     ap.add_argument("--delta-seconds", type=float, help="training window length delta in seconds (overrides the preset's)")

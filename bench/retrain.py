@@ -6,7 +6,10 @@ meanwhile measure slider -> frame on the page while the worker trains.
 
 Drives the page's own handles in-process (the same callbacks a browser fires). Prints seconds from
 the press to the prediction strip being shown, split into the job's stages, and the slider ->
-frame latency p50/p95 while training. Targets: <= 300 s on this 2-core CPU; p95 <= 100 ms.
+frame latency p50/p95 while training, for two presses: the first on a freshly ingested video
+(a transfer run computes the video's features then), and a second after one more anchor, as
+in a driver's next round (the features come from the cache). Targets, each press: <= 300 s on
+this 2-core CPU; p95 <= 100 ms.
 ``--preset auto`` (the default) presses Train with the page's own default, the machine's choice
 (server.runs.pipeline.choose_preset: fast with AMX or a GPU, transfer elsewhere).
 """
@@ -37,6 +40,35 @@ from annotator.core.machine import cpu_description, machine_line
 TARGET_S, TARGET_SCRUB_P95_MS = 300.0, 100.0
 
 
+def press_train(app: AnnotatorApp, page, video, rng: random.Random) -> dict:
+    """Press the page's Train and scrub every 0.2 s until the new run's predictions are on screen:
+    seconds from the press, when each stage of the job began, and slider -> frame latencies."""
+    before = {r.id for r in app.store.list_runs(video.id)}
+    review = page.panels["review"]
+    t0 = time.perf_counter()
+    page.buttons["Train"].value = True
+    latencies, stages = [], {}
+    while True:
+        run = page.review_run
+        if run is not None and run.id not in before and review.data is not None:
+            break
+        job = app.jobs.active_job(video.id)
+        if job is not None and job.stage:
+            stages.setdefault(job.stage, round(time.perf_counter() - t0, 1))
+        # Scrub while the worker trains: slider message -> frame shown, in this process.
+        t = time.perf_counter()
+        page.player.slider.value = rng.randrange(video.frame_count)
+        page.wait_shown()
+        latencies.append((time.perf_counter() - t) * 1e3)
+        time.sleep(0.2)
+        if time.perf_counter() - t0 > 3600:
+            raise SystemExit("no predictions after an hour")
+    lat = np.array(latencies)
+    return {"seconds_to_predictions_on_screen": round(time.perf_counter() - t0, 1), "stage_started_at_s": stages,
+            "scrub_while_training_ms": {"n": len(lat), "p50": round(float(np.percentile(lat, 50)), 1),
+                                        "p95": round(float(np.percentile(lat, 95)), 1)}}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=3.0)
@@ -49,6 +81,9 @@ def main() -> int:
     ap.add_argument("--keep", help="data folder to use and keep (default: a temporary one)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    report_to = sys.stdout
+    if args.json:
+        sys.stdout = sys.stderr  # viser's banner and the demo's progress must not come before the JSON
     tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-retrain-")
     data = DataDir(Path(args.keep or tmp.name) / "scenemark.db")
     store = open_store(data.db)
@@ -67,54 +102,44 @@ def main() -> int:
     try:
         page = app.open_session(app.server.gui, None)
         page.wait_shown()
-        before = {r.id for r in store.list_runs(part1.video.id)}
         review = page.panels["review"]
         if args.preset != pipeline.AUTO_PRESET:
             review.handles.preset.value = args.preset
         out["preset"] = review.handles.preset.value
-        t0 = time.perf_counter()
-        page.buttons["Train"].value = True
-        latencies, stages, rng = [], {}, random.Random(0)
-        while True:
-            run = page.review_run
-            if run is not None and run.id not in before and review.data is not None:
-                break
-            job = app.jobs.active_job(part1.video.id)
-            if job is not None and job.stage:
-                stages.setdefault(job.stage, round(time.perf_counter() - t0, 1))
-            # Scrub while the worker trains: slider message -> frame shown, in this process.
-            frame = rng.randrange(part1.video.frame_count)
-            t = time.perf_counter()
-            page.player.slider.value = frame
-            page.wait_shown()
-            latencies.append((time.perf_counter() - t) * 1e3)
-            time.sleep(0.2)
-            if time.perf_counter() - t0 > 3600:
-                raise SystemExit("no predictions after an hour")
-        out["seconds_to_predictions_on_screen"] = round(time.perf_counter() - t0, 1)
-        out["stage_started_at_s"] = stages
-        lat = np.array(latencies)
-        out["scrub_while_training_ms"] = {"n": len(lat), "p50": round(float(np.percentile(lat, 50)), 1),
-                                          "p95": round(float(np.percentile(lat, 95)), 1)}
+        first = press_train(app, page, part1.video, random.Random(0))
+        out.update(first)  # the first press computes the video's features; they are cached for every later one
+        # A driver's next round: one more anchor (the middle of the longest segment, its own label, so
+        # the reference does not change), then Train again; the features are read from the cache now.
+        anchors = store.anchors(part1.video.id)
+        ends = [*(a.frame for a in anchors[1:]), part1.video.frame_count]
+        longest = max(range(len(anchors)), key=lambda i: ends[i] - anchors[i].frame)
+        page.player.slider.value = (anchors[longest].frame + ends[longest]) // 2
+        page.wait_shown()
+        page.panels["anchors"].drop_anchor(anchors[longest].label)
+        while app.jobs.active_job(part1.video.id) is not None:  # the first job may still be closing
+            time.sleep(0.1)
+        out["second_press"] = press_train(app, page, part1.video, random.Random(1))
         out["run"] = page.review_run.id
         out["load_after"] = os.getloadavg()[0]
     finally:
         app.close()
         store.close()
-    out["targets_met"] = {"train_to_screen": out["seconds_to_predictions_on_screen"] <= TARGET_S,
-                          "scrub_p95": out["scrub_while_training_ms"]["p95"] <= TARGET_SCRUB_P95_MS}
+    presses = (out, out["second_press"])
+    out["targets_met"] = {"train_to_screen": all(p["seconds_to_predictions_on_screen"] <= TARGET_S for p in presses),
+                          "scrub_p95": all(p["scrub_while_training_ms"]["p95"] <= TARGET_SCRUB_P95_MS for p in presses)}
     out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
     if not args.json:
         print(machine_line(out["cpu"]))
     if args.json:
-        print(json.dumps(out, indent=2))
+        print(json.dumps(out, indent=2), file=report_to)
     else:
         print(f"demo part I, {out['frames']} frames, {out['preset']} preset (asked: {args.preset}), precision {out['precision']} -> {out['precision_used']} (load {out['load_before']:.1f} -> {out['load_after']:.1f})")
-        print(f"  Train pressed -> predictions on screen: {out['seconds_to_predictions_on_screen']} s "
-              f"(target <= {TARGET_S:.0f} s); stages began at {stages}")
-        s = out["scrub_while_training_ms"]
-        print(f"  slider -> frame while training: p50 {s['p50']} ms, p95 {s['p95']} ms over {s['n']} seeks "
-              f"(target p95 <= {TARGET_SCRUB_P95_MS:.0f} ms)")
+        for name, press in (("first press", out), ("second press, one more anchor", out["second_press"])):
+            print(f"  {name}: Train pressed -> predictions on screen {press['seconds_to_predictions_on_screen']} s "
+                  f"(target <= {TARGET_S:.0f} s); stages began at {press['stage_started_at_s']}")
+            s = press["scrub_while_training_ms"]
+            print(f"    slider -> frame while training: p50 {s['p50']} ms, p95 {s['p95']} ms over {s['n']} seeks "
+                  f"(target p95 <= {TARGET_SCRUB_P95_MS:.0f} ms)")
     return 0
 
 
