@@ -43,12 +43,13 @@ from annotator.core.machine import cpu_description, machine_line
 BINS, CATEGORIES = 50, 3
 
 
-def transfer_speed(video: Path, frames: int, ahead_weight: float = 0.0) -> dict:
+def transfer_speed(video: Path, frames: int, ahead_weight: float | None = None) -> dict:
     """A transfer run's stream over ``frames`` frames of ``video``, fitted space and centroids random;
-    ``ahead_weight`` > 0: one that also looks at the lane ahead (two backbone passes a looked-at frame)."""
+    ``ahead_weight`` (default: the config's) > 0: one that also looks at the lane ahead (two backbone
+    passes a looked-at frame), 0: the frame alone."""
     rng = np.random.default_rng(0)
-    config = TransferConfig(ahead_weight=ahead_weight)
-    views = 2 if ahead_weight > 0 else 1
+    config = TransferConfig() if ahead_weight is None else TransferConfig(ahead_weight=ahead_weight)
+    views = 2 if config.ahead_weight > 0 else 1
     width, components = views * FEATURE_DIM, views * config.components
     space = FeatureSpace(rng.normal(size=(width, components)) / np.sqrt(width), config.motion_weight)
     centroids = rng.normal(size=(CATEGORIES, space.dim))
@@ -98,8 +99,8 @@ def main() -> int:
         out["presets"][name] = {"input": config.input_size, "members": config.members, "rule": profile.rule, "mirror_average": profile.mirror_average,
                                 "smoothing_frames": window, "late_frames": window // 2, "fps": round(s.fps, 1), "label_ms_p50": round(s.label_ms_p50, 1),
                                 "label_ms_p95": round(s.label_ms_p95, 1), "decode_wait_ms_p50": round(s.wait_ms_p50, 2)}
-    out["presets"]["transfer"] = transfer_speed(video, args.frames)
-    out["presets"]["transfer, ahead_weight=1"] = transfer_speed(video, args.frames, ahead_weight=1.0)
+    out["presets"]["transfer"] = transfer_speed(video, args.frames)  # the default: the frame and the lane ahead
+    out["presets"]["transfer, ahead_weight=0"] = transfer_speed(video, args.frames, ahead_weight=0.0)
     out["cpu"] = cpu_description()  # figures from different boxes are never compared blind
     if not args.json:
         print(machine_line(out["cpu"]))

@@ -93,7 +93,8 @@ def _raw(n: int = 30, seed: int = 0) -> RawFeatures:
 def test_a_fitted_run_round_trips_through_its_checkpoint(tmp_path) -> None:
     raw = _raw()
     anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
-    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0, motion_gate=0.75), fps=1.0)
+    model = fit_transfer(raw, anchors, TransferConfig(components=4, motion_weight=2.0, motion_gate=0.75, ahead_weight=0.0),
+                         fps=1.0)
     z = model.embed(raw)
     assert z.shape == (30, 6) and np.allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-6)
     path = save_transfer_checkpoint(tmp_path / "checkpoint.pt", model, anchors, raw.n_frames)
@@ -226,8 +227,12 @@ def test_a_version_1_checkpoint_reads_as_a_run_without_a_gate(tmp_path) -> None:
                "anchors": [[0, "TR"], [5, "SR"]], "n_frames": 30}
     torch.save(payload, tmp_path / "v1.pt")
     old = load_transfer_checkpoint(tmp_path / "v1.pt")
-    assert old.gate is None and old.config.motion_gate == float("inf")
+    assert old.gate is None and old.config.motion_gate == float("inf") and old.config.ahead_weight == 0.0
     assert np.allclose(old.embed(raw), model.embed(raw), atol=1e-6)
+    # A version-2 checkpoint predates the lane-ahead look: whatever the default, it reads without it.
+    torch.save({**payload, "version": 2, "config": {**payload["config"], "motion_gate": 2.0}}, tmp_path / "v2.pt")
+    v2 = load_transfer_checkpoint(tmp_path / "v2.pt").config
+    assert (v2.motion_gate, v2.ahead_weight) == (2.0, 0.0)
     torch.save({**payload, "version": 7}, tmp_path / "v7.pt")
     with pytest.raises(TransferError, match="transfer checkpoint version 7, expected 1, 2 or 3"):
         load_transfer_checkpoint(tmp_path / "v7.pt")
@@ -290,12 +295,16 @@ def test_features_are_computed_once_per_video_and_reused_by_the_next_run(transfe
     path = pipeline.features_path(data, part1.video, feature_stride(part1.video.fps))
     assert path.exists()
     before = path.stat().st_mtime_ns
-    config = pipeline.train_config_for("transfer", part1.video.fps, components=8)
-    run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
-    outcome = pipeline.execute_run(store, data, run.id)
-    assert outcome.run.status == "done" and path.stat().st_mtime_ns == before
-    assert outcome.run.metrics["train_seconds"] < 5  # a fit, no network: seconds even on a slow box
-    assert np.load(outcome.run.embeddings_path).shape[1] == 8 + 2
+    ahead = path.with_name(path.name.replace("features", "ahead"))
+    assert ahead.exists()  # the default run looks at the lane ahead too
+    before = (before, ahead.stat().st_mtime_ns)
+    for weight, width in ((1.0, 2 * 8 + 2), (0.0, 8 + 2)):  # both views, and the frame alone
+        config = pipeline.train_config_for("transfer", part1.video.fps, components=8, ahead_weight=weight)
+        run = pipeline.create_training_run(store, part1.video, "transfer", config, pipeline.profile_config_for("transfer"))
+        outcome = pipeline.execute_run(store, data, run.id)
+        assert outcome.run.status == "done" and (path.stat().st_mtime_ns, ahead.stat().st_mtime_ns) == before
+        assert outcome.run.metrics["train_seconds"] < 5  # a fit, no network: seconds even on a slow box
+        assert np.load(outcome.run.embeddings_path).shape[1] == width
 
 
 @pytest.mark.slow
@@ -332,7 +341,7 @@ def test_a_transfer_stream_given_the_videos_statistics_labels_as_predict_does(tr
     labeler, codes, smooth_seconds = pipeline.online_labeler(store, data, outcome.run.id)
     assert labeler.needs_motion and list(labeler.codes) == list(codes)
     offline = pipeline.predict_video(store, data, outcome.run.id, part2.video.id)
-    raw = pipeline.video_features(data, part2.video)
+    raw = pipeline.video_features(data, part2.video, ahead=True)  # the run looks at the lane ahead (the default)
     cache = pipeline.video_cache(data, part2.video)
     window = smoothing_window(smooth_seconds, cache.fps)
     # Given the video's own statistics and a lookahead long enough for every odometry step, the
@@ -428,7 +437,7 @@ def test_a_run_of_another_rule_labels_a_stream_as_predict_does(transfer_run, rul
     offline = pipeline.predict_video(store, data, run.id, part2.video.id)
     labeler, _, smooth_seconds = pipeline.online_labeler(store, data, run.id)
     assert labeler.rule == rule
-    raw = pipeline.video_features(data, part2.video)
+    raw = pipeline.video_features(data, part2.video, ahead=True)
     cache = pipeline.video_cache(data, part2.video)
     stream = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps), statistics=VideoStatistics.of(raw),
                             lookahead=int(10 * cache.fps))
@@ -453,8 +462,9 @@ def test_the_lane_ahead_view_is_the_lower_middle_of_the_frame_scaled_back() -> N
 def test_a_run_that_looks_ahead_projects_each_view_on_its_own_axes_with_the_weight() -> None:
     raw, ahead = _raw(seed=0), _raw(seed=1).appearance
     anchors = [Anchor(0, "TR"), Anchor(5, "SR"), Anchor(10, "TR")]
-    frame_only = fit_transfer(raw, anchors, TransferConfig(components=4), fps=1.0)
-    lane_only = fit_transfer(RawFeatures(ahead, raw.motion, 1), anchors, TransferConfig(components=4), fps=1.0)
+    alone = TransferConfig(components=4, ahead_weight=0.0)
+    frame_only = fit_transfer(raw, anchors, alone, fps=1.0)
+    lane_only = fit_transfer(RawFeatures(ahead, raw.motion, 1), anchors, alone, fps=1.0)
     both = fit_transfer(with_ahead(raw, ahead), anchors, TransferConfig(components=4, ahead_weight=2.0), fps=1.0)
     assert both.space.axes.shape == (24, 8) and both.space.dim == 10
     assert np.allclose(both.space.axes[:12, :4], frame_only.space.axes) and not both.space.axes[:12, 4:].any()

@@ -158,7 +158,8 @@ def test_a_stream_of_a_few_frames_labels_each_of_them(frames) -> None:
     space = FeatureSpace(rng.normal(size=(FEATURE_DIM, 4)) / 50, 3.0)
     centroids = rng.normal(size=(3, space.dim))
     centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
-    stream = TransferLabeler(TransferModel(TransferConfig(precision="fp32"), space), centroids, ("SR", "TR", "AT")).stream(10.0, 5)
+    stream = TransferLabeler(TransferModel(TransferConfig(precision="fp32", ahead_weight=0.0), space), centroids,
+                            ("SR", "TR", "AT")).stream(10.0, 5)
     got = []
     for _ in range(frames):
         got += stream.push(rng.integers(0, 256, (224, 224, 3), dtype=np.uint8), rng.integers(0, 256, (90, 160), dtype=np.uint8))

@@ -18,7 +18,7 @@ the threshold decides that category alone and the centroids decide among the oth
 anchors, and its fit also finds how late the driver marked them (``lag_frames``), so the threshold
 sits where the turns are rather than on the slow tail each late anchor adds (docs/method.md 5d).
 
-With ``TransferConfig.ahead_weight`` > 0 the backbone also looks at the lane ahead
+With ``TransferConfig.ahead_weight`` > 0 (1, the default) the backbone also looks at the lane ahead
 (``backbone.lane_ahead_view``, ``ahead_appearance``): those columns follow the frame's
 (``with_ahead``), get principal axes of their own, and join the vector times the weight; the
 fitted axes are one block-diagonal matrix, so every reader of them takes both views at once.
@@ -195,7 +195,7 @@ class TransferConfig:
     precision: str = "auto"  # the backbone's: bf16 where the CPU has it fast (train.resolve_precision), else fp32
     motion_gate: float = 0.9  # training balanced accuracy a |heading rate| threshold needs to decide a category; > 1: never
     gate_max_lag_s: float = 1.5  # the gate's fit tries the anchors moved up to this much earlier (a driver marks late); 0: as marked
-    ahead_weight: float = 0.0  # > 0: a second look at the lane ahead (backbone.lane_ahead_view), its own axes, this weight
+    ahead_weight: float = 1.0  # > 0: a second look at the lane ahead (backbone.lane_ahead_view), its own axes, this weight; 0: none
 
     def __post_init__(self) -> None:
         if not 0 <= self.motion_gate:
@@ -407,6 +407,10 @@ def load_transfer_checkpoint(path: str | os.PathLike) -> TransferModel:
     payload = read_versioned(path, CHECKPOINT_FORMAT, READABLE_VERSIONS, "transfer", TransferError)
     space = FeatureSpace(payload["axes"].numpy().astype(np.float64), float(payload["motion_weight"]))
     gate = payload.get("gate")
-    config = payload["config"] if payload["version"] > 1 else {**payload["config"], "motion_gate": float("inf")}
+    config = dict(payload["config"])
+    if payload["version"] < 2:  # before the motion gate: a run without one
+        config["motion_gate"] = float("inf")
+    if payload["version"] < 3:  # before the lane-ahead look: a run without it, whatever today's default
+        config["ahead_weight"] = 0.0
     return TransferModel(TransferConfig(**config), space, None if gate is None else MotionGate(**gate))
 
