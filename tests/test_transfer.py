@@ -295,7 +295,7 @@ def test_features_are_computed_once_per_video_and_reused_by_the_next_run(transfe
     path = pipeline.features_path(data, part1.video, feature_stride(part1.video.fps))
     assert path.exists()
     before = path.stat().st_mtime_ns
-    ahead = path.with_name(path.name.replace("features", "ahead"))
+    ahead = pipeline.ahead_features_path(data, part1.video, feature_stride(part1.video.fps))
     assert ahead.exists()  # the default run looks at the lane ahead too
     before = (before, ahead.stat().st_mtime_ns)
     for weight, width in ((1.0, 2 * 8 + 2), (0.0, 8 + 2)):  # both views, and the frame alone
@@ -502,20 +502,21 @@ def test_a_run_that_looks_ahead_round_trips_through_its_checkpoint(tmp_path) -> 
 
 
 @pytest.mark.slow
-def test_a_run_that_looks_ahead_caches_both_views_and_its_stream_labels_as_predict_does(tmp_path) -> None:
-    with demo_run(tmp_path, "transfer", minutes=0.5, seed=4, ahead_weight=1.0) as (store, data, part1, part2, outcome):
-        run = outcome.run
-        assert run.status == "done" and load_transfer_checkpoint(run.checkpoint_path).config.ahead_weight == 1.0
-        stride = feature_stride(part1.video.fps)
-        plain = pipeline.features_path(data, part1.video, stride)
-        assert plain.exists() and plain.with_name(f"ahead-stride{stride}.npz").exists()
-        assert load_raw_features(plain).appearance.shape[1] == FEATURE_DIM  # runs without the view keep their cache
-        offline = pipeline.predict_video(store, data, run.id, part2.video.id)
-        raw = pipeline.video_features(data, part2.video, ahead=True)
-        assert raw.appearance.shape[1] == 2 * FEATURE_DIM
-        labeler, _, smooth_seconds = pipeline.online_labeler(store, data, run.id)
-        cache = pipeline.video_cache(data, part2.video)
-        stream = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps), statistics=VideoStatistics.of(raw),
-                                lookahead=int(10 * cache.fps))
-        _, labels = _stream_labels(stream, cache)
-        assert np.array_equal(labels, offline)
+def test_a_run_that_looks_ahead_caches_both_views_and_its_stream_labels_as_predict_does(transfer_run) -> None:
+    # The module's run looks at the lane ahead: it is the default (ahead_weight = 1).
+    store, data, part1, part2, outcome = transfer_run
+    run = outcome.run
+    assert run.status == "done" and load_transfer_checkpoint(run.checkpoint_path).config.ahead_weight == 1.0
+    stride = feature_stride(part1.video.fps)
+    plain = pipeline.features_path(data, part1.video, stride)
+    assert plain.exists() and pipeline.ahead_features_path(data, part1.video, stride).exists()
+    assert load_raw_features(plain).appearance.shape[1] == FEATURE_DIM  # runs without the view keep their cache
+    offline = pipeline.predict_video(store, data, run.id, part2.video.id)
+    raw = pipeline.video_features(data, part2.video, ahead=True)
+    assert raw.appearance.shape[1] == 2 * FEATURE_DIM
+    labeler, _, smooth_seconds = pipeline.online_labeler(store, data, run.id)
+    cache = pipeline.video_cache(data, part2.video)
+    stream = labeler.stream(cache.fps, smoothing_window(smooth_seconds, cache.fps), statistics=VideoStatistics.of(raw),
+                            lookahead=int(10 * cache.fps))
+    _, labels = _stream_labels(stream, cache)
+    assert np.array_equal(labels, offline)

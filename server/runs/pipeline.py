@@ -506,6 +506,12 @@ def features_path(data: DataDir, video: Video, stride: int) -> Path:
     return data.cache / video.fingerprint / f"features-stride{stride}.npz"
 
 
+def ahead_features_path(data: DataDir, video: Video, stride: int) -> Path:
+    """Where its lane-ahead features live (a run with ``ahead_weight`` > 0): a file of their own,
+    beside the frame's, so runs without them keep their cache."""
+    return features_path(data, video, stride).with_name(f"ahead-stride{stride}.npz")
+
+
 def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
                    progress: FrameProgress | None = None, device: str | None = None,
                    precision: str = "auto", ahead: bool = False) -> RawFeatures:
@@ -523,7 +529,7 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
         save_raw_features(path, raw)
     if not ahead:
         return raw
-    ahead_path = path.with_name(f"ahead-stride{stride}.npz")
+    ahead_path = ahead_features_path(data, video, stride)
     rows = load_ahead_features(ahead_path)
     if rows is None or rows.shape[0] != cache.n_frames:
         rows = ahead_appearance(cache.model_frames, stride, progress=progress, device=resolve_device(device),
@@ -664,8 +670,8 @@ class RunModel:
                 raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress,
                                    device=resolve_device(device), precision=config.precision)
                 if config.ahead_weight > 0:
-                    raw = with_ahead(raw, ahead_appearance(cache.model_frames, stride, device=resolve_device(device),
-                                                           precision=config.precision))
+                    raw = with_ahead(raw, ahead_appearance(cache.model_frames, stride, progress=progress,
+                                                           device=resolve_device(device), precision=config.precision))
             return self.transfer.embed(raw), (raw.motion if self.transfer.gate is not None else None)
         model = encoder_from_weights(self.encoder, device=device)
         return embed_frames(model, cache.model_frames, progress=progress, device=device,
