@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from annotator.core.anchors import Anchor
 from annotator.core.errors import UserError
+from annotator.formats.common import DETECTABLE_FORMATS
 from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
 from annotator.method.suggestions import NEAR_SECONDS, SUGGEST_MIN_SECONDS
 from store import Store, StoreError, Video, open_store
@@ -168,6 +169,8 @@ def cmd_ingest(args: argparse.Namespace) -> int:
         print(f"  trajectory: {result.trajectory_points} points")
     if args.anchors:
         print(f"  anchors: {result.anchors_imported}")
+        for note in result.anchor_notes:
+            print(f"  note: {note}")
     if args.estimate_trajectory and not args.trajectory:
         with open_store(data.db) as store:
             estimate_and_report(store, data, v, step=1, replace=False)
@@ -979,7 +982,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video", help="video file or folder of images")
     p.add_argument("--fps", type=float, help="frame rate (needed for image folders; default 10)")
     p.add_argument("--trajectory", help="CSV frame,x,y (metres) or frame,lat,lon")
-    p.add_argument("--anchors", help="anchor file (scenemark JSON/CSV, Label Studio, CVAT or VIA 3)")
+    p.add_argument("--anchors", help="anchor file (scenemark JSON/CSV, Label Studio, CVAT, VIA 3 or [frame, label] pairs JSON)")
     p.add_argument("--estimate-trajectory", action="store_true",
                    help="without --trajectory: estimate a track by visual odometry (scale unknown)")
     p.set_defaults(func=cmd_ingest)
@@ -1013,8 +1016,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_anchors_export)
     i = asub.add_parser("import", parents=[db], help="replace a video's anchors by a file's (all or nothing)")
     i.add_argument("video", help="video id, path or name")
-    i.add_argument("file", help="scenemark JSON or CSV, Label Studio JSON, CVAT JSON or VIA 3 CSV")
-    i.add_argument("--format", choices=["auto", "scenemark-json", "scenemark-csv", "labelstudio", "cvat", "via"],
+    i.add_argument("file", help="scenemark JSON or CSV, Label Studio JSON, CVAT JSON, VIA 3 CSV or [frame, label] pairs JSON")
+    i.add_argument("--format", choices=["auto", *DETECTABLE_FORMATS],
                    default="auto", help="the file's format (default: detect it)")
     i.add_argument("--author", default="cli")
     i.set_defaults(func=cmd_anchors_import)

@@ -63,6 +63,22 @@ def test_anchor_csv_import_then_json_export_round_trip(env, capsys) -> None:
     assert capsys.readouterr().out.endswith("frame,label\n0,SR\n12,TR\n30,AT\n")
 
 
+def test_a_recorders_pairs_file_ingests_as_it_is_and_names_what_it_skipped(env, capsys) -> None:
+    video, db, tmp = env
+    pairs = tmp / "clip_anchors.json"
+    pairs.write_text(json.dumps({"video": "clip.mp4", "frames": 40, "fps": 10, "seed": 101,
+                                 "anchors": [[0, "SR"], [30, "AT"], [12, "TR"]]}))
+    assert run("ingest", str(video), "--anchors", str(pairs), "--db", str(db)) == 0
+    assert "skipped the writer's own keys: fps, seed, video" in capsys.readouterr().out
+    with open_store(db) as store:
+        assert store.anchors(1) == [Anchor(0, "SR"), Anchor(12, "TR"), Anchor(30, "AT")]
+    pairs.write_text(json.dumps({"frames": 41, "anchors": [[0, "TR"]]}))
+    assert run("anchors", "import", "1", str(pairs), "--format", "pairs", "--db", str(db)) == 1
+    assert "frames: found 41; expected 40" in capsys.readouterr().err
+    with open_store(db) as store:  # the refused file changed nothing
+        assert store.anchors(1) == [Anchor(0, "SR"), Anchor(12, "TR"), Anchor(30, "AT")]
+
+
 def test_bad_anchor_file_is_one_line_error_and_writes_nothing(env, capsys) -> None:
     video, db, tmp = env
     run("ingest", str(video), "--db", str(db))

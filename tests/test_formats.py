@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from annotator.formats.common import ANCHOR_FORMATS, FormatError, FormatImport
 from annotator.formats.cvat import cvat_document, parse_cvat
 from annotator.formats.detection import detect_format, export_anchors, parse_format, read_format_file
 from annotator.formats.labelstudio import labelstudio_config, labelstudio_tasks, parse_labelstudio
+from annotator.formats.pairs import parse_anchor_pairs
 from annotator.formats.predictions import export_predictions, predictions_to_csv, ranges_from_frame_labels
 from annotator.formats.problems import AnchorFileError
 from annotator.formats.scenemark import AnchorSet, VideoInfo, anchor_set_to_json, anchors_to_csv
@@ -68,6 +70,16 @@ def _via(*rows: tuple[str, str], head: str = VIA_HEAD, xy: str = "[]") -> str:
         f'"1_{i}","[""drive.mp4""]",0,"{z}","{xy}","{{""1"":""{lab}""}}"' for i, (z, lab) in enumerate(rows)
     ]
     return head + "\n".join(lines) + "\n"
+
+
+def _pairs(text: str, n: int = N) -> FormatImport:
+    return parse_anchor_pairs(text, source="f", n_frames=n, known_categories=KNOWN)
+
+
+def _pairs_problems(text: str) -> list[str]:
+    with pytest.raises(AnchorFileError) as e:
+        _pairs(text)
+    return [str(p) for p in e.value.problems]
 
 
 # --- exact export text: each format's off-by-one rule ------------------------------------------
@@ -324,6 +336,58 @@ def test_labels_that_are_neither_known_nor_valid_codes_are_errors_with_a_case_hi
 # --- import: CVAT ----------------------------------------------------------------------------------
 
 
+# --- [frame, label] pairs: the MetaDrive recorder's anchors -----------------------------------
+
+
+def test_recorder_pairs_import_sorted_with_names_new_codes_and_its_own_keys_noted():
+    doc = {"video": "md_s101.mp4", "frames": N, "fps": 10, "map": "SXSC", "seed": 101, "traffic_density": 0.4,
+           "anchors": [[6, "AT"], [0, "straight road"], [3, "TR"], [8.0, "RB"]]}
+    result = _pairs(json.dumps(doc))
+    assert result.format == "pairs"
+    assert result.imported.anchors == [Anchor(0, "SR"), Anchor(3, "TR"), Anchor(6, "AT"), Anchor(8, "RB")]
+    assert [c.code for c in result.imported.new_categories] == ["RB"]
+    assert [c.code for c in result.imported.categories] == ["SR", "TR", "AT", "RB"]
+    assert result.notes == ["skipped the writer's own keys: fps, map, seed, traffic_density, video"]
+    assert result.imported.video is None and result.imported.typical_frames is None
+    assert _pairs('{"anchors": []}').imported.anchors == [] and _pairs('{"anchors": []}').notes == []
+
+
+def test_every_recorded_drives_anchors_import_as_they_are():
+    paths = sorted((Path(__file__).resolve().parents[1] / "bench" / "drives" / "metadrive").glob("*_anchors.json"))
+    assert len(paths) >= 17  # every recorded drive but md_dev, which lies in shared/data
+    for path in paths:
+        doc = json.loads(path.read_text())
+        result = parse_format(path.read_bytes(), source=path.name, n_frames=doc["frames"], fps=doc["fps"],
+                              known_categories=KNOWN)
+        assert result.format == "pairs" and not result.imported.new_categories
+        assert result.imported.anchors == sorted(Anchor(f, label) for f, label in doc["anchors"])
+
+
+def test_pairs_errors_name_the_pair_and_say_what_was_expected():
+    assert _pairs_problems(json.dumps({"frames": 11, "anchors": [
+        [0, "SR"], [0, "TR"], [10, "SR"], [1.5, "TR"], [2, 7], [3], {"frame": 4, "label": "SR"}, [5, "sr"]]})) == [
+        "f: frames: found 11; expected 10, the frame count of the video being annotated (is this file for another video?)",
+        "f: anchors[1][0]: frame 0 already has an anchor at anchors[0]; expected at most one anchor per frame",
+        "f: anchors[2][0]: found 10, past the end of the video; expected an integer frame 0..9 (the video has 10 frames, numbered from 0)",
+        "f: anchors[3][0]: found 1.5, not a whole number; expected an integer frame 0..9 (the video has 10 frames, numbered from 0)",
+        "f: anchors[4][1]: found 7; expected a category code or name as a string",
+        "f: anchors[5]: found a list of 1; expected a [<frame>, <label>] pair",
+        'f: anchors[6]: found an object; expected a [<frame>, <label>] pair ({"frame", "label"} objects belong in a '
+        'scenemark JSON file, which starts with "format": "scenemark.anchors")',
+        "f: anchors[7][1]: label \"sr\" (a string) (codes are case-sensitive: did you mean 'SR'?): expected a category code or "
+        "name (known: SR (straight road), TR (turn road), AT (alerting traffic)) or a new code of 1-16 letters, "
+        "digits or '_' starting with a letter",
+    ]
+    assert _pairs_problems('{"anchors": {"0": "SR"}}') == [
+        "f: anchors: found an object; expected a list of [<frame>, <label>] pairs"]
+    assert _pairs_problems('[[0, "SR"]]') == [
+        'f: (top level): found a list of 1; expected a JSON object {"anchors": [[<frame>, <label>], ...], '
+        '"frames": <frame count>, ...}']
+    assert _pairs_problems('{"anchors": [[0, "SR"]') == [
+        "f: line 1 column 23: malformed JSON: Expecting ',' delimiter; expected a JSON object "
+        '{"anchors": [[<frame>, <label>], ...], "frames": <frame count>, ...}']
+
+
 def test_cvat_runs_of_tags_become_ranges_and_groups_split_equal_labels():
     assert _import(_cvat((3, 1), (4, 1), (5, 2), (6, 2), (7, 2), (8, 2), (9, 3)), "cvat").imported.anchors == [
         Anchor(3, "SR"), Anchor(5, "TR"), Anchor(9, "AT")
@@ -531,6 +595,7 @@ def test_detect_format_tells_every_format_apart():
     assert detect_format('{"format": "other"}') == "scenemark-json"
     assert detect_format('[{"x": "timelinelabels"') == "labelstudio"
     assert (detect_format(""), detect_format(b"\xff\xfe"), detect_format('{"x": 1}')) == (None, None, None)
+    assert detect_format('{"video": "md_s101.mp4", "anchors": [[0, "SR"]]}') == "pairs"
 
 
 def test_parse_format_detects_and_delegates_scenemark_files_to_interchange():
@@ -543,8 +608,8 @@ def test_parse_format_detects_and_delegates_scenemark_files_to_interchange():
     with pytest.raises(AnchorFileError) as e:
         parse_format('{"x": 1}', **kw)
     assert [str(p) for p in e.value.problems] == [
-        "f: the content is not a known anchor format; expected scenemark JSON/CSV, Label Studio JSON, CVAT JSON or "
-        "VIA 3 CSV"
+        "f: the content is not a known anchor format; expected scenemark JSON/CSV, Label Studio JSON, CVAT JSON, "
+        "VIA 3 CSV or [frame, label] pairs JSON"
     ]
     with pytest.raises(FormatError):
         parse_format("x", fmt="xml", **kw)
@@ -689,18 +754,24 @@ cvat_docs = st.fixed_dictionaries(
                                  max_size=4) | json_values, "shapes": json_values, "group": json_values},
 )
 
+pairs_docs = st.fixed_dictionaries(
+    {"anchors": st.lists(st.lists(st.integers(-1, 11) | st.sampled_from(["SR", "TR", "sr", "x y"]) | json_values,
+                                  max_size=3), max_size=6) | json_values},
+    optional={"frames": st.integers(9, 11) | json_values, "video": json_values},
+)
+
 
 @FUZZ
-@given(st.binary(max_size=300), st.sampled_from([None, *ANCHOR_FORMATS]))
+@given(st.binary(max_size=300), st.sampled_from([None, *ANCHOR_FORMATS, "pairs"]))
 def test_random_bytes_only_ever_raise_anchor_file_error(data, fmt):
     _only_file_errors(data, fmt)
 
 
 @FUZZ
-@given(ls_docs | cvat_docs | json_values)
+@given(ls_docs | cvat_docs | pairs_docs | json_values)
 def test_random_structured_json_only_ever_raises_anchor_file_error(doc):
     text = json.dumps(doc)
-    for fmt in (None, "labelstudio", "cvat"):
+    for fmt in (None, "labelstudio", "cvat", "pairs"):
         _only_file_errors(text, fmt)
 
 

@@ -22,8 +22,9 @@ from .scenemark import AnchorImport
 
 ANCHOR_FORMATS = ("labelstudio", "cvat", "via")
 PREDICTION_FORMATS = ("csv", "labelstudio", "cvat", "via")
-# What detect_format can answer: the three above plus scenemark.py's own two.
-DETECTABLE_FORMATS = ("scenemark-json", "scenemark-csv", *ANCHOR_FORMATS)
+# What detect_format can answer: the three above, scenemark.py's own two, and pairs.py's
+# [frame, label] pairs (the MetaDrive recorder's anchors).
+DETECTABLE_FORMATS = ("scenemark-json", "scenemark-csv", *ANCHOR_FORMATS, "pairs")
 FILE_SUFFIX = {"labelstudio": ".labelstudio.json", "cvat": ".cvat.json", "via": ".via.csv", "csv": ".csv"}
 
 LS_FROM_NAME = "scene"  # the TimelineLabels control's name in the exported labeling config
@@ -111,10 +112,11 @@ def _new_category(code: str, color: str) -> Category | None:
         return None
 
 
-def _resolve_labels(
-    ranges: Sequence[FrameRange], known: Sequence[Category], problems: Problems
+def resolve_labels(
+    labels: Sequence[tuple[str, str]], known: Sequence[Category], problems: Problems
 ) -> tuple[list[str | None], list[Category]]:
-    """Each range's category code (None where it is not one) and the new categories to create."""
+    """Each ``(label as written, location)``'s category code (None where it is not one) and the new
+    categories to create (module docstring of detection.py: codes, names, new codes)."""
     by_code = {c.code: c for c in known}
     by_name: dict[str, str] = {}
     for c in known:
@@ -123,8 +125,8 @@ def _resolve_labels(
     palette = [c for c in NEW_CATEGORY_PALETTE if c not in used_colors] or list(NEW_CATEGORY_PALETTE)
     new: dict[str, Category] = {}
     out: list[str | None] = []
-    for r in ranges:
-        text = r.label.strip()
+    for label, location in labels:
+        text = label.strip()
         if text in by_code or text in new:
             code: str | None = text
         else:
@@ -137,8 +139,8 @@ def _resolve_labels(
                 did_you_mean = f" (codes are case-sensitive: did you mean {hint[0]!r}?)" if hint else ""
                 known_text = ", ".join(f"{c.code} ({c.name})" for c in known[:20]) or "none yet"
                 problems.add(
-                    r.location,
-                    f"label {describe_value(r.label)}{did_you_mean}: expected a category code or name (known: "
+                    location,
+                    f"label {describe_value(label)}{did_you_mean}: expected a category code or name (known: "
                     f"{known_text}) or a new code of 1-16 letters, digits or '_' starting with a letter",
                 )
                 out.append(None)
@@ -160,7 +162,7 @@ def _anchors_from_ranges(
 
     ``span(a, b)`` describes 0-based frames a..b in the file's own units for the messages.
     """
-    codes, new = _resolve_labels(ranges, known, problems)
+    codes, new = resolve_labels([(r.label, r.location) for r in ranges], known, problems)
     order = sorted(range(len(ranges)), key=lambda i: (ranges[i].start, ranges[i].end))
     anchors: list[Anchor] = []
     reach = -1  # last frame covered so far

@@ -41,6 +41,7 @@ from ..core.categories import Category
 from .common import ANCHOR_FORMATS, DETECTABLE_FORMATS, FormatImport, check_format, codes_in_order
 from .cvat import cvat_document, cvat_json, parse_cvat
 from .labelstudio import labelstudio_tasks, parse_labelstudio
+from .pairs import parse_anchor_pairs
 from .problems import AnchorFileError, FileProblem, decode_text, read_annotation_file
 from .scenemark import AnchorSet, VideoInfo, parse_anchor_csv, parse_anchor_json
 from .via import parse_via_csv, via_csv
@@ -86,7 +87,8 @@ def detect_format(data: bytes | str) -> str | None:
     """Which of DETECTABLE_FORMATS the content looks like, or None (undecodable or unrecognised).
 
     JSON: {"format": "scenemark.anchors"} is scenemark-json, an object with "tags" cvat, a list
-    or an object with "annotations"/"predictions"/"data" labelstudio. Text: a "#" comment line
+    or an object with "annotations"/"predictions"/"data" labelstudio, any other object with
+    "anchors" pairs ([frame, label] pairs). Text: a "#" comment line
     mentioning CSV_HEADER or VGG Image Annotator is via; anything else scenemark-csv.
     """
     text, problems = decode_text(data, source="")
@@ -108,7 +110,7 @@ def detect_format(data: bytes | str) -> str | None:
                 return "cvat"
             if any(k in doc for k in ("annotations", "predictions", "data")):
                 return "labelstudio"
-            return None
+            return "pairs" if "anchors" in doc else None
         return "labelstudio" if isinstance(doc, list) else None
     for line in text.splitlines()[:64]:
         s = line.strip()
@@ -131,7 +133,8 @@ def parse_format(
     """Validate an anchor file of any format (``fmt`` None: detect it) for one video.
 
     scenemark JSON/CSV go to scenemark.py's readers (``fingerprint`` is checked there);
-    the others to ``parse_labelstudio`` / ``parse_cvat`` / ``parse_via_csv`` with their defaults.
+    the others to ``parse_labelstudio`` / ``parse_cvat`` / ``parse_via_csv`` /
+    ``parse_anchor_pairs`` with their defaults.
     Raises AnchorFileError (every problem, nothing applied).
     """
     if n_frames < 0:
@@ -144,7 +147,7 @@ def parse_format(
         text, problems = decode_text(data, source=source)
         if problems:
             raise AnchorFileError(problems)
-        expected = "scenemark JSON/CSV, Label Studio JSON, CVAT JSON or VIA 3 CSV"
+        expected = "scenemark JSON/CSV, Label Studio JSON, CVAT JSON, VIA 3 CSV or [frame, label] pairs JSON"
         message = "the file is empty" if not text.strip() else "the content is not a known anchor format"
         raise AnchorFileError([FileProblem(source, "", f"{message}; expected {expected}")])
     if fmt == "scenemark-json":
@@ -158,6 +161,8 @@ def parse_format(
         )
     if fmt == "cvat":
         return parse_cvat(data, source=source, n_frames=n_frames, known_categories=known_categories)
+    if fmt == "pairs":
+        return parse_anchor_pairs(data, source=source, n_frames=n_frames, known_categories=known_categories)
     return parse_via_csv(
         data, source=source, n_frames=n_frames, fps=fps, known_categories=known_categories, video_name=video_name
     )

@@ -48,6 +48,7 @@ class IngestResult:
     cache_built: bool
     trajectory_points: int
     anchors_imported: int
+    anchor_notes: tuple[str, ...] = ()  # what the anchor file's reader skipped (FormatImport.notes)
 
 
 def open_any_source(path: Path, fps: float | None):
@@ -98,8 +99,8 @@ def read_anchor_file(
 ) -> FormatImport:
     """Parse and validate an anchor file of any supported format for one video (raises AnchorFileError).
 
-    ``fmt`` None detects the format: scenemark JSON or CSV, Label Studio, CVAT or VIA 3 (which
-    needs ``fps``: its times are seconds).
+    ``fmt`` None detects the format: scenemark JSON or CSV, Label Studio, CVAT, VIA 3 (which
+    needs ``fps``: its times are seconds) or [frame, label] pairs JSON.
     """
     return read_format_file(
         Path(path),
@@ -159,7 +160,7 @@ def ingest(
             video.id, traj.frames, traj.xy[:, 0], traj.xy[:, 1], trajectory_source or _TRAJECTORY_SOURCE[traj.source_kind]
         )
     n_anchors = import_anchors(store, video, imported, author) if imported is not None else 0
-    return IngestResult(video, cache, built, points, n_anchors)
+    return IngestResult(video, cache, built, points, n_anchors, tuple(read.notes) if read is not None else ())
 
 
 def estimate_trajectory_for(

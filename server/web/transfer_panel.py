@@ -34,7 +34,7 @@ def parse_uploaded_anchor_file(
     """Validate an uploaded anchor file exactly as ``scenemark anchors import`` does.
 
     The same readers and the same format detection (scenemark JSON or CSV, Label Studio, CVAT,
-    VIA 3), with the upload's name as the source; files over MAX_UPLOAD_BYTES are refused with an
+    VIA 3, [frame, label] pairs), with the upload's name as the source; files over MAX_UPLOAD_BYTES are refused with an
     AnchorFileError before they are parsed.
     """
     source = name or "upload"
@@ -74,7 +74,7 @@ class TransferPanel:
                          hint="Label Studio TimelineLabels, CVAT tags or VIA 3 CSV (docs/formats.md)")
             upload = gui.add_upload_button(
                 "Upload anchors", icon=viser.Icon.UPLOAD, mime_type="*/*",
-                hint="scenemark JSON or CSV, Label Studio, CVAT or VIA 3 (detected); replaces all anchors",
+                hint="scenemark JSON or CSV, Label Studio, CVAT, VIA 3 or [frame, label] pairs JSON (detected); replaces all anchors",
             )
             upload.on_upload(lambda _: s.attempt(lambda: panel.upload(upload.value.name, upload.value.content)))
         panel.handles = TransferHandles(other_tool, upload)
