@@ -41,7 +41,8 @@ that clause (``in_view_labels``), scored as a run's labels are. It is what a lab
 about everything the camera shows, and calling AT for nothing else, would score on that drive.
 
     python bench/generalise.py [--presets fast,paper] [--groups metadrive,held-out,held-out-2,synth,real] [--steps N]
-                               [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3] [--set FIELD=VALUE ...]
+                               [--train md_s107 | md_s105,md_s106,md_s107 | all | all:3 [--sample S]]
+                               [--set FIELD=VALUE ...]
                                [--keep DIR] [--online] [--at-rule recorder|ahead] [--rule RULE] [--json]
 """
 
@@ -52,6 +53,7 @@ import csv
 import itertools
 import json
 import os
+import random
 import subprocess
 import sys
 import tempfile
@@ -83,6 +85,7 @@ OUT = ROOT / "bench" / "out"
 ANCHORS = ROOT / "bench" / "anchors"
 DRIVES = ROOT / "bench" / "drives" / "metadrive"  # the recorded drives, committed (see its README)
 CODES = ("SR", "TR", "AT")
+SAMPLE_SEED = 0  # --sample's draw of training sets: fixed, so two rules or settings meet the same sets
 
 # name, map, seed, traffic density, steps (10 fps): the first one trains.
 # md_s105 trains: of these it has the most alerting traffic (155 of 657 frames; md_s103 has none).
@@ -567,17 +570,29 @@ def rotation_mean(groups: list[dict], presets: list[str]) -> dict:
     return mean
 
 
+def training_sets(drives: list, k: int, sample: int | None = None) -> list[tuple]:
+    """Every combination of ``k`` of ``drives`` in order, or ``sample`` of them drawn with
+    SAMPLE_SEED (kept in combination order): the same sets whatever else a run changes."""
+    if not 1 <= k < len(drives):
+        raise SystemExit(f"--train all:{k}: expected 1 to {len(drives) - 1} training drives of {len(drives)}")
+    combos = list(itertools.combinations(drives, k))
+    if sample is None:
+        return combos
+    if not 1 <= sample <= len(combos):
+        raise SystemExit(f"--sample {sample}: expected 1 to {len(combos)}, the sets of {k} of {len(drives)} drives")
+    return [combos[i] for i in sorted(random.Random(SAMPLE_SEED).sample(range(len(combos)), sample))]
+
+
 def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str], steps: int | None, overrides: dict,
-             log, online: bool = False, k: int = 1, rule: str | None = None) -> dict:
+             log, online: bool = False, k: int = 1, rule: str | None = None, sample: int | None = None) -> dict:
     """Each drive trains in turn and labels all the others (``metadrive:NAME`` groups), then
     ``metadrive:mean``: per preset, the mean over training drives of the pooled new-drive scores.
     Says more than one training drive does: which drive trains moves the figures by 10 points.
     ``k`` > 1: every combination of ``k`` drives trains one run in turn (the transfer preset),
-    labelling the drives outside it (``metadrive:A+B+C`` groups)."""
-    if not 1 <= k < len(drives):
-        raise SystemExit(f"--train all:{k}: expected 1 to {len(drives) - 1} training drives of {len(drives)}")
+    labelling the drives outside it (``metadrive:A+B+C`` groups). ``sample``: only that many of
+    the combinations, drawn with a fixed seed, so every rule and setting gets the same ones."""
     groups = {}
-    for combo in itertools.combinations(drives, k):
+    for combo in training_sets(drives, k, sample):
         names = ",".join(d.name for d in combo)
         label = f"metadrive:{'+'.join(d.name for d in combo)}"
         groups[label] = run_group(store, data, label, *split_training_drive(drives, names), presets, steps, overrides, log,
@@ -594,7 +609,7 @@ def rotation(store: Store, data: DataDir, drives: list[Drive], presets: list[str
             + ("" if "doubt" not in m else f" · doubt AUROC {m['doubt']['auroc']:.2f}, least sure 20 % hold "
                f"{100 * m['doubt']['found_at_0.2']:.0f} % of errors (frame order {100 * m['doubt']['frame_order_at_0.2']:.0f} %)"))
     groups["metadrive:mean"] = {"training_drives": [d.name for d in drives], "drives_per_run": k, "runs": len(groups),
-                                "presets": mean}
+                                "sampled": sample is not None, "presets": mean}
     return groups
 
 
@@ -652,6 +667,9 @@ def main() -> int:
     ap.add_argument("--train", help="the MetaDrive drive that trains (default: the first of METADRIVE_DRIVES), several "
                                     "comma-separated (one transfer run on all of them), 'all': each drive in turn, "
                                     "with the mean over them, or 'all:K': every K drives in turn (transfer)")
+    ap.add_argument("--sample", type=int, metavar="S",
+                    help="with --train all:K, only S of the sets of K drives, drawn with a fixed seed (the same S "
+                         "sets for every rule and --set)")
     ap.add_argument("--keep", help="data folder to use and keep (caches are reused: each video is decoded once)")
     ap.add_argument("--online", action="store_true",
                     help="also label each new drive as a stream from its file (scenemark predict --online) and score that")
@@ -667,6 +685,8 @@ def main() -> int:
         if p not in pipeline.PRESETS:
             raise SystemExit(f"--presets: {p!r}: expected some of {', '.join(pipeline.PRESETS)}")
     overrides = preset_settings(presets, args.set)
+    if args.sample is not None and not (args.train or "").startswith("all:"):
+        raise SystemExit(f"--sample {args.sample}: expected with --train all:K (it draws sets of K drives)")
     log = (lambda s: print(s, file=sys.stderr, flush=True)) if args.json else (lambda s: print(s, flush=True))
     tmp = None if args.keep else tempfile.TemporaryDirectory(prefix="scenemark-generalise-")
     work = Path(args.keep or tmp.name)
@@ -688,7 +708,7 @@ def main() -> int:
                 if args.train is not None and (args.train == "all" or args.train.startswith("all:")):
                     k = int(args.train.partition(":")[2] or 1)
                     report["groups"].update(rotation(store, data, drives, presets, args.steps, overrides, log, args.online, k,
-                                                     args.rule))
+                                                     args.rule, args.sample))
                     continue
                 train, new = split_training_drive(drives, args.train)
             elif group in HELD_OUT_GROUPS:

@@ -4,6 +4,7 @@ by-eye anchor files it trains and scores with."""
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -194,6 +195,19 @@ def test_split_training_drive_takes_the_named_drive_and_keeps_the_order() -> Non
     assert [d.name for d in several] == ["c", "a"] and [d.name for d in rest] == ["b"]
     with pytest.raises(SystemExit, match="--train 'x': expected one of a, b, c"):
         generalise.split_training_drive(drives, "a,x")
+
+
+def test_training_sets_are_every_combination_or_the_same_fixed_sample() -> None:
+    drives = list("abcde")
+    assert generalise.training_sets(drives, 2) == list(itertools.combinations(drives, 2))
+    sample = generalise.training_sets(drives, 3, sample=4)
+    assert len(set(sample)) == 4 and set(sample) <= set(itertools.combinations(drives, 3))
+    assert sample == sorted(sample) and generalise.training_sets(drives, 3, sample=4) == sample
+    assert generalise.training_sets(drives, 3, sample=10) == list(itertools.combinations(drives, 3))
+    for k, sample, message in ((5, None, "--train all:5: expected 1 to 4"), (2, 11, "--sample 11: expected 1 to 10"),
+                               (2, 0, "--sample 0: expected 1 to 10")):
+        with pytest.raises(SystemExit, match=message):
+            generalise.training_sets(drives, k, sample)
 
 
 def test_the_rotation_mean_averages_each_training_drives_pooled_scores() -> None:
