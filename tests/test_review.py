@@ -413,15 +413,19 @@ def test_the_page_trains_one_run_on_every_video_with_anchors(env, tmp_path) -> N
         page = open_page(app)
         handles = page.panels["review"].handles
         handles.train_on.value = rv.TRAIN_ON[1]
+        handles.preset.value = "fast"
+        assert handles.lane_ahead.value and handles.lane_ahead.disabled  # only transfer looks at the lane ahead
         handles.preset.value = "transfer"
+        assert handles.lane_ahead.value and not handles.lane_ahead.disabled
+        handles.lane_ahead.value = False
         assert handles.rule.value == rv.PRESET_RULE and rv.RULE_OPTIONS[1:] == ("ds_scp", "centroid", "calibrated")
         handles.rule.value = "calibrated"
         page.buttons["Train"].value = True
         run = store.list_runs()[0]
         assert run.training_videos == (video.id, other.id)
-        assert page.status == (f"run {run.id} started (transfer, rule calibrated on 2 videos); "
+        assert page.status == (f"run {run.id} started (transfer, rule calibrated, frame alone on 2 videos); "
                                "the page switches to it when it is done")
-        assert run.config["profile"]["rule"] == "calibrated"
+        assert run.config["profile"]["rule"] == "calibrated" and run.config["train"]["ahead_weight"] == 0.0
         assert run.config["profile"]["smooth_seconds"] == pipeline.profile_config_for("transfer").smooth_seconds
         wait_for(lambda: store.get_run(run.id).status == "done", what="the run on both videos")
         assert pipeline.load_profiles(pipeline.profiles_path(data, run.id)).rule == "calibrated"

@@ -25,7 +25,7 @@ from annotator.method.suggestions import Suggestion
 from store import Run
 
 from ..runs.jobs import JobManager, JobProgress
-from ..runs.pipeline import PRESETS, choose_preset
+from ..runs.pipeline import PRESETS, TRANSFER_PRESET, choose_preset
 from .gui import GuiProgressBarHandle, is_echo, set_content
 from .review_data import ReviewData, ReviewError, ReviewHub
 from .review_text import (
@@ -116,6 +116,7 @@ class ReviewHandles:
 
     preset: viser.GuiDropdownHandle
     rule: viser.GuiDropdownHandle
+    lane_ahead: viser.GuiCheckboxHandle
     train_on: viser.GuiDropdownHandle
     progress_text: viser.GuiMarkdownHandle
     progress_bar: GuiProgressBarHandle
@@ -177,11 +178,17 @@ class ReviewPanel:
                                          hint="how frames are labelled from the model: the preset's own rule, the paper's "
                                               "DS/SCP JS-D, the nearest class centroid, or the centroids' cosines through a "
                                               "softmax fitted on the training frames (docs/method.md)")
+            h["lane_ahead"] = gui.add_checkbox(
+                "Lane ahead", initial_value=True, disabled=h["preset"].value != TRANSFER_PRESET,
+                hint="transfer: a second look at the lane ahead, which finds more alerting traffic on new drives; "
+                     "off, the first press on a video takes about 0.6 times as long (docs/method.md, section 8)")
+            h["preset"].on_update(lambda _: self._preset_changed())
             h["train_on"] = gui.add_dropdown("Train on", TRAIN_ON, initial_value=TRAIN_ON[0],
                                              hint="this video's anchors, or one model from the anchors of every "
                                                   "video that has some")
             s.add_button("Train", lambda: self.train(h["preset"].value, h["train_on"].value == TRAIN_ON[1],
-                                                     None if h["rule"].value == PRESET_RULE else h["rule"].value),
+                                                     None if h["rule"].value == PRESET_RULE else h["rule"].value,
+                                                     lane_ahead=h["lane_ahead"].value),
                          icon=viser.Icon.PLAYER_PLAY, hint="train a new model on the anchors, in the background")
             s.add_button("Cancel training", self.cancel, icon=viser.Icon.PLAYER_STOP)
             h["progress_text"] = gui.add_markdown("No training job yet.")
@@ -291,11 +298,19 @@ class ReviewPanel:
 
     # ------------------------------------------------------------------ training
 
-    def train(self, preset: str, all_anchored: bool = False, rule: str | None = None) -> None:
+    def _preset_changed(self) -> None:
+        # Only the transfer preset looks at the lane ahead; the box stays set for when it comes back.
+        with self.session.writing():
+            self.handles.lane_ahead.disabled = self.handles.preset.value != TRANSFER_PRESET
+
+    def train(self, preset: str, all_anchored: bool = False, rule: str | None = None, lane_ahead: bool = True) -> None:
         """Train button: a background run with ``preset`` on this video, or with ``all_anchored`` on
-        every video with anchors; ``rule`` (labelling.RULES) instead of the preset's own."""
-        run = self.hub.start_training(preset, all_anchored=all_anchored, rule=rule)
+        every video with anchors; ``rule`` (labelling.RULES) instead of the preset's own; a transfer
+        run without ``lane_ahead`` looks at the frame alone (TransferConfig.ahead_weight 0)."""
+        overrides = {"ahead_weight": 0.0} if preset == TRANSFER_PRESET and not lane_ahead else {}
+        run = self.hub.start_training(preset, all_anchored=all_anchored, rule=rule, **overrides)
         how = preset if rule is None else f"{preset}, rule {rule}"
+        how += ", frame alone" if overrides else ""
         on = "" if len(run.training_videos) == 1 else f" on {len(run.training_videos)} videos"
         self.session.set_status(f"run {run.id} started ({how}{on}); the page switches to it when it is done")
 

@@ -445,10 +445,11 @@ class ReviewHub:
 
     # ------------------------------------------------------------------ jobs
 
-    def start_training(self, preset: str, all_anchored: bool = False, rule: str | None = None) -> Run:
+    def start_training(self, preset: str, all_anchored: bool = False, rule: str | None = None, **overrides) -> Run:
         """Start a background training run on the app's video (with ``all_anchored``, on every video
         with anchors, the app's video first), labelling by ``rule`` (labelling.RULES; None: the
-        preset's own); ReviewError while a job runs there."""
+        preset's own), with the preset's config ``overrides`` over the app's ``train_overrides``;
+        ReviewError while a job runs there."""
         video = self.app.video
         active = self.jobs.active_job(video.id)
         if active is not None:
@@ -457,7 +458,7 @@ class ReviewHub:
         if all_anchored:
             more = [v.id for v in self.store.list_videos() if v.id != video.id and self.store.anchors(v.id)]
         profile = None if rule is None else profile_config_for(preset, rule=rule)
-        run = self.jobs.start(video.id, preset, profile=profile, more_videos=more, **self.train_overrides)
+        run = self.jobs.start(video.id, preset, profile=profile, more_videos=more, **{**self.train_overrides, **overrides})
         self._watch(self.jobs.progress(run.id))
         return run
 
