@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,6 +193,26 @@ def cmd_trajectory_estimate(args: argparse.Namespace) -> int:
     store, data = open_data(args)
     with store:
         estimate_and_report(store, data, video_ref(store, args.video), step=args.step, replace=args.replace)
+    return 0
+
+
+def cmd_features(args: argparse.Namespace) -> int:
+    from .runs import pipeline
+
+    if args.nice > 0:
+        os.nice(args.nice)
+    store, data = open_data(args)
+    with store:
+        video = video_ref(store, args.video)
+        ahead = not args.frame_alone
+        if pipeline.features_cached(data, video, ahead):
+            print(f"video {video.id}: features already cached")
+            return 0
+        started = time.perf_counter()
+        with progress_bar(f"features of {video.name}") as update:
+            pipeline.video_features(data, video, progress=update, ahead=ahead)
+    print(f"video {video.id}: features of {video.frame_count} frames {'with' if ahead else 'without'} the lane ahead "
+          f"cached in {time.perf_counter() - started:.1f} s")
     return 0
 
 
@@ -522,6 +544,9 @@ def run_app(store: Store, data: DataDir, video: Video, cache, args: argparse.Nam
                                  identities=None if shared is None else shared.identities)
         url = app.url if shared is None else f"{shared.front.url}/ (log in with your ?token= URL)"
         print(f"video {video.id}: {video.name}, {video.frame_count} frames; annotator at {url} (Ctrl-C to stop)", flush=True)
+        if app.prefetch is not None and app.prefetch.running():
+            print("  computing the transfer features in the background, so the first Train press reads them "
+                  f"(scenemark features {video.id})", flush=True)
         serve_forever(app)
     finally:
         if shared is not None:
@@ -994,6 +1019,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--step", type=int, default=1, help="use every N-th frame (the rest interpolated; default 1)")
     t.add_argument("--replace", action="store_true", help="overwrite an imported (GPS or x/y) trajectory")
     t.set_defaults(func=cmd_trajectory_estimate)
+
+    p = sub.add_parser("features", parents=[db],
+                       help="compute and cache a video's transfer features now, so the first Train press takes seconds")
+    p.add_argument("video", help="video id, path or name")
+    p.add_argument("--frame-alone", action="store_true",
+                   help="only the frame's features, not the lane ahead's (for runs with --set ahead_weight=0)")
+    p.add_argument("--nice", type=int, default=0, help="raise this process's niceness by N (yield to the UI)")
+    p.set_defaults(func=cmd_features)
 
     p = sub.add_parser("join", parents=[db], help="join clips, in the order given, into one project video and ingest it")
     p.add_argument("output", help="the join manifest to write (NAME.join.json); the project video's name is NAME")

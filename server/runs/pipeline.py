@@ -16,12 +16,14 @@ prediction needs lives in the run folder:
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -501,6 +503,9 @@ def execute_run(store: Store, data: DataDir, run_id: int, hooks: RunHooks | None
         raise
 
 
+FEATURES_WAIT_STAGE = "features: waiting for the page's pass"  # a job's stage while prefetch.py computes them
+
+
 def features_path(data: DataDir, video: Video, stride: int) -> Path:
     """Where a video's raw transfer features live: beside its frame cache, so they go with it."""
     return data.cache / video.fingerprint / f"features-stride{stride}.npz"
@@ -512,29 +517,66 @@ def ahead_features_path(data: DataDir, video: Video, stride: int) -> Path:
     return features_path(data, video, stride).with_name(f"ahead-stride{stride}.npz")
 
 
+@contextmanager
+def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
+    """Held while a process computes or reads ``video``'s transfer features: a training worker
+    that starts while the page's background pass (``server.runs.prefetch``) is computing them
+    waits for that pass (calling ``on_wait`` first) and reads its files instead of computing them
+    a second time. The lock is the kernel's (flock), so a process that dies releases it."""
+    path = data.cache / video.fingerprint / "features.lock"
+    with open(path, "a+b") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if on_wait is not None:
+                on_wait()
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def features_cached(data: DataDir, video: Video, ahead: bool = False) -> bool:
+    """Whether ``video_features`` would read ``video``'s features (``ahead``: the lane ahead's too)
+    from its cache without computing anything."""
+    stride = feature_stride(video.fps)
+    raw = load_raw_features(features_path(data, video, stride))
+    if raw is None or raw.n_frames != video.frame_count:
+        return False
+    if not ahead:
+        return True
+    rows = load_ahead_features(ahead_features_path(data, video, stride))
+    return rows is not None and rows.shape[0] == video.frame_count
+
+
 def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
                    progress: FrameProgress | None = None, device: str | None = None,
-                   precision: str = "auto", ahead: bool = False) -> RawFeatures:
+                   precision: str = "auto", ahead: bool = False,
+                   on_wait: Callable[[], None] | None = None) -> RawFeatures:
     """The backbone and odometry features of every frame of ``video``, computed once and cached
     (whatever the precision asked later: bf16 and fp32 features agree to a cosine of 0.999).
     ``ahead``: with the lane-ahead features after the appearance (a run with ``ahead_weight`` > 0),
-    cached in a file of their own, so the runs without them keep theirs."""
+    cached in a file of their own, so the runs without them keep theirs. One process at a time
+    computes a video's features (``features_lock``; ``on_wait`` is called when another holds it);
+    the others wait and read them."""
     cache = cache or video_cache(data, video)
     stride = feature_stride(cache.fps)
-    path = features_path(data, video, stride)
-    raw = load_raw_features(path)
-    if raw is None or raw.n_frames != cache.n_frames:
-        raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress, device=resolve_device(device),
-                           precision=precision)
-        save_raw_features(path, raw)
-    if not ahead:
-        return raw
-    ahead_path = ahead_features_path(data, video, stride)
-    rows = load_ahead_features(ahead_path)
-    if rows is None or rows.shape[0] != cache.n_frames:
-        rows = ahead_appearance(cache.model_frames, stride, progress=progress, device=resolve_device(device),
-                                precision=precision)
-        save_ahead_features(ahead_path, rows)
+    with features_lock(data, video, on_wait):
+        path = features_path(data, video, stride)
+        raw = load_raw_features(path)
+        if raw is None or raw.n_frames != cache.n_frames:
+            raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress,
+                               device=resolve_device(device), precision=precision)
+            save_raw_features(path, raw)
+        if not ahead:
+            return raw
+        ahead_path = ahead_features_path(data, video, stride)
+        rows = load_ahead_features(ahead_path)
+        if rows is None or rows.shape[0] != cache.n_frames:
+            rows = ahead_appearance(cache.model_frames, stride, progress=progress, device=resolve_device(device),
+                                    precision=precision)
+            save_ahead_features(ahead_path, rows)
     return with_ahead(raw, rows)
 
 
@@ -547,7 +589,7 @@ def _fit_transfer_run(data: DataDir, training: TrainingSet, config: TransferConf
     raws = []
     for video, cache in zip(training.videos, training.caches):
         raws.append(video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision,
-                                   ahead=config.ahead_weight > 0))
+                                   ahead=config.ahead_weight > 0, on_wait=lambda: hooks.say(FEATURES_WAIT_STAGE)))
         if hooks.should_stop is not None and hooks.should_stop():
             return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), [], None, []
     hooks.say("fitting")

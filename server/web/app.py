@@ -34,7 +34,8 @@ from store import Store, Video
 
 from ..runs.jobs import JobManager
 from ..runs.paths import DataDir
-from ..runs.pipeline import PipelineError, video_cache
+from ..runs.pipeline import TRANSFER_PRESET, PipelineError, choose_preset, video_cache
+from ..runs.prefetch import FeaturePrefetch
 from . import gui as adapter
 from .anchors_panel import AnchorPanel
 from .sets_panel import AnchorSetsPanel
@@ -105,6 +106,7 @@ class AnnotatorApp:
     sessions: dict[int, ClientSession] = field(default_factory=dict)
     jobs: JobManager | None = None
     review: ReviewHub | None = None  # training and review, when background jobs are on
+    prefetch: FeaturePrefetch | None = None  # the transfer features of the shown video, computed ahead
     snapshot: VideoSnapshot | None = None
     _publish_lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _stop: threading.Event = field(default_factory=threading.Event, repr=False)
@@ -135,6 +137,7 @@ class AnnotatorApp:
         jobs: JobManager | None = None,
         background_jobs: bool = True,
         train_overrides: dict[str, Any] | None = None,
+        prefetch_features: bool | None = None,
     ) -> "AnnotatorApp":
         """Start a viser server on ``host:port`` (0: any free port) serving the annotator; ``server``:
         use one already started by ``start_server`` instead (e.g. one that showed ingest progress).
@@ -149,6 +152,9 @@ class AnnotatorApp:
         With ``background_jobs`` (the default) the page trains and reviews models: ``jobs`` (else a
         JobManager on the app's store, which first marks dead workers' jobs failed) runs them;
         ``train_overrides`` are TrainConfig fields every Train press uses (tests: ``steps=2``).
+        ``prefetch_features`` (None: when the machine's default preset is transfer, as the page's
+        Preset starts) computes each shown video's transfer features in a low-priority process
+        while the driver anchors (``server.runs.prefetch``), so the first Train press reads them.
         """
         if cache.n_frames != video.frame_count:
             raise AppError(
@@ -165,6 +171,11 @@ class AnnotatorApp:
         if background_jobs:
             app.jobs = jobs if jobs is not None else JobManager(data, store=store, reconcile_every_s=10.0)
             app.review = install_review(app, app.jobs, train_overrides)
+            if prefetch_features is None:
+                prefetch_features = choose_preset().preset == TRANSFER_PRESET
+            if prefetch_features:
+                app.prefetch = FeaturePrefetch(data)
+                app.prefetch.start(video)
         app.panel_builders += [TrajectoryView.attach, LiveView.attach]
         if per_client:
             server.on_client_connect(app._client_connected)
@@ -314,6 +325,8 @@ class AnnotatorApp:
             self.snapshot = read_snapshot(self.store, video.id, self._seq)
             if self.review is not None:
                 self.review.reset_for_video()
+            if self.prefetch is not None:
+                self.prefetch.start(video)
             self.server.gui.set_panel_label(f"scenemark · {video.name}")
             for key, session in old.items():
                 session.gui.reset()
@@ -353,6 +366,8 @@ class AnnotatorApp:
             self.close_session(key)
         if self.jobs is not None:
             self.jobs.close()  # workers keep running; a restarted server picks their jobs up
+        if self.prefetch is not None:
+            self.prefetch.stop()  # a pass no page waits for; the next server starts it again
         self.server.stop()
 
 

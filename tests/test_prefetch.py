@@ -1,0 +1,110 @@
+"""The transfer features computed ahead: one process computes, the others wait and read; the page
+starts the pass for the video it shows and stops it when it closes."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from annotator.core.anchors import Anchor
+from annotator.method.transfer import RawFeatures
+from server.runs import pipeline
+from server.runs.ingest import ingest
+from server.runs.jobs import JobManager
+from server.runs.paths import DataDir
+from server.runs.prefetch import FeaturePrefetch, log_path_of
+from server.web.app import AnnotatorApp
+from store import open_store
+from tests import waiting
+from tests.test_video import write_barcode_video
+
+
+@pytest.fixture
+def env(tmp_path: Path):
+    data = DataDir(tmp_path / "data" / "scenemark.db")
+    store = open_store(data.db)
+    video = ingest(store, data, write_barcode_video(tmp_path / "clip.mp4", 12, fps=10)).video
+    yield store, data, video
+    store.close()
+
+
+def test_two_processes_asking_for_a_videos_features_compute_them_once(env, monkeypatch) -> None:
+    store, data, video = env
+    calls = {"frame": 0, "ahead": 0}
+    inside = threading.Event()
+
+    def fake_raw(frames, cache, fps, stride, **_) -> RawFeatures:
+        calls["frame"] += 1
+        inside.set()
+        time.sleep(0.3)  # the second caller arrives while this one computes
+        return RawFeatures(np.ones((len(frames), 4), np.float32), np.zeros((len(frames), 2), np.float32), stride)
+
+    def fake_ahead(frames, stride, **_) -> np.ndarray:
+        calls["ahead"] += 1
+        return np.full((len(frames), 4), 2.0, np.float32)
+
+    monkeypatch.setattr(pipeline, "raw_features", fake_raw)
+    monkeypatch.setattr(pipeline, "ahead_appearance", fake_ahead)
+    assert not pipeline.features_cached(data, video) and not pipeline.features_cached(data, video, ahead=True)
+    results = []
+    first = threading.Thread(target=lambda: results.append(pipeline.video_features(data, video, ahead=True)))
+    first.start()
+    assert inside.wait(10)
+    waited = []
+    second = pipeline.video_features(data, video, ahead=True, on_wait=lambda: waited.append(1))  # waits, then reads
+    first.join()
+    assert calls == {"frame": 1, "ahead": 1} and waited == [1]
+    pipeline.video_features(data, video, ahead=True, on_wait=lambda: waited.append(2))
+    assert waited == [1]  # the lock was free: no wait reported
+    assert np.array_equal(results[0].appearance, second.appearance) and second.appearance.shape == (12, 8)
+    assert pipeline.features_cached(data, video) and pipeline.features_cached(data, video, ahead=True)
+
+
+def test_the_background_pass_caches_the_features_a_run_then_reads(env) -> None:
+    store, data, video = env
+    prefetch = FeaturePrefetch(data)
+    assert prefetch.start(video) and prefetch.video_id == video.id
+    assert not prefetch.start(video)  # already computing this video's
+    assert prefetch.wait(300) == 0 and not prefetch.running()
+    assert pipeline.features_cached(data, video, ahead=True)
+    assert f"video {video.id}: features of 12 frames with the lane ahead cached in" in log_path_of(data, video).read_text()
+    assert not prefetch.start(video)  # cached: nothing to do
+    before = pipeline.features_path(data, video, 1).stat().st_mtime_ns
+    raw = pipeline.video_features(data, video, ahead=True)  # the first Train press reads them
+    assert raw.n_frames == 12 and pipeline.features_path(data, video, 1).stat().st_mtime_ns == before
+
+
+def test_a_run_started_while_the_pass_computes_waits_for_it_and_says_so(env) -> None:
+    store, data, video = env
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(4, "TR"), Anchor(8, "SR")], None, "driver")
+    manager = JobManager(data, store=store)
+    try:
+        with pipeline.features_lock(data, video):  # the page's pass, still computing
+            run = manager.start(video.id, "transfer", components=4)
+            job = waiting.wait_for(lambda: (p := manager.active_job(video.id)) and p.stage == pipeline.FEATURES_WAIT_STAGE
+                                   and p, 120, what="the run waiting for the features")
+            assert job.run_id == run.id and not pipeline.features_cached(data, video, ahead=True)
+        waiting.wait_for(lambda: store.get_run(run.id).status in ("done", "failed"), 300, what="the run")
+        assert store.get_run(run.id).status == "done", store.get_run(run.id).error
+        assert pipeline.features_cached(data, video, ahead=True)  # the run computed them once the lock was free
+    finally:
+        manager.close()
+
+
+def test_the_page_starts_the_pass_for_its_video_and_stops_it_when_it_closes(env) -> None:
+    store, data, video = env
+    app = AnnotatorApp.start(store, data, video, pipeline.video_cache(data, video), port=0, per_client=False,
+                             prefetch_features=True)
+    try:
+        assert app.prefetch is not None and app.prefetch.running() and app.prefetch.video_id == video.id
+    finally:
+        app.close()
+    assert not app.prefetch.running()  # stopped: no process outlives the server
+    off = AnnotatorApp.start(store, data, video, pipeline.video_cache(data, video), port=0, per_client=False,
+                             prefetch_features=False)
+    off.close()
+    assert off.prefetch is None
