@@ -12,6 +12,7 @@ import pytest
 
 from annotator.core.anchors import Anchor
 from annotator.method.transfer import RawFeatures
+from server.cli import main
 from server.runs import pipeline
 from server.runs.ingest import ingest
 from server.runs.jobs import JobManager
@@ -64,7 +65,7 @@ def test_two_processes_asking_for_a_videos_features_compute_them_once(env, monke
     assert pipeline.features_cached(data, video) and pipeline.features_cached(data, video, ahead=True)
 
 
-def test_the_background_pass_caches_the_features_a_run_then_reads(env) -> None:
+def test_the_background_pass_caches_the_features_a_run_then_reads(env, capsys) -> None:
     store, data, video = env
     prefetch = FeaturePrefetch(data)
     assert prefetch.start(video) and prefetch.video_id == video.id
@@ -73,6 +74,8 @@ def test_the_background_pass_caches_the_features_a_run_then_reads(env) -> None:
     assert pipeline.features_cached(data, video, ahead=True)
     assert f"video {video.id}: features of 12 frames with the lane ahead cached in" in log_path_of(data, video).read_text()
     assert not prefetch.start(video)  # cached: nothing to do
+    assert main(["features", str(video.id), "--db", str(data.db)]) == 0
+    assert capsys.readouterr().out == f"video {video.id}: features already cached\n"
     before = pipeline.features_path(data, video, 1).stat().st_mtime_ns
     raw = pipeline.video_features(data, video, ahead=True)  # the first Train press reads them
     assert raw.n_frames == 12 and pipeline.features_path(data, video, 1).stat().st_mtime_ns == before
