@@ -97,6 +97,22 @@ def test_a_progress_write_blocked_by_a_busy_database_does_not_fail_the_job(tmp_p
         assert impatient.get_job(job.id).loss_history == ((1, 0.5), (5, 0.25))
 
 
+def test_a_database_named_relative_to_the_servers_directory_reaches_the_worker(tmp_path: Path, monkeypatch) -> None:
+    # The default --db (scenemark-data/scenemark.db) is relative; the worker runs elsewhere.
+    monkeypatch.chdir(tmp_path)
+    data = DataDir(Path("scenemark-data") / "scenemark.db")
+    with open_store(data.db) as store:
+        video = ingest(store, data, make_clip(tmp_path / "clip.mp4", n=30)).video
+        store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(10, "TR"), Anchor(20, "AT")], None, "driver")
+        manager = JobManager(data, store=store)
+        try:
+            run = manager.start(video.id, "fast", steps=2)
+            wait_for(lambda: store.get_run(run.id).status in ("done", "failed"), what="the run")
+            assert store.get_run(run.id).status == "done", store.get_run(run.id).error
+        finally:
+            manager.close()
+
+
 def test_reconcile_fails_a_job_that_never_started_or_whose_pid_was_reused(tmp_path: Path) -> None:
     data = DataDir(tmp_path / "scenemark.db")
     with open_store(data.db) as store:

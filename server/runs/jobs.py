@@ -47,7 +47,7 @@ HEARTBEAT_INTERVAL_S = 2.0  # the worker beats this often, whatever its main thr
 # timeout (10 s) behind a long write such as 37k prediction rows, on a loaded 2-core machine.
 HEARTBEAT_STALE_S = 60.0
 WORKER_NICE = 5  # the worker yields the CPU to the UI process when both want it
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]  # the checkout: server/runs/jobs.py -> .
 
 
 class JobError(UserError):
@@ -229,7 +229,10 @@ class JobManager:
     def _launch(self, job: Job, args: list[str]) -> None:
         log_dir = self.data.run_dir(job.run_id)
         log_dir.mkdir(parents=True, exist_ok=True)
-        command = [self.python, "-m", "server.runs.worker", "--db", str(self.data.db), *args, "--nice", str(self.worker_nice)]
+        # Absolute: the worker runs in PROJECT_ROOT, and a --db relative to the server's own working
+        # directory (the default scenemark-data/scenemark.db) would name another database there.
+        db = os.path.abspath(self.data.db)
+        command = [self.python, "-m", "server.runs.worker", "--db", db, *args, "--nice", str(self.worker_nice)]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), env.get("PYTHONPATH", "")) if p)
         try:

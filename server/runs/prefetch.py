@@ -45,7 +45,7 @@ class FeaturePrefetch:
         if pipeline.features_cached(self.data, video, ahead):
             return False
         log_path = log_path_of(self.data, video)
-        command = [self.python, "-m", "server.cli", "features", str(video.id), "--db", str(self.data.db),
+        command = [self.python, "-m", "server.cli", "features", str(video.id), "--db", os.path.abspath(self.data.db),
                    "--nice", str(self.nice), *([] if ahead else ["--frame-alone"])]
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), env.get("PYTHONPATH", "")) if p)
