@@ -81,6 +81,21 @@ def test_the_background_pass_caches_the_features_a_run_then_reads(env, capsys) -
     assert raw.n_frames == 12 and pipeline.features_path(data, video, 1).stat().st_mtime_ns == before
 
 
+def test_features_of_a_cache_this_process_cannot_write_are_read_without_the_lock(env, monkeypatch) -> None:
+    store, data, video = env
+    real_open = open
+
+    def refuse_the_lock(path, *args, **kwargs):
+        if str(path).endswith("features.lock"):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", refuse_the_lock)
+    with pipeline.features_lock(data, video):  # no lock file: the block still runs
+        ran = True
+    assert ran
+
+
 def test_a_run_started_while_the_pass_computes_waits_for_it_and_says_so(env) -> None:
     store, data, video = env
     store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(4, "TR"), Anchor(8, "SR")], None, "driver")

@@ -524,7 +524,12 @@ def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | Non
     waits for that pass (calling ``on_wait`` first) and reads its files instead of computing them
     a second time. The lock is the kernel's (flock), so a process that dies releases it."""
     path = data.cache / video.fingerprint / "features.lock"
-    with open(path, "a+b") as f:
+    try:
+        f = open(path, "a+b")
+    except OSError:  # a cache this process cannot write: it cannot save features either, only read them
+        yield
+        return
+    with f:
         try:
             fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
