@@ -209,10 +209,15 @@ def finish(
     anchors, new = _anchors_from_ranges(ranges, n_frames, known, problems, span) if not problems.items else ([], [])
     if problems.items:
         raise AnchorFileError(problems.items)
+    return format_import(fmt, source, anchors, new, known, notes)
+
+
+def format_import(fmt: str, source: str, anchors: list[Anchor], new: list[Category], known: Sequence[Category],
+                  notes: list[str]) -> FormatImport:
+    """The FormatImport of validated ``anchors`` (sorted): the known categories they use, then ``new``."""
     used = {a.label for a in anchors}
     categories = [c for c in known if c.code in used] + new
-    imported = AnchorImport(source, None, categories, anchors, None, new)
-    return FormatImport(fmt, imported, notes)
+    return FormatImport(fmt, AnchorImport(source, None, categories, anchors, None, new), notes)
 
 
 def load_json(text: str, problems: Problems, what: str) -> object:

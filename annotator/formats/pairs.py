@@ -23,9 +23,8 @@ from typing import Sequence
 
 from ..core.anchors import Anchor
 from ..core.categories import Category
-from .common import FormatImport, Problems, load_json, resolve_labels, whole_number
+from .common import FormatImport, Problems, format_import, load_json, resolve_labels, whole_number
 from .problems import AnchorFileError, check_frame, decode_text, describe_value
-from .scenemark import AnchorImport
 
 FORMAT = "pairs"
 _PAIRS_WHAT = 'a JSON object {"anchors": [[<frame>, <label>], ...], "frames": <frame count>, ...}'
@@ -62,11 +61,9 @@ def parse_anchor_pairs(
     if problems.items:
         raise AnchorFileError(problems.items)
     anchors = sorted((Anchor(frame, code) for (_, frame, _), code in zip(pairs, codes)), key=lambda a: a.frame)
-    used = {a.label for a in anchors}
-    categories = [c for c in known_categories if c.code in used] + new
     skipped = sorted(k for k in doc if k not in ("anchors", "frames"))
     notes = [f"skipped the writer's own keys: {', '.join(skipped)}"] if skipped else []
-    return FormatImport(FORMAT, AnchorImport(source, None, categories, anchors, None, new), notes)
+    return format_import(FORMAT, source, anchors, new, known_categories, notes)
 
 
 def _read_pairs(value: object, n_frames: int, problems: Problems) -> list[tuple[int, int, str]]:

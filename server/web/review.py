@@ -181,7 +181,8 @@ class ReviewPanel:
             h["lane_ahead"] = gui.add_checkbox(
                 "Lane ahead", initial_value=True, disabled=h["preset"].value != TRANSFER_PRESET,
                 hint="transfer: a second look at the lane ahead, which finds more alerting traffic on new drives; "
-                     "off, the first press on a video takes about 0.6 times as long (docs/method.md, section 8)")
+                     "off, the frame alone, whose features take about 0.6 times as long to compute (docs/method.md, "
+                     "section 8; the page computes both in the background while you anchor)")
             h["preset"].on_update(lambda _: self._preset_changed())
             h["train_on"] = gui.add_dropdown("Train on", TRAIN_ON, initial_value=TRAIN_ON[0],
                                              hint="this video's anchors, or one model from the anchors of every "
