@@ -58,9 +58,11 @@ def test_two_processes_asking_for_a_videos_features_compute_them_once(env, monke
     waited = []
     second = pipeline.video_features(data, video, ahead=True, on_wait=lambda: waited.append(1))  # waits, then reads
     first.join()
-    assert calls == {"frame": 1, "ahead": 1} and waited == [1]
+    # it waited for the frame's features, and for the lane ahead's too if the first was still on them
+    assert calls == {"frame": 1, "ahead": 1} and waited in ([1], [1, 1])
+    before = list(waited)
     pipeline.video_features(data, video, ahead=True, on_wait=lambda: waited.append(2))
-    assert waited == [1]  # the lock was free: no wait reported
+    assert waited == before  # the locks were free: no wait reported
     assert np.array_equal(results[0].appearance, second.appearance) and second.appearance.shape == (12, 8)
     assert pipeline.features_cached(data, video) and pipeline.features_cached(data, video, ahead=True)
 
@@ -81,12 +83,33 @@ def test_the_background_pass_caches_the_features_a_run_then_reads(env, capsys) -
     assert raw.n_frames == 12 and pipeline.features_path(data, video, 1).stat().st_mtime_ns == before
 
 
+def test_a_run_without_the_lane_ahead_goes_on_while_the_pass_computes_the_lane_ahead(env, monkeypatch) -> None:
+    store, data, video = env
+    monkeypatch.setattr(pipeline, "raw_features", lambda frames, cache, fps, stride, **_: RawFeatures(
+        np.ones((len(frames), 4), np.float32), np.zeros((len(frames), 2), np.float32), stride))
+    monkeypatch.setattr(pipeline, "ahead_appearance", lambda frames, stride, **_: np.full((len(frames), 4), 2.0, np.float32))
+    pipeline.video_features(data, video)  # the pass has saved the frame's features ...
+    waited = []
+    with pipeline.features_lock(data, video, part="ahead"):  # ... and is computing the lane ahead's
+        raw = pipeline.video_features(data, video, on_wait=lambda: waited.append("frame alone"))
+        assert raw.appearance.shape == (12, 4) and waited == []
+        late = threading.Thread(target=lambda: pipeline.video_features(data, video, ahead=True,
+                                                                       on_wait=lambda: waited.append("with the lane ahead")))
+        late.start()
+        waiting.wait_for(lambda: waited == ["with the lane ahead"], 10, what="the run with the lane ahead to wait")
+    late.join(10)
+    assert not late.is_alive() and pipeline.features_cached(data, video, ahead=True)
+    with pytest.raises(ValueError, match="part: expected one of"):
+        with pipeline.features_lock(data, video, part="frame"):
+            pass
+
+
 def test_features_of_a_cache_this_process_cannot_write_are_read_without_the_lock(env, monkeypatch) -> None:
     store, data, video = env
     real_open = open
 
     def refuse_the_lock(path, *args, **kwargs):
-        if str(path).endswith("features.lock"):
+        if str(path).endswith(".lock"):
             raise PermissionError(13, "Permission denied", str(path))
         return real_open(path, *args, **kwargs)
 

@@ -517,13 +517,22 @@ def ahead_features_path(data: DataDir, video: Video, stride: int) -> Path:
     return features_path(data, video, stride).with_name(f"ahead-stride{stride}.npz")
 
 
+FEATURE_PARTS = ("features", "ahead")  # the frame's features, the lane ahead's: each file has a lock of its own
+
+
 @contextmanager
-def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
-    """Held while a process computes or reads ``video``'s transfer features: a training worker
-    that starts while the page's background pass (``server.runs.prefetch``) is computing them
-    waits for that pass (calling ``on_wait`` first) and reads its files instead of computing them
-    a second time. The lock is the kernel's (flock), so a process that dies releases it."""
-    path = data.cache / video.fingerprint / "features.lock"
+def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | None = None,
+                  part: str = "features") -> Iterator[None]:
+    """Held while a process computes or reads one part of ``video``'s transfer features (``part``:
+    "features", the frame's, or "ahead", the lane ahead's): a training worker that starts while
+    the page's background pass (``server.runs.prefetch``) is computing them waits for that pass
+    (calling ``on_wait`` first) and reads its files instead of computing them a second time. Each
+    part has its own lock, so a run that needs only the frame's features goes on as soon as those
+    are saved, while the pass goes on to the lane ahead. The lock is the kernel's (flock), so a
+    process that dies releases it."""
+    if part not in FEATURE_PARTS:
+        raise ValueError(f"part: expected one of {FEATURE_PARTS}, got {part!r}")
+    path = data.cache / video.fingerprint / f"{part}.lock"
     try:
         f = open(path, "a+b")
     except OSError:  # a cache this process cannot write: it cannot save features either, only read them
@@ -574,8 +583,9 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
             raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress,
                                device=resolve_device(device), precision=precision)
             save_raw_features(path, raw)
-        if not ahead:
-            return raw
+    if not ahead:
+        return raw
+    with features_lock(data, video, on_wait, part="ahead"):
         ahead_path = ahead_features_path(data, video, stride)
         rows = load_ahead_features(ahead_path)
         if rows is None or rows.shape[0] != cache.n_frames:

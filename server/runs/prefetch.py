@@ -5,7 +5,8 @@ A transfer run's first Train press on a video spends most of its time computing 
 features of every frame (about 60 s for the 3-minute demo on 2 cores); every later press reads
 them from the cache in seconds. The page starts that pass as soon as it shows a video, so the
 first press finds them too. A training worker that starts while the pass is still running waits
-for it (``pipeline.features_lock``) instead of computing the same features a second time.
+for it (``pipeline.features_lock``) instead of computing the same features a second time; a run
+without the lane ahead waits only for the frame's features, which the pass computes first.
 """
 
 from __future__ import annotations
