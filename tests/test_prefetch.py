@@ -104,6 +104,37 @@ def test_a_run_without_the_lane_ahead_goes_on_while_the_pass_computes_the_lane_a
             pass
 
 
+def test_a_process_waiting_for_the_features_shows_the_progress_of_the_one_computing_them(env, monkeypatch) -> None:
+    store, data, video = env
+    halfway, finish = threading.Event(), threading.Event()
+
+    def slow_raw(frames, cache, fps, stride, progress=None, **_) -> RawFeatures:
+        progress(6, 24)
+        halfway.set()
+        assert finish.wait(10)
+        progress(24, 24)
+        return RawFeatures(np.ones((len(frames), 4), np.float32), np.zeros((len(frames), 2), np.float32), stride)
+
+    monkeypatch.setattr(pipeline, "raw_features", slow_raw)
+    computing = threading.Thread(target=lambda: pipeline.video_features(data, video))
+    computing.start()
+    assert halfway.wait(10)
+    assert pipeline.read_features_progress(pipeline.features_progress_path(data, video, "features")) == (6, 24)
+    shown = []
+    waiter = threading.Thread(target=lambda: pipeline.video_features(data, video, progress=lambda d, t: shown.append((d, t))))
+    waiter.start()
+    waiting.wait_for(lambda: (6, 24) in shown, 10, what="the waiter to show the other's progress")
+    finish.set()
+    computing.join(10)
+    waiter.join(10)
+    assert not waiter.is_alive() and set(shown) <= {(6, 24), (24, 24)}
+    assert not pipeline.features_progress_path(data, video, "features").exists()  # gone once the features are saved
+    bad = pipeline.features_progress_path(data, video, "ahead")
+    for text in ("", "12", "a b", "30 24", "-1 24"):
+        bad.write_text(text)
+        assert pipeline.read_features_progress(bad) is None, text
+
+
 def test_features_of_a_cache_this_process_cannot_write_are_read_without_the_lock(env, monkeypatch) -> None:
     store, data, video = env
     real_open = open
@@ -129,6 +160,9 @@ def test_a_run_started_while_the_pass_computes_waits_for_it_and_says_so(env) -> 
             job = waiting.wait_for(lambda: (p := manager.active_job(video.id)) and p.stage == pipeline.FEATURES_WAIT_STAGE
                                    and p, 120, what="the run waiting for the features")
             assert job.run_id == run.id and not pipeline.features_cached(data, video, ahead=True)
+            pipeline.features_progress_path(data, video, "features").write_text("5 10")  # the pass is halfway
+            waiting.wait_for(lambda: (p := manager.active_job(video.id)) and (p.frames_done, p.frames_total) == (5, 10),
+                             30, what="the waiting job to show the pass's progress")
         waiting.wait_for(lambda: store.get_run(run.id).status in ("done", "failed"), 300, what="the run")
         assert store.get_run(run.id).status == "done", store.get_run(run.id).error
         assert pipeline.features_cached(data, video, ahead=True)  # the run computed them once the lock was free

@@ -520,16 +520,19 @@ def ahead_features_path(data: DataDir, video: Video, stride: int) -> Path:
 FEATURE_PARTS = ("features", "ahead")  # the frame's features, the lane ahead's: each file has a lock of its own
 
 
+LOCK_POLL_S = 0.25  # how often a process waiting for another's features looks at the lock and its progress
+
+
 @contextmanager
 def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | None = None,
-                  part: str = "features") -> Iterator[None]:
+                  part: str = "features", while_waiting: Callable[[], None] | None = None) -> Iterator[None]:
     """Held while a process computes or reads one part of ``video``'s transfer features (``part``:
     "features", the frame's, or "ahead", the lane ahead's): a training worker that starts while
     the page's background pass (``server.runs.prefetch``) is computing them waits for that pass
-    (calling ``on_wait`` first) and reads its files instead of computing them a second time. Each
-    part has its own lock, so a run that needs only the frame's features goes on as soon as those
-    are saved, while the pass goes on to the lane ahead. The lock is the kernel's (flock), so a
-    process that dies releases it."""
+    (calling ``on_wait`` once, then ``while_waiting`` every ``LOCK_POLL_S``) and reads its files
+    instead of computing them a second time. Each part has its own lock, so a run that needs only
+    the frame's features goes on as soon as those are saved, while the pass goes on to the lane
+    ahead. The lock is the kernel's (flock), so a process that dies releases it."""
     if part not in FEATURE_PARTS:
         raise ValueError(f"part: expected one of {FEATURE_PARTS}, got {part!r}")
     path = data.cache / video.fingerprint / f"{part}.lock"
@@ -544,11 +547,65 @@ def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | Non
         except BlockingIOError:
             if on_wait is not None:
                 on_wait()
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            while True:
+                try:
+                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if while_waiting is not None:
+                        while_waiting()
+                    time.sleep(LOCK_POLL_S)
         try:
             yield
         finally:
             fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def features_progress_path(data: DataDir, video: Video, part: str) -> Path:
+    """Where the process computing one part of ``video``'s features says how far it is, "done
+    total", so that a process waiting for it (``features_lock``) can show the same progress."""
+    return data.cache / video.fingerprint / f"{part}.progress"
+
+
+def read_features_progress(path: Path) -> tuple[int, int] | None:
+    """(done, total) from a progress file, or None when there is none or it cannot be read."""
+    try:
+        done, total = (int(x) for x in path.read_text().split())
+    except (OSError, ValueError):
+        return None
+    return (done, total) if 0 <= done <= total else None
+
+
+def _progress_shared_at(path: Path, progress: FrameProgress | None) -> FrameProgress:
+    """``progress``, also written to ``path`` (at most every LOCK_POLL_S, and the last call) for
+    a process waiting on the lock; a write that fails only leaves the waiter without a bar."""
+    last = [0.0]
+
+    def report(done: int, total: int) -> None:
+        if progress is not None:
+            progress(done, total)
+        now = time.monotonic()
+        if now - last[0] >= LOCK_POLL_S or done >= total:
+            last[0] = now
+            try:  # replaced whole, so a reader never sees half; no fsync: it is gone after the pass
+                tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+                tmp.write_text(f"{done} {total}")
+                os.replace(tmp, path)
+            except OSError:
+                pass
+    return report
+
+
+def _forward_progress(path: Path, progress: FrameProgress | None) -> Callable[[], None] | None:
+    """What a waiting process calls while another computes: the other's progress, as its own."""
+    if progress is None:
+        return None
+
+    def forward() -> None:
+        seen = read_features_progress(path)
+        if seen is not None:
+            progress(*seen)
+    return forward
 
 
 def features_cached(data: DataDir, video: Video, ahead: bool = False) -> bool:
@@ -576,22 +633,26 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
     the others wait and read them."""
     cache = cache or video_cache(data, video)
     stride = feature_stride(cache.fps)
-    with features_lock(data, video, on_wait):
+    shown = {part: features_progress_path(data, video, part) for part in FEATURE_PARTS}
+    with features_lock(data, video, on_wait, while_waiting=_forward_progress(shown["features"], progress)):
         path = features_path(data, video, stride)
         raw = load_raw_features(path)
         if raw is None or raw.n_frames != cache.n_frames:
-            raw = raw_features(cache.model_frames, cache, cache.fps, stride, progress=progress,
+            raw = raw_features(cache.model_frames, cache, cache.fps, stride,
+                               progress=_progress_shared_at(shown["features"], progress),
                                device=resolve_device(device), precision=precision)
             save_raw_features(path, raw)
+            shown["features"].unlink(missing_ok=True)
     if not ahead:
         return raw
-    with features_lock(data, video, on_wait, part="ahead"):
+    with features_lock(data, video, on_wait, part="ahead", while_waiting=_forward_progress(shown["ahead"], progress)):
         ahead_path = ahead_features_path(data, video, stride)
         rows = load_ahead_features(ahead_path)
         if rows is None or rows.shape[0] != cache.n_frames:
-            rows = ahead_appearance(cache.model_frames, stride, progress=progress, device=resolve_device(device),
-                                    precision=precision)
+            rows = ahead_appearance(cache.model_frames, stride, progress=_progress_shared_at(shown["ahead"], progress),
+                                    device=resolve_device(device), precision=precision)
             save_ahead_features(ahead_path, rows)
+            shown["ahead"].unlink(missing_ok=True)
     return with_ahead(raw, rows)
 
 
