@@ -170,6 +170,22 @@ def test_a_run_started_while_the_pass_computes_waits_for_it_and_says_so(env) -> 
         manager.close()
 
 
+def test_a_run_cancelled_while_it_waits_for_the_pass_stops_without_waiting_for_the_pass(env) -> None:
+    store, data, video = env
+    store.replace_anchors(video.id, [Anchor(0, "SR"), Anchor(4, "TR"), Anchor(8, "SR")], None, "driver")
+    manager = JobManager(data, store=store)
+    try:
+        with pipeline.features_lock(data, video):  # the page's pass, still computing (and it never ends here)
+            run = manager.start(video.id, "transfer", components=4)
+            waiting.wait_for(lambda: (p := manager.active_job(video.id)) and p.stage == pipeline.FEATURES_WAIT_STAGE,
+                             120, what="the run waiting for the features")
+            manager.cancel(run.id)
+            final = manager.wait(run.id, 60)
+            assert final.status == "cancelled" and not pipeline.features_cached(data, video)
+    finally:
+        manager.close()
+
+
 def test_the_page_starts_the_pass_for_its_video_and_stops_it_when_it_closes(env) -> None:
     store, data, video = env
     app = AnnotatorApp.start(store, data, video, pipeline.video_cache(data, video), port=0, per_client=False,

@@ -596,16 +596,22 @@ def _progress_shared_at(path: Path, progress: FrameProgress | None) -> FrameProg
     return report
 
 
-def _forward_progress(path: Path, progress: FrameProgress | None) -> Callable[[], None] | None:
-    """What a waiting process calls while another computes: the other's progress, as its own."""
-    if progress is None:
-        return None
+class FeaturesWaitStopped(Exception):
+    """A run was asked to stop while it waited for another process's features."""
 
-    def forward() -> None:
-        seen = read_features_progress(path)
+
+def _while_waiting(path: Path, progress: FrameProgress | None,
+                   should_stop: Callable[[], bool] | None) -> Callable[[], None]:
+    """What a waiting process calls while another computes: the other's progress, as its own; and
+    FeaturesWaitStopped when it is asked to stop (a cancel need not wait for the whole pass)."""
+
+    def poll() -> None:
+        if should_stop is not None and should_stop():
+            raise FeaturesWaitStopped(f"stopped while waiting for {path.stem} of another process")
+        seen = read_features_progress(path) if progress is not None else None
         if seen is not None:
             progress(*seen)
-    return forward
+    return poll
 
 
 def features_cached(data: DataDir, video: Video, ahead: bool = False) -> bool:
@@ -624,17 +630,19 @@ def features_cached(data: DataDir, video: Video, ahead: bool = False) -> bool:
 def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
                    progress: FrameProgress | None = None, device: str | None = None,
                    precision: str = "auto", ahead: bool = False,
-                   on_wait: Callable[[], None] | None = None) -> RawFeatures:
+                   on_wait: Callable[[], None] | None = None,
+                   should_stop: Callable[[], bool] | None = None) -> RawFeatures:
     """The backbone and odometry features of every frame of ``video``, computed once and cached
     (whatever the precision asked later: bf16 and fp32 features agree to a cosine of 0.999).
     ``ahead``: with the lane-ahead features after the appearance (a run with ``ahead_weight`` > 0),
     cached in a file of their own, so the runs without them keep theirs. One process at a time
     computes a video's features (``features_lock``; ``on_wait`` is called when another holds it);
-    the others wait and read them."""
+    the others wait, showing its progress through their own ``progress``, and read them; one whose
+    ``should_stop`` turns true while it waits gets FeaturesWaitStopped."""
     cache = cache or video_cache(data, video)
     stride = feature_stride(cache.fps)
     shown = {part: features_progress_path(data, video, part) for part in FEATURE_PARTS}
-    with features_lock(data, video, on_wait, while_waiting=_forward_progress(shown["features"], progress)):
+    with features_lock(data, video, on_wait, while_waiting=_while_waiting(shown["features"], progress, should_stop)):
         path = features_path(data, video, stride)
         raw = load_raw_features(path)
         if raw is None or raw.n_frames != cache.n_frames:
@@ -645,7 +653,7 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
             shown["features"].unlink(missing_ok=True)
     if not ahead:
         return raw
-    with features_lock(data, video, on_wait, part="ahead", while_waiting=_forward_progress(shown["ahead"], progress)):
+    with features_lock(data, video, on_wait, part="ahead", while_waiting=_while_waiting(shown["ahead"], progress, should_stop)):
         ahead_path = ahead_features_path(data, video, stride)
         rows = load_ahead_features(ahead_path)
         if rows is None or rows.shape[0] != cache.n_frames:
@@ -663,11 +671,19 @@ def _fit_transfer_run(data: DataDir, training: TrainingSet, config: TransferConf
     started = time.perf_counter()
     hooks.say("features")
     raws = []
+
+    def stopped() -> tuple[TrainResult, list[np.ndarray], MotionGate | None, list[np.ndarray]]:
+        return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), [], None, []
+
     for video, cache in zip(training.videos, training.caches):
-        raws.append(video_features(data, video, cache, progress=hooks.embed_progress, device=device, precision=config.precision,
-                                   ahead=config.ahead_weight > 0, on_wait=lambda: hooks.say(FEATURES_WAIT_STAGE)))
+        try:
+            raws.append(video_features(data, video, cache, progress=hooks.embed_progress, device=device,
+                                       precision=config.precision, ahead=config.ahead_weight > 0,
+                                       on_wait=lambda: hooks.say(FEATURES_WAIT_STAGE), should_stop=hooks.should_stop))
+        except FeaturesWaitStopped:
+            return stopped()
         if hooks.should_stop is not None and hooks.should_stop():
-            return TrainResult(out_dir / "checkpoint.pt", [], 0, time.perf_counter() - started, True), [], None, []
+            return stopped()
     hooks.say("fitting")
     model = fit_transfer_on([(raw, list(s.anchors), v.fps) for raw, s, v in zip(raws, training.snapshots, training.videos)],
                             config)
