@@ -29,7 +29,7 @@ import numpy as np
 
 from annotator.core.anchors import Anchor, anchors_from_labels, reference_labels
 from annotator.core.atomic import write_atomically
-from annotator.core.errors import UserError
+from annotator.core.errors import ScenemarkError, UserError
 from annotator.media.framecache import FrameCache, open_cache
 from annotator.method.confidence import (
     Calibration,
@@ -596,7 +596,7 @@ def _progress_shared_at(path: Path, progress: FrameProgress | None) -> FrameProg
     return report
 
 
-class FeaturesWaitStopped(Exception):
+class FeaturesWaitStopped(ScenemarkError):
     """A run was asked to stop while it waited for another process's features."""
 
 
