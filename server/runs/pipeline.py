@@ -518,8 +518,6 @@ def ahead_features_path(data: DataDir, video: Video, stride: int) -> Path:
 
 
 FEATURE_PARTS = ("features", "ahead")  # the frame's features, the lane ahead's: each file has a lock of its own
-
-
 LOCK_POLL_S = 0.25  # how often a process waiting for another's features looks at the lock and its progress
 
 
