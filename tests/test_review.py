@@ -415,8 +415,10 @@ def test_the_page_trains_one_run_on_every_video_with_anchors(env, tmp_path) -> N
         handles.train_on.value = rv.TRAIN_ON[1]
         handles.preset.value = "fast"
         assert handles.lane_ahead.value and handles.lane_ahead.disabled  # only transfer looks at the lane ahead
+        assert handles.loss.visible  # fast trains a network: its loss curve is shown
         handles.preset.value = "transfer"
         assert handles.lane_ahead.value and not handles.lane_ahead.disabled
+        assert not handles.loss.visible  # transfer trains none: no empty curve
         handles.lane_ahead.value = False
         assert handles.rule.value == rv.PRESET_RULE and rv.RULE_OPTIONS[1:] == ("ds_scp", "centroid", "calibrated")
         handles.rule.value = "calibrated"

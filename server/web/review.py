@@ -198,6 +198,7 @@ class ReviewPanel:
                 (np.zeros(0), np.zeros(0)),
                 ({"label": "step"}, {"label": "InfoNCE loss", "stroke": "#2563eb", "width": 2}),
                 title="Training loss", scales={"x": {"time": False}}, aspect=2.0,
+                visible=h["preset"].value != TRANSFER_PRESET,  # a transfer run trains no network: no curve to show
             )
             h["stale"] = gui.add_markdown("")
             runs = gui.add_dropdown("Run", [NO_RUN_OPTION])
@@ -300,9 +301,12 @@ class ReviewPanel:
     # ------------------------------------------------------------------ training
 
     def _preset_changed(self) -> None:
-        # Only the transfer preset looks at the lane ahead; the box stays set for when it comes back.
+        # Only the transfer preset looks at the lane ahead (the box stays set for when it comes
+        # back), and only the others train a network whose loss the curve shows.
+        transfer = self.handles.preset.value == TRANSFER_PRESET
         with self.session.writing():
-            self.handles.lane_ahead.disabled = self.handles.preset.value != TRANSFER_PRESET
+            self.handles.lane_ahead.disabled = not transfer
+            self.handles.loss.visible = not transfer
 
     def train(self, preset: str, all_anchored: bool = False, rule: str | None = None, lane_ahead: bool = True) -> None:
         """Train button: a background run with ``preset`` on this video, or with ``all_anchored`` on
