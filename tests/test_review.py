@@ -60,6 +60,10 @@ def test_progress_text_and_bar_for_each_job_state() -> None:
     assert review_text.progress_percent(progress()) == 30.0
     embedding = progress(stage="embedding", frames_done=150, frames_total=600)
     assert review_text.progress_text(embedding) == "run 7 · embedding · 150/600 frames"
+    waiting = progress(stage="features: waiting for the page's pass", frames_done=352, frames_total=1351)
+    assert review_text.progress_text(waiting) == "run 7 · features: waiting for the page's pass · 26 %"
+    assert review_text.progress_text(progress(stage="features", frames_done=0, frames_total=1351)) == "run 7 · features · 0 %"
+    assert review_text.progress_percent(waiting) == pytest.approx(100 * 352 / 1351)
     assert review_text.progress_percent(embedding) == 25.0
     assert review_text.progress_text(progress(status="queued", stage=None)) == "run 7: queued (its worker is starting)"
     assert review_text.progress_text(progress(status="done")) == "run 7: done" and review_text.progress_percent(progress(status="done")) == 100.0

@@ -46,7 +46,8 @@ def format_eta(seconds: float | None) -> str:
 
 
 def progress_text(p: JobProgress) -> str:
-    """One line for a job: stage, step/total, loss and ETA while training; frames while embedding."""
+    """One line for a job: stage, step/total, loss and ETA while training; frames while embedding;
+    a percentage while a transfer run's features are computed (or waited for)."""
     what = f"run {p.run_id}" if p.kind == "train" else f"labelling video {p.video_id} with run {p.run_id}"
     if p.status == "queued":
         return f"{what}: queued (its worker is starting)"
@@ -55,6 +56,9 @@ def progress_text(p: JobProgress) -> str:
         if stage == "training" and p.total:
             loss = "?" if p.loss is None else f"{p.loss:.4f}"
             return f"{what} · training · step {p.step}/{p.total} · loss {loss} · ETA {format_eta(p.eta_s)}"
+        if p.frames_total and stage.startswith("features"):
+            # the backbone's frames, then the odometry's: a count of neither is the video's frames
+            return f"{what} · {stage} · {100 * min(1.0, p.frames_done / p.frames_total):.0f} %"
         if p.frames_total:
             return f"{what} · {stage} · {p.frames_done}/{p.frames_total} frames"
         return f"{what} · {stage}"
