@@ -50,6 +50,17 @@ WORKER_NICE = 5  # the worker yields the CPU to the UI process when both want it
 PROJECT_ROOT = Path(__file__).resolve().parents[2]  # the checkout: server/runs/jobs.py -> .
 
 
+def start_in_project(command: list[str], log_path: Path) -> subprocess.Popen:
+    """Start ``command`` (``python -m server...``) in PROJECT_ROOT with the checkout on its
+    PYTHONPATH, its output appended to ``log_path``, in a session of its own, so Ctrl-C in the
+    server's terminal does not kill it. OSError when it cannot start."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), env.get("PYTHONPATH", "")) if p)
+    with open(log_path, "ab") as log_file:
+        return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
+                                cwd=PROJECT_ROOT, env=env, start_new_session=True)
+
+
 class JobError(UserError):
     """A job request that cannot be done as asked (nothing to cancel, a run without a job …)."""
 
@@ -233,15 +244,8 @@ class JobManager:
         # directory (the default scenemark-data/scenemark.db) would name another database there.
         db = os.path.abspath(self.data.db)
         command = [self.python, "-m", "server.runs.worker", "--db", db, *args, "--nice", str(self.worker_nice)]
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), env.get("PYTHONPATH", "")) if p)
         try:
-            with open(log_dir / f"worker-job{job.id:04d}.log", "ab") as log_file:
-                # A session of its own: Ctrl-C in the server's terminal does not kill a training run.
-                child = subprocess.Popen(
-                    command, stdin=subprocess.DEVNULL, stdout=log_file, stderr=subprocess.STDOUT,
-                    cwd=PROJECT_ROOT, env=env, start_new_session=True,
-                )
+            child = start_in_project(command, log_dir / f"worker-job{job.id:04d}.log")
         except OSError as exc:
             self.store.update_job_status(job.id, "failed", f"could not start the worker process: {exc}")
             raise JobError(f"job {job.id} (run {job.run_id}): could not start the worker process: {exc}") from exc

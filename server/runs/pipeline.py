@@ -540,19 +540,17 @@ def features_lock(data: DataDir, video: Video, on_wait: Callable[[], None] | Non
         yield
         return
     with f:
-        try:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            if on_wait is not None:
-                on_wait()
-            while True:
-                try:
-                    fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                    break
-                except BlockingIOError:
-                    if while_waiting is not None:
-                        while_waiting()
-                    time.sleep(LOCK_POLL_S)
+        waited = False
+        while True:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                hook = while_waiting if waited else on_wait
+                if hook is not None:
+                    hook()
+                waited = True
+                time.sleep(LOCK_POLL_S)
         try:
             yield
         finally:

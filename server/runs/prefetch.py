@@ -21,7 +21,7 @@ from pathlib import Path
 from store import Video
 
 from . import pipeline
-from .jobs import PROJECT_ROOT, WORKER_NICE
+from .jobs import WORKER_NICE, start_in_project
 from .paths import DataDir
 
 log = logging.getLogger("scenemark.prefetch")
@@ -45,16 +45,10 @@ class FeaturePrefetch:
         self.stop()
         if pipeline.features_cached(self.data, video, ahead):
             return False
-        log_path = log_path_of(self.data, video)
         command = [self.python, "-m", "server.cli", "features", str(video.id), "--db", os.path.abspath(self.data.db),
                    "--nice", str(self.nice), *([] if ahead else ["--frame-alone"])]
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), env.get("PYTHONPATH", "")) if p)
         try:
-            with open(log_path, "ab") as log_file:
-                self._child = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log_file,
-                                               stderr=subprocess.STDOUT, cwd=PROJECT_ROOT, env=env,
-                                               start_new_session=True)
+            self._child = start_in_project(command, log_path_of(self.data, video))
         except OSError as exc:  # the first Train press computes them instead
             log.warning("could not start the features pass of video %d: %s", video.id, exc)
             return False

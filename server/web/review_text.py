@@ -58,7 +58,7 @@ def progress_text(p: JobProgress) -> str:
             return f"{what} · training · step {p.step}/{p.total} · loss {loss} · ETA {format_eta(p.eta_s)}"
         if p.frames_total and stage.startswith("features"):
             # the backbone's frames, then the odometry's: a count of neither is the video's frames
-            return f"{what} · {stage} · {100 * min(1.0, p.frames_done / p.frames_total):.0f} %"
+            return f"{what} · {stage} · {progress_percent(p):.0f} %"
         if p.frames_total:
             return f"{what} · {stage} · {p.frames_done}/{p.frames_total} frames"
         return f"{what} · {stage}"
