@@ -135,6 +135,23 @@ def test_a_process_waiting_for_the_features_shows_the_progress_of_the_one_comput
         assert pipeline.read_features_progress(bad) is None, text
 
 
+def test_a_progress_file_left_by_a_killed_pass_is_never_shown_as_the_new_passs(env, monkeypatch) -> None:
+    store, data, video = env
+    stale = pipeline.features_progress_path(data, video, "features")
+    stale.write_text("20 24")  # what a pass killed at 20 of 24 frames leaves behind
+    seen_at_start = []
+
+    def failing_raw(frames, cache, fps, stride, progress=None, **_) -> RawFeatures:
+        seen_at_start.append(pipeline.read_features_progress(stale))  # what a waiter would read now
+        progress(3, 12)
+        raise RuntimeError("the backbone ran out of memory")
+
+    monkeypatch.setattr(pipeline, "raw_features", failing_raw)
+    with pytest.raises(RuntimeError, match="out of memory"):
+        pipeline.video_features(data, video)
+    assert seen_at_start == [None] and not stale.exists()  # gone before the pass, and after it failed
+
+
 def test_features_of_a_cache_this_process_cannot_write_are_read_without_the_lock(env, monkeypatch) -> None:
     store, data, video = env
     real_open = open

@@ -592,6 +592,18 @@ def _progress_shared_at(path: Path, progress: FrameProgress | None) -> FrameProg
     return report
 
 
+@contextmanager
+def _progress_file(path: Path) -> Iterator[None]:
+    """Held by the lock's holder while it computes a part: the progress file goes first (one left
+    by a process that was killed mid-pass would show a waiter its figure until this one writes)
+    and last, whether the pass ends or fails."""
+    path.unlink(missing_ok=True)
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
 class FeaturesWaitStopped(ScenemarkError):
     """A run was asked to stop while it waited for another process's features."""
 
@@ -642,21 +654,21 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
         path = features_path(data, video, stride)
         raw = load_raw_features(path)
         if raw is None or raw.n_frames != cache.n_frames:
-            raw = raw_features(cache.model_frames, cache, cache.fps, stride,
-                               progress=_progress_shared_at(shown["features"], progress),
-                               device=resolve_device(device), precision=precision)
-            save_raw_features(path, raw)
-            shown["features"].unlink(missing_ok=True)
+            with _progress_file(shown["features"]):
+                raw = raw_features(cache.model_frames, cache, cache.fps, stride,
+                                   progress=_progress_shared_at(shown["features"], progress),
+                                   device=resolve_device(device), precision=precision)
+                save_raw_features(path, raw)
     if not ahead:
         return raw
     with features_lock(data, video, on_wait, part="ahead", while_waiting=_while_waiting(shown["ahead"], progress, should_stop)):
         ahead_path = ahead_features_path(data, video, stride)
         rows = load_ahead_features(ahead_path)
         if rows is None or rows.shape[0] != cache.n_frames:
-            rows = ahead_appearance(cache.model_frames, stride, progress=_progress_shared_at(shown["ahead"], progress),
-                                    device=resolve_device(device), precision=precision)
-            save_ahead_features(ahead_path, rows)
-            shown["ahead"].unlink(missing_ok=True)
+            with _progress_file(shown["ahead"]):
+                rows = ahead_appearance(cache.model_frames, stride, progress=_progress_shared_at(shown["ahead"], progress),
+                                        device=resolve_device(device), precision=precision)
+                save_ahead_features(ahead_path, rows)
     return with_ahead(raw, rows)
 
 
