@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
 
 from annotator.core.anchors import Anchor
 from annotator.core.machine import cpu_description, machine_line
@@ -35,14 +36,14 @@ from server.runs import fleet, pipeline
 from server.runs.ingest import ingest
 from server.runs.paths import DataDir
 from store import open_store
+from generalise import read_drive_anchors  # noqa: E402  (the recorder's anchor files, as the yardstick reads them)
 
 DRIVES = ROOT / "bench" / "drives" / "metadrive"
 NAMES = ("md_s105", "md_s101", "md_s102", "md_s104", "md_s106", "md_s107")
 
 
 def anchors_of(name: str) -> list[Anchor]:
-    doc = json.loads((DRIVES / f"{name}_anchors.json").read_text())
-    return [Anchor(int(f), str(label)) for f, label in doc["anchors"]]
+    return read_drive_anchors(DRIVES / f"{name}_anchors.json")
 
 
 def label_into_fresh_folder(work: Path, tag: str, source: DataDir, run_id: int, paths: list[Path], address) -> tuple[float, dict]:
