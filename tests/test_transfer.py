@@ -22,6 +22,7 @@ from annotator.method.backbone import (
 from annotator.method.features import feature_stride
 from annotator.method.labelling import labels_from_scores, smoothing_window
 from annotator.method.transfer import (
+    FEATURES_VERSION,
     CHECKPOINT_FORMAT,
     MotionGate,
     RawFeatures,
@@ -37,8 +38,10 @@ from annotator.method.transfer import (
     is_transfer_checkpoint,
     load_raw_features,
     load_transfer_checkpoint,
+    save_ahead_features,
     save_raw_features,
     save_transfer_checkpoint,
+    saved_feature_rows,
     with_ahead,
 )
 from annotator.method.transfer_stream import VideoStatistics
@@ -266,6 +269,23 @@ def test_raw_features_round_trip_and_a_stale_file_is_recomputed(tmp_path) -> Non
     np.savez(tmp_path / "old.npz", version=0, appearance=raw.appearance, motion=raw.motion, stride=1)
     assert load_raw_features(tmp_path / "old.npz") is None
     assert load_raw_features(tmp_path / "absent.npz") is None
+
+
+def test_saved_feature_rows_reads_the_row_count_a_load_would_give_from_the_headers(tmp_path) -> None:
+    raw = _raw()
+    path = save_raw_features(tmp_path / "f.npz", raw)
+    assert saved_feature_rows(path, "appearance") == raw.n_frames == 30
+    assert saved_feature_rows(save_ahead_features(tmp_path / "a.npz", raw.appearance[:7]), "ahead") == 7
+    assert saved_feature_rows(path, "ahead") is None  # a frame's file has no lane ahead
+    np.savez(tmp_path / "old.npz", version=0, appearance=raw.appearance, motion=raw.motion, stride=1)
+    np.savez(tmp_path / "no_motion.npz", version=FEATURES_VERSION, appearance=raw.appearance, stride=1)
+    (tmp_path / "torn.npz").write_bytes(path.read_bytes()[:200])  # a copy cut short
+    (tmp_path / "text.npz").write_text("not a zip")
+    for bad in ("old", "no_motion", "torn", "text", "absent"):
+        assert saved_feature_rows(tmp_path / f"{bad}.npz", "appearance") is None, bad
+        assert load_raw_features(tmp_path / f"{bad}.npz") is None, bad  # the loader agrees
+    with pytest.raises(ValueError, match="key: expected one of"):
+        saved_feature_rows(path, "motion")
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -166,7 +167,7 @@ def load_raw_features(path: str | os.PathLike) -> RawFeatures | None:
             if int(f["version"]) != FEATURES_VERSION:
                 return None
             return RawFeatures(f["appearance"], f["motion"], int(f["stride"]))
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # a damaged file is recomputed
         return None
 
 
@@ -182,8 +183,36 @@ def load_ahead_features(path: str | os.PathLike) -> np.ndarray | None:
             if int(f["version"]) != FEATURES_VERSION:
                 return None
             return f["ahead"]
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):  # a damaged file is recomputed
         return None
+
+
+_SAVED_ARRAYS = {"appearance": ("appearance", "motion", "stride"), "ahead": ("ahead",)}
+
+
+def saved_feature_rows(path: str | os.PathLike, key: str) -> int | None:
+    """How many rows the ``key`` array ("appearance" or "ahead") of a features file of this
+    version holds, read from the file's headers alone; None when the file is absent, unreadable,
+    of another version or lacks an array its loader needs. A cheap check (a 36,924-frame video's
+    features are about 380 MB) of what ``load_raw_features`` / ``load_ahead_features`` would load."""
+    if key not in _SAVED_ARRAYS:
+        raise ValueError(f"key: expected one of {tuple(_SAVED_ARRAYS)}, got {key!r}")
+    try:
+        with zipfile.ZipFile(path) as z:
+            if not {f"{name}.npy" for name in ("version", *_SAVED_ARRAYS[key])} <= set(z.namelist()):
+                return None
+            with z.open("version.npy") as f:
+                if int(np.lib.format.read_array(f)) != FEATURES_VERSION:
+                    return None
+            with z.open(f"{key}.npy") as f:
+                read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                               (2, 0): np.lib.format.read_array_header_2_0}.get(np.lib.format.read_magic(f))
+                if read_header is None:  # a header version this check does not read: load the array
+                    return len(np.lib.format.read_array(f))
+                shape = read_header(f)[0]
+    except (OSError, zipfile.BadZipFile, KeyError, ValueError, TypeError):
+        return None
+    return int(shape[0]) if len(shape) == 2 else None
 
 
 @dataclass(frozen=True)

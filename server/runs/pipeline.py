@@ -79,6 +79,7 @@ from annotator.method.transfer import (
     load_transfer_checkpoint,
     raw_features,
     save_ahead_features,
+    saved_feature_rows,
     save_raw_features,
     save_transfer_checkpoint,
     with_ahead,
@@ -626,13 +627,9 @@ def features_cached(data: DataDir, video: Video, ahead: bool = False) -> bool:
     """Whether ``video_features`` would read ``video``'s features (``ahead``: the lane ahead's too)
     from its cache without computing anything."""
     stride = feature_stride(video.fps)
-    raw = load_raw_features(features_path(data, video, stride))
-    if raw is None or raw.n_frames != video.frame_count:
+    if saved_feature_rows(features_path(data, video, stride), "appearance") != video.frame_count:
         return False
-    if not ahead:
-        return True
-    rows = load_ahead_features(ahead_features_path(data, video, stride))
-    return rows is not None and rows.shape[0] == video.frame_count
+    return not ahead or saved_feature_rows(ahead_features_path(data, video, stride), "ahead") == video.frame_count
 
 
 def video_features(data: DataDir, video: Video, cache: FrameCache | None = None, *,
