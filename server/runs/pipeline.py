@@ -20,7 +20,7 @@ import fcntl
 import json
 import os
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Iterator
@@ -597,12 +597,15 @@ def _progress_shared_at(path: Path, progress: FrameProgress | None) -> FrameProg
 def _progress_file(path: Path) -> Iterator[None]:
     """Held by the lock's holder while it computes a part: the progress file goes first (one left
     by a process that was killed mid-pass would show a waiter its figure until this one writes)
-    and last, whether the pass ends or fails."""
-    path.unlink(missing_ok=True)
+    and last, whether the pass ends or fails. Only a waiter's bar depends on it, so a file that
+    cannot be removed never fails the pass."""
+    with suppress(OSError):
+        path.unlink(missing_ok=True)
     try:
         yield
     finally:
-        path.unlink(missing_ok=True)
+        with suppress(OSError):
+            path.unlink(missing_ok=True)
 
 
 class FeaturesWaitStopped(ScenemarkError):
