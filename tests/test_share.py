@@ -25,7 +25,7 @@ from server.cli import main
 from server.share import COOKIE_NAME, MAX_CLIENT_MESSAGE_BYTES, MAX_FAILURES, FailedLogins, ShareError, ShareServer, tls_context
 from server.web.identity import TICKET_HEADER, Tickets
 from store import open_store
-from tests.sharing import WireClient, shared_server, update_message
+from tests.sharing import WireClient, load, shared_server, update_message
 from tests.waiting import wait_for
 
 
@@ -217,11 +217,18 @@ def test_each_page_edits_under_its_login_and_a_forged_name_is_ignored(tmp_path) 
                 slider = wire.find("GuiSliderMessage", "Frame")
                 box = wire.find("GuiNumberMessage", "Go to frame")
                 drop = wire.find("GuiButtonGroupMessage", "Drop anchor here")
+                status = wire.find("GuiMarkdownMessage", content_prefix=load.READY_TEXT)
                 after = wire.seq
                 wire.send(update_message(slider.uuid, value=frame))
                 assert wire.wait_update(box.uuid, after, lambda u, f=frame: u.get("value") == f) is not None
+                after = wire.seq
                 wire.send(update_message(drop.uuid, value=code))
+                said = f"anchored frame {frame} as {code}"  # the page's ack: its status line
+                assert wire.wait_update(status.uuid, after, lambda u, t=said: u.get(load.MARKDOWN) == t) is not None
             wait_for(lambda: len(s.store.anchors(s.video.id)) == 2, 10, "both anchors")
+            # Each page has shown the other's anchor before they close (else the fan-out would
+            # write to a page that is gone, and viser would warn of it).
+            assert all(page.wait_listeners(10) for page in list(s.app.sessions.values()))
             assert [(r.frame, r.label, r.author) for r in s.store.anchor_records(s.video.id)] == [(7, "TR", "ana"), (20, "AT", "bo")]
             assert s.identities.refused == 0 and s.identities.tickets.outstanding() == 0
         finally:
