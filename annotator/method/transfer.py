@@ -205,11 +205,10 @@ def saved_feature_rows(path: str | os.PathLike, key: str) -> int | None:
                 if int(np.lib.format.read_array(f)) != FEATURES_VERSION:
                     return None
             with z.open(f"{key}.npy") as f:
-                read_header = {(1, 0): np.lib.format.read_array_header_1_0,
-                               (2, 0): np.lib.format.read_array_header_2_0}.get(np.lib.format.read_magic(f))
-                if read_header is None:  # a header version this check does not read: load the array
-                    return len(np.lib.format.read_array(f))
-                shape = read_header(f)[0]
+                # Header 1.0, else 2.0's layout (3.0 differs only in its text's encoding, which
+                # a float array's header never needs).
+                one = np.lib.format.read_magic(f) == (1, 0)
+                shape = (np.lib.format.read_array_header_1_0 if one else np.lib.format.read_array_header_2_0)(f)[0]
     except (OSError, zipfile.BadZipFile, KeyError, ValueError, TypeError):
         return None
     return int(shape[0]) if len(shape) == 2 else None

@@ -649,26 +649,29 @@ def video_features(data: DataDir, video: Video, cache: FrameCache | None = None,
     ``should_stop`` turns true while it waits gets FeaturesWaitStopped."""
     cache = cache or video_cache(data, video)
     stride = feature_stride(cache.fps)
-    shown = {part: features_progress_path(data, video, part) for part in FEATURE_PARTS}
-    with features_lock(data, video, on_wait, while_waiting=_while_waiting(shown["features"], progress, should_stop)):
-        path = features_path(data, video, stride)
-        raw = load_raw_features(path)
-        if raw is None or raw.n_frames != cache.n_frames:
-            with _progress_file(shown["features"]):
-                raw = raw_features(cache.model_frames, cache, cache.fps, stride,
-                                   progress=_progress_shared_at(shown["features"], progress),
-                                   device=resolve_device(device), precision=precision)
-                save_raw_features(path, raw)
+    n, dev = cache.n_frames, resolve_device(device)
+
+    def part_of(part: str, path: Path, load, rows_of, compute, save):
+        # One part under its own lock: read it when saved for every frame, else compute and save it.
+        shown = features_progress_path(data, video, part)
+        with features_lock(data, video, on_wait, part=part, while_waiting=_while_waiting(shown, progress, should_stop)):
+            value = load(path)
+            if value is None or rows_of(value) != n:
+                with _progress_file(shown):
+                    value = compute(_progress_shared_at(shown, progress))
+                    save(path, value)
+        return value
+
+    raw = part_of("features", features_path(data, video, stride), load_raw_features, lambda r: r.n_frames,
+                  lambda shared: raw_features(cache.model_frames, cache, cache.fps, stride, progress=shared,
+                                              device=dev, precision=precision),
+                  save_raw_features)
     if not ahead:
         return raw
-    with features_lock(data, video, on_wait, part="ahead", while_waiting=_while_waiting(shown["ahead"], progress, should_stop)):
-        ahead_path = ahead_features_path(data, video, stride)
-        rows = load_ahead_features(ahead_path)
-        if rows is None or rows.shape[0] != cache.n_frames:
-            with _progress_file(shown["ahead"]):
-                rows = ahead_appearance(cache.model_frames, stride, progress=_progress_shared_at(shown["ahead"], progress),
-                                        device=resolve_device(device), precision=precision)
-                save_ahead_features(ahead_path, rows)
+    rows = part_of("ahead", ahead_features_path(data, video, stride), load_ahead_features, len,
+                   lambda shared: ahead_appearance(cache.model_frames, stride, progress=shared, device=dev,
+                                                   precision=precision),
+                   save_ahead_features)
     return with_ahead(raw, rows)
 
 
