@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script, its folder is docs/: tests/ lies beside it
+    sys.path.insert(0, str(ROOT))
 
 from annotator.media.framecache import open_cache
 from server.runs.paths import DataDir
