@@ -24,6 +24,7 @@ import websockets.exceptions
 from server.cli import main
 from server.share import COOKIE_NAME, MAX_CLIENT_MESSAGE_BYTES, MAX_FAILURES, FailedLogins, ShareError, ShareServer, tls_context
 from server.web.identity import TICKET_HEADER, Tickets
+from server.web.session import READY_TEXT
 from store import open_store
 from tests.sharing import WireClient, load, shared_server, update_message
 from tests.waiting import wait_for
@@ -217,7 +218,7 @@ def test_each_page_edits_under_its_login_and_a_forged_name_is_ignored(tmp_path) 
                 slider = wire.find("GuiSliderMessage", "Frame")
                 box = wire.find("GuiNumberMessage", "Go to frame")
                 drop = wire.find("GuiButtonGroupMessage", "Drop anchor here")
-                status = wire.find("GuiMarkdownMessage", content_prefix=load.READY_TEXT)
+                status = wire.find("GuiMarkdownMessage", content_prefix=READY_TEXT)
                 after = wire.seq
                 wire.send(update_message(slider.uuid, value=frame))
                 assert wire.wait_update(box.uuid, after, lambda u, f=frame: u.get("value") == f) is not None
